@@ -20,17 +20,19 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from types import MappingProxyType
 
 import numpy as np
 
 from hal.calibration import Rig
 from hal.clock import Clock
+from hal.wire import BlobPacket
 from host.body import BodyDims
 from host.fusion import METHODS, Fused3D, FusionConfig, FusionState, RigCache, fuse_methods, observations
 from host.ik import IKConfig, IKResult, solve
-from host.receiver import Group, ReceiverConfig
+from host.receiver import Group, ReceiverConfig, ReceiverStats
 
 logger = logging.getLogger(__name__)
 
@@ -66,7 +68,8 @@ class PoseFrame:
     index: pose number. seq: the frame sequence number of the group's first packet. cameras: the
     cameras in the group. fused: the driving estimator's 3-D blobs. alternatives: the other
     estimators' (by method name) and the camera subsets' ("cams 1,2"). ik: the body, None until
-    every blob has been fused once. t_*_ns: the stage timestamps (module docstring).
+    every blob has been fused once. t_*_ns: the stage timestamps (module docstring). packets: the
+    group's packets by camera id (frozen), so a display can show each camera's 2-D blobs (R, status).
     """
 
     index: int
@@ -82,6 +85,7 @@ class PoseFrame:
     t_received_ns: int
     t_fused_ns: int
     t_solved_ns: int
+    packets: Mapping[int, BlobPacket] = field(default_factory=lambda: MappingProxyType({}))
 
     @property
     def blobs_m(self) -> np.ndarray:
@@ -147,7 +151,8 @@ class Pipeline:
                          fused=fused, alternatives=alternatives, ik=ik, t_capture_ns=group.t_ref_ns,
                          t_processed_ns=max(p.t_processed_ns for p in packets),
                          t_sent_ns=max(p.t_sent_ns for p in packets),
-                         t_received_ns=max(group.t_received_ns.values()), t_fused_ns=t_fused, t_solved_ns=t_solved)
+                         t_received_ns=max(group.t_received_ns.values()), t_fused_ns=t_fused, t_solved_ns=t_solved,
+                         packets=group.packets)
         self._index += 1
         return pose
 
@@ -195,3 +200,14 @@ def run(receiver, pipeline: Pipeline, *, clock: Clock, frames: int | None = None
                     f"{stats.groups_incomplete} incomplete groups")
             logger.info("%s; %s", line, status() if status else receiver.stats().summary())
     return stats
+
+
+def run_summary(stats: LoopStats, latencies_ns: Sequence[int], rstats: ReceiverStats) -> dict:
+    """The figures a run reports (`blobcap-host run --report`, `replay --report`): poses, latency
+    capture → solved percentiles (ms) and the packet counts."""
+    lat = np.array(latencies_ns) / 1e6 if len(latencies_ns) else np.array([np.nan])
+    cams = rstats.cameras
+    return {"poses": stats.poses, "latency_ms": {"p50": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
+                                                 "p99": float(np.percentile(lat, 99))},
+            "packets": {"received": sum(c.received for c in cams), "lost": sum(c.lost for c in cams),
+                        "malformed": rstats.malformed, "late": sum(c.late for c in cams)}}

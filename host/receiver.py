@@ -10,6 +10,9 @@ Two layers:
   `hal.wire.decode`, counts the bad ones and feeds the Assembler. Either call `next_groups(timeout_s)`
   from the loop, or `start()` a thread and `get(timeout_s)` groups from a bounded hand-off (oldest
   dropped and counted when fusion falls behind: DESIGN.md section 5, nothing blocks fusion).
+  An optional `ReceiverTap` sees every datagram `handle` gets (raw bytes, before decoding) and
+  every `poll` between datagrams, in order: `host.record` logs them so a replay repeats the
+  grouping exactly.
 
 Grouping rule (DESIGN.md section 5, hal.md section 3.3):
 
@@ -53,14 +56,14 @@ import threading
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Protocol
 
 from hal.clock import Clock, SystemClock
 from hal.link import open_receiver
 from hal.wire import FLAG_DAMAGED_FRAME, FLAG_FRAMES_LOST, BlobPacket, decode
 
 __all__ = ["REASONS", "Group", "CameraStats", "ReceiverStats", "Assembler", "ReceiverConfig", "Receiver",
-           "camera_ids_of"]
+           "ReceiverTap", "camera_ids_of"]
 
 logger = logging.getLogger(__name__)
 
@@ -590,17 +593,30 @@ class ReceiverConfig:
                          max_clock_error_ns=clock_error, t_start_ns=t_start_ns)
 
 
+class ReceiverTap(Protocol):
+    """Sees what drives a Receiver's assembler, in order (called under the receiver's lock, so it
+    must only buffer: `host.record.Recorder`). datagram: every datagram `handle` gets, raw, with
+    its arrival stamp and source. tick: every `poll` between datagrams, with its time."""
+
+    def datagram(self, data: bytes, t_received_ns: int, source: str) -> None: ...
+
+    def tick(self, now_ns: int) -> None: ...
+
+
 class Receiver:
     """A link receiver + decoding + an Assembler. Never raises for what arrives on the wire.
 
     link: a `hal.link` receiver (its clock stamps arrivals and should be `clock`). camera_ids: the
     rig's camera ids (indices 0..C-1). Use `next_groups` from one loop, or `start()` a thread and
-    `get()` from another; not both.
+    `get()` from another; not both. tap: an optional `ReceiverTap` (settable later, before the
+    first call), e.g. a recorder.
     """
 
     def __init__(self, link: Any, camera_ids: Iterable[int], config: ReceiverConfig | None = None,
-                 clock: Clock | None = None, offsets_ns: Mapping[int, int] | None = None) -> None:
+                 clock: Clock | None = None, offsets_ns: Mapping[int, int] | None = None,
+                 tap: ReceiverTap | None = None) -> None:
         self.link = link
+        self.tap = tap
         self.config = config or ReceiverConfig()
         self.clock = clock or getattr(link, "clock", None) or SystemClock()
         self.assembler = self.config.assembler(camera_ids, offsets_ns)
@@ -628,6 +644,8 @@ class Receiver:
     def handle(self, data: bytes, t_received_ns: int, source: str = "?") -> list[Group]:
         """One datagram -> the groups it made ready. Bad bytes are counted, never raised."""
         with self._lock:
+            if self.tap is not None:
+                self.tap.datagram(data, t_received_ns, source)
             self._datagrams += 1
             try:
                 packet = decode(data)
@@ -640,6 +658,15 @@ class Receiver:
                 self.assembler.note_malformed(source)
                 return self.assembler.poll(t_received_ns)
             return self.assembler.push(packet, t_received_ns, source)
+
+    def poll(self, now_ns: int) -> list[Group]:
+        """Advance the assembler to `now_ns` without a datagram -> the groups that became ready
+        (deadlines). What `next_groups` does between datagrams; a replay calls it at the logged
+        ticks."""
+        with self._lock:
+            if self.tap is not None:
+                self.tap.tick(now_ns)
+            return self.assembler.poll(now_ns)
 
     def _recv(self, timeout_s: float) -> tuple[bytes, int, str] | None:
         recv_from = getattr(self.link, "recv_from", None)
@@ -657,16 +684,15 @@ class Receiver:
         t_end = self.clock.now_ns() + round(max(0.0, timeout_s) * 1e9)
         while True:
             now = self.clock.now_ns()
-            with self._lock:
-                out = self.assembler.poll(now)
-                nd = self.assembler.next_deadline_ns()
+            out = self.poll(now)
             if out:
                 return out
+            with self._lock:
+                nd = self.assembler.next_deadline_ns()
             wait_ns = t_end - now if nd is None else min(t_end - now, nd - now)
             got = self._recv(max(0, wait_ns) / 1e9)
             if got is None:
-                with self._lock:
-                    return self.assembler.poll(self.clock.now_ns())
+                return self.poll(self.clock.now_ns())
             out = self.handle(*got)
             if out or self.clock.now_ns() >= t_end:
                 return out
