@@ -19,7 +19,7 @@ import time
 import traceback
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, NoReturn, TextIO
 
 import typer
 
@@ -95,6 +95,23 @@ def stop_on_signals(stop: threading.Event, *signums: int) -> Iterator[list[int]]
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+@contextlib.contextmanager
+def log_to(target: TextIO, stream: TextIO | None = None) -> Iterator[None]:
+    """Send the log lines that go to `stream` (default stderr) through `target` meanwhile: a live
+    display (the host's terminal status table) prints them above itself instead of being drawn
+    over. The handlers themselves are this module's (`run_app`), so they are swapped here."""
+    stream = sys.stderr if stream is None else stream
+    swapped = [h for h in logging.getLogger().handlers
+               if isinstance(h, logging.StreamHandler) and getattr(h, "stream", None) is stream]
+    for h in swapped:
+        h.setStream(target)
+    try:
+        yield
+    finally:
+        for h in swapped:
+            h.setStream(stream)
 
 
 def stop_on_ctrl_c(stop: threading.Event) -> contextlib.AbstractContextManager[list[int]]:

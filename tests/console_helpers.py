@@ -1,0 +1,171 @@
+# SPDX-License-Identifier: MIT
+"""Test helpers for the console: synthetic blob packets, a live host run over mem://, and a
+frame source that draws the avatar from the latest pose (standing in for the renderer).
+
+`LiveRun` is the real data path minus the edge processes: a sender thread paces the projected
+ground truth of a simulated performer (`hal.sim`) at 30 fps into ``mem://``, and `host.loop.run`
+receives, groups, fuses and solves it on its own thread, feeding the given sinks.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from hal.calibration import arc_rig
+from hal.clock import SystemClock
+from hal.link import open_sender
+from hal.sim.world import SimConfig, World
+from hal.wire import Blob, BlobPacket, Status, encode
+from host.loop import HostConfig, Pipeline, PoseFrame, run
+from host.receiver import Receiver, ReceiverConfig, camera_ids_of
+
+FPS = 30.0
+
+
+def synthetic_packets(rig, seq: int, t_ns: int, world: World, lost: Sequence[tuple[int, int]] = ()) -> list[BlobPacket]:
+    """Every camera's packet for scene time seq/FPS: the truth's blob centres projected. lost:
+    (camera, blob) pairs reported lost (R = 0)."""
+    blobs_m = world.truth_3d(seq / FPS).blob_centres_m
+    out = []
+    for c, cam in enumerate(rig):
+        px = cam.project(blobs_m)
+        blobs = tuple(Blob(b, Status.LOST if (c, b) in lost else Status.TRACKED, float(px[b, 0]), float(px[b, 1]),
+                           300 + 10 * c + b, 0 if (c, b) in lost else 300 + 10 * c + b) for b in range(6))
+        out.append(BlobPacket(camera_id=c, seq=seq, counter=seq, t_capture_ns=t_ns, t_processed_ns=t_ns + 2_000_000,
+                              t_sent_ns=t_ns + 2_100_000, width=640, height=480, blobs=blobs))
+    return out
+
+
+# -- the avatar, drawn -------------------------------------------------------------------------------
+
+# Joint chains of host.body.JOINT_NAMES drawn as lines (torso→neck→head, arms, legs).
+_CHAINS = ((0, 1, 2), (1, 3, 7, 11, 15), (1, 4, 8, 12, 16), (0, 5, 9, 13, 17), (0, 6, 10, 14, 18))
+_BLOB_BGR = ((60, 200, 255), (80, 80, 255), (255, 120, 80), (80, 220, 80), (220, 200, 60), (200, 90, 200))
+
+
+def draw_avatar(pose: PoseFrame | None, size: tuple[int, int] = (320, 240)) -> np.ndarray:
+    """A front view (looking along +y) of the solved body and the six fused blobs, BGR."""
+    w, h = size
+    img = np.full((h, w, 3), (40, 34, 30), np.uint8)
+    scale = h / 2.2
+    cv2.line(img, (0, int(h * 0.93)), (w, int(h * 0.93)), (90, 90, 90), 1)
+
+    def uv(p: np.ndarray) -> tuple[int, int]:
+        return int(w / 2 + p[0] * scale), int(h * 0.93 - p[2] * scale)
+
+    if pose is not None and pose.ik is not None:
+        joints = pose.ik.joints_m
+        for chain in _CHAINS:
+            pts = np.array([uv(joints[j]) for j in chain], np.int32)
+            cv2.polylines(img, [pts], False, (220, 220, 220), 3, cv2.LINE_AA)
+    if pose is not None:
+        for b, p in enumerate(pose.blobs_m):
+            if np.isfinite(p).all():
+                cv2.circle(img, uv(p), 9, _BLOB_BGR[b], -1, cv2.LINE_AA)
+    return img
+
+
+class AvatarFrames:
+    """A frame source like the render worker's: `on_pose` keeps the latest pose (a sink, O(1));
+    a thread draws it at `fps` into a latest-value slot; `latest_jpeg()` -> (counter, JPEG) or None.
+    draw: pose -> BGR image (default `draw_avatar`)."""
+
+    def __init__(self, fps: float = 20.0, size: tuple[int, int] = (320, 240),
+                 draw: Callable[[PoseFrame], np.ndarray] | None = None) -> None:
+        self.fps, self.size = fps, size
+        self.draw = draw or (lambda pose: draw_avatar(pose, self.size))
+        self._pose: PoseFrame | None = None
+        self._latest: tuple[int, bytes] | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="test-avatar-frames", daemon=True)
+
+    def on_pose(self, pose: PoseFrame) -> None:
+        self._pose = pose
+
+    def latest_jpeg(self) -> tuple[int, bytes] | None:
+        return self._latest
+
+    def _run(self) -> None:
+        counter, drawn = 0, None
+        while not self._stop.wait(1 / self.fps):
+            pose = self._pose
+            if pose is None or pose is drawn:
+                continue
+            ok, jpeg = cv2.imencode(".jpg", self.draw(pose), [cv2.IMWRITE_JPEG_QUALITY, 85])
+            if ok:
+                counter += 1
+                drawn, self._latest = pose, (counter, jpeg.tobytes())
+
+    def __enter__(self) -> "AvatarFrames":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+# -- a live host run -----------------------------------------------------------------------------------
+
+
+class LiveRun:
+    """Synthetic packets paced in real time through mem:// into `host.loop.run` on a thread.
+
+    `receiver` is available once entered (for `board.attach(stats=receiver.stats)`); the sinks
+    are called by the loop. `seconds` bounds the run; leaving the block stops it."""
+
+    def __init__(self, sinks: Sequence[Callable[[PoseFrame], None]], *, cameras: int = 3, seconds: float = 30.0,
+                 motion: str = "exercise", name: str = "console-live") -> None:
+        self.rig = arc_rig(cameras)
+        self.world = World(SimConfig(motion=motion), rig=self.rig)
+        self.sinks = list(sinks)
+        self.seconds = seconds
+        self.url = f"mem://{name}-{id(self)}"
+        self.clock = SystemClock()
+        self.stop = threading.Event()
+        self.receiver: Receiver | None = None
+        self.errors: list[BaseException] = []
+        self._threads: list[threading.Thread] = []
+
+    def _send(self) -> None:
+        try:
+            with open_sender(self.url) as tx:
+                t0 = time.monotonic()
+                k = 0
+                while not self.stop.is_set() and k < self.seconds * FPS:
+                    # Camera 2 loses sight of the right foot for a while: statuses change too.
+                    lost = ((2, 4),) if (k // 30) % 2 else ()
+                    # Captured 3 ms ago: processing took 2 ms, sending 0.1 ms (see synthetic_packets).
+                    for p in synthetic_packets(self.rig, k, self.clock.now_ns() - 3_000_000, self.world, lost):
+                        tx.send(encode(p))
+                    k += 1
+                    self.stop.wait(max(0.0, t0 + k / FPS - time.monotonic()))
+        except BaseException as exc:  # noqa: BLE001 - surfaced by the test
+            self.errors.append(exc)
+
+    def _loop(self) -> None:
+        try:
+            run(self.receiver, Pipeline(self.rig, HostConfig(compare=False, receiver=ReceiverConfig(fps=FPS))),
+                clock=self.clock, stop=self.stop, sinks=self.sinks)
+        except BaseException as exc:  # noqa: BLE001
+            self.errors.append(exc)
+
+    def __enter__(self) -> "LiveRun":
+        self.receiver = Receiver.open(self.url, camera_ids_of(self.rig), ReceiverConfig(fps=FPS), self.clock)
+        self._threads = [threading.Thread(target=self._loop, daemon=True, name="test-host-loop"),
+                         threading.Thread(target=self._send, daemon=True, name="test-sender")]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        for t in self._threads:
+            t.join(5.0)
+        if self.receiver is not None:
+            self.receiver.close()

@@ -1,0 +1,156 @@
+# SPDX-License-Identifier: MIT
+"""The console in a real browser: Debian's chromium, headless, driven by Selenium.
+
+A short live host run (synthetic packets of a moving simulated performer, paced in real time
+through mem:// into `host.loop.run`) feeds a `StatusBoard`; a frame source draws the solved
+avatar (the project's render worker, `host.render_worker`, when it is there; else a test
+drawing); the console serves both. The browser loads the page and we check what an operator
+would see: the image shows the avatar (not a blank frame) and moves, and the numbers change,
+five times a second or more, without a reload.
+
+Skips with a reason when chromium, its driver or selenium is absent. Selenium is pointed at
+/usr/bin/chromedriver and /usr/bin/chromium explicitly, so Selenium Manager never looks for (or
+downloads) anything; the browser's flags keep it off the network (this machine's is closed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from console_helpers import AvatarFrames, LiveRun, draw_avatar
+
+from host.console import ConsoleConfig, ConsoleServer, StatusBoard
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+
+pytestmark = pytest.mark.skipif(
+    not (CHROMIUM.exists() or shutil.which("chromium")) or not (CHROMEDRIVER.exists() or shutil.which("chromedriver")),
+    reason="needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)")
+
+FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync",
+         "--window-size=1280,1100")
+
+
+@contextlib.contextmanager
+def avatar_view(board, rig):
+    """The frame source, attached to `board`: yields its pose sink.
+
+    The project's render worker (`host.render_worker`, its own process, at 640×360) when it is
+    there, wired the way the host wires it; else a test drawing of the solved body."""
+    try:
+        from host.body import BodyDims
+        from host.render import RenderConfig, ViewCamera
+        from host.render_worker import WorkerConfig, rendering
+    except ImportError:
+        with AvatarFrames(fps=15, draw=lambda pose: draw_avatar(pose, (320, 240))) as frames:
+            board.attach(frames=frames.latest_jpeg, scene=lambda: {"kicks": 0})
+            yield frames.on_pose
+        return
+    # No HUD: its changing figures would make "the pixels change" true without the avatar moving.
+    config = WorkerConfig(fps=15, render=RenderConfig(view=ViewCamera(size=(640, 360)), hud=False))
+    with rendering(config, BodyDims.from_height(1.75), rig, board=board) as worker:
+        yield worker.submit
+
+
+@pytest.fixture
+def browser(tmp_path, monkeypatch):
+    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed (pip install -e '.[test]')")
+    from selenium.webdriver.chrome.service import Service
+
+    monkeypatch.setenv("SE_OFFLINE", "true")          # Selenium Manager, should anything call it: no network
+    options = webdriver.ChromeOptions()
+    options.binary_location = str(CHROMIUM if CHROMIUM.exists() else shutil.which("chromium"))
+    for flag in FLAGS:
+        options.add_argument(flag)
+    options.add_argument(f"--user-data-dir={tmp_path / 'chromium-profile'}")
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    service = Service(executable_path=str(CHROMEDRIVER if CHROMEDRIVER.exists() else shutil.which("chromedriver")),
+                      log_output=os.devnull)
+    driver = webdriver.Chrome(options=options, service=service)
+    driver.set_page_load_timeout(20)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+def _shot(driver) -> np.ndarray:
+    png = driver.find_element("id", "view").screenshot_as_png
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+
+def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
+    board = StatusBoard()
+    live = LiveRun([], cameras=3, seconds=25, name="console-browser")
+    with avatar_view(board, live.rig) as view_sink:
+        live.sinks[:] = [board.on_pose, view_sink]
+        with live, ConsoleServer(board, ConsoleConfig(port=0)).start() as server:
+            board.attach(stats=live.receiver.stats, camera_names=live.rig.names)
+            browser.get(server.url)
+            assert browser.title == "blobcap console"
+
+            # The tables are rebuilt ten times a second: read them in one script call, not by
+            # holding element references that go stale.
+            def text(id_: str) -> str:
+                return browser.execute_script("return document.getElementById(arguments[0]).innerText;", id_)
+
+            def rows(selector: str) -> list[str]:
+                return browser.execute_script(
+                    "return Array.from(document.querySelectorAll(arguments[0])).map(r => r.innerText);", selector)
+
+            # The numbers: fetched and refreshed without a reload.
+            _wait(lambda: text("conn") == "live" and text("poses").isdigit() and int(text("poses")) > 0, 15,
+                  "the page to show poses")
+            poses_1, head_1 = int(text("poses")), text("blobs")
+            cams = rows("#cams tr")
+            assert len(cams) == 3 and all("alive" in row for row in cams), cams
+            seen, t_end = set(), time.monotonic() + 1.0
+            while time.monotonic() < t_end:                           # how often the numbers change
+                seen.add(text("poses"))
+                time.sleep(0.03)
+            assert len(seen) >= 5, f"the numbers refreshed {len(seen)} times in a second, not 5 or more"
+            poses_2, head_2 = int(text("poses")), text("blobs")
+            assert poses_2 >= poses_1 + 15, (poses_1, poses_2)          # ~30 poses a second
+            assert head_2 != head_1                                      # the blob positions moved
+            assert text("kicks").isdigit() and text("p50") not in ("", "–")
+            assert [r.split()[0] for r in rows("#stages tr")] == ["edge", "send", "network", "fuse", "ik"]
+
+            # The image: decoded, shown, not blank, and moving.
+            _wait(lambda: browser.execute_script(
+                "const i = document.getElementById('view'); return i.complete && i.naturalWidth > 0;"), 10,
+                "the MJPEG stream to show a frame")
+            assert not browser.find_element("id", "noview").is_displayed()
+            first = _shot(browser)
+            time.sleep(1.0)
+            second = _shot(browser)
+            snap = board.snapshot()
+    assert first.shape[0] > 100 and first.shape[1] > 100
+    for img in (first, second):
+        assert img.std() > 10, "the view is blank"                       # a picture, not a flat colour
+        assert len(np.unique(img.reshape(-1, 3) // 32, axis=0)) >= 4
+    changed = np.abs(first.astype(np.int16) - second.astype(np.int16)).max(axis=2) > 40
+    assert changed.mean() > 0.002, "the view did not change in a second"  # the avatar moved
+    assert snap["video"]["frame"] is not None and snap["video"]["frame"] > 10
+    assert isinstance(snap["scene"]["kicks"], int) and snap["kicks"] == snap["scene"]["kicks"]
+    assert not live.errors
+    severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
+    assert not severe, severe                                             # no script error, nothing blocked
