@@ -3,11 +3,17 @@
 
     blobcap-host demo [--cameras 4] [--motion exercise] [--seconds 20] [--report FILE]
     blobcap-host run --rig RIG.toml --listen udp://0.0.0.0:5005 [--frames N] [--report FILE]
-    blobcap-host bench [--json] | swivel [--json] | devices list
+    blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
+    blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--video ...]
+    blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
+    blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE [--dry-run]]
+    blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot_cli)
+    blobcap-host bench [--json] [--render] | swivel [--json] | devices list
 
 Each command is an adapter over one library call (`host.demo.run_demo`, `host.loop.run`,
-`host.bench.run`, `host.swivel.run_study`); known errors become one line and exit code 1 in
-`hal.cli.run_app`.
+`host.record.replay`, `host.bench.run`, `host.swivel.run_study`); known errors become one line
+and exit code 1 in `hal.cli.run_app`. Recording is `host.record.recording` around the receiver,
+exports are `host.export.exporting`'s pose sinks.
 """
 
 from __future__ import annotations
@@ -22,9 +28,11 @@ from typing import Annotated
 import typer
 
 from hal.cli import devices, make_app, run_app, stop_on_signals
+from host.robot_cli import DryRunOpt, RobotOpt, RobotProfileOpt, RobotTorqueOffOpt, relay_config, robot_app
 
 app = make_app("blobcap host: fuse the cameras' blobs into one body, render it, relay it.")
 app.add_typer(devices, name="devices")
+app.add_typer(robot_app, name="robot")
 
 logger = logging.getLogger("blobcap-host")
 
@@ -32,6 +40,24 @@ FusionOpt = Annotated[str, typer.Option("--fusion", metavar="paper|lsq",
                                         help="Estimator driving the body: the paper's eq. 5-7, or weighted least "
                                              "squares with outlier rejection (both are measured side by side).")]
 ReportOpt = Annotated[Path | None, typer.Option("--report", metavar="FILE", help="Write the run's figures as JSON.")]
+ConsoleOpt = Annotated[str | None, typer.Option(
+    "--console", metavar="HOST:PORT", help="Serve the live console (view, cameras, latency, blobs) here [default: "
+                                           "127.0.0.1:8080]. It has no authentication: an address other than "
+                                           "loopback lets anyone who reaches it watch.")]
+NoConsoleOpt = Annotated[bool, typer.Option("--no-console", help="Serve no console page.")]
+TableOpt = Annotated[bool, typer.Option("--table/--no-table", help="On a terminal, a status table refreshed in "
+                                                                   "place instead of the periodic log line.")]
+RecordOpt = Annotated[Path | None, typer.Option(
+    "--record", metavar="DIR", help="Record every received datagram (with the rig and these settings) into DIR, "
+                                    "for `blobcap-host replay DIR`.")]
+BvhOpt = Annotated[Path | None, typer.Option("--bvh", metavar="OUT.bvh", help="Write the body's motion as BVH "
+                                                                              "(Y-up, metres).")]
+CsvOpt = Annotated[Path | None, typer.Option("--csv", metavar="OUT.csv", help="Write the 3-D blobs and joints per "
+                                                                              "pose as CSV.")]
+VideoOpt = Annotated[Path | None, typer.Option("--video", metavar="OUT.mp4", help="Write the rendered view as MP4.")]
+RecordingArg = Annotated[Path, typer.Argument(metavar="DIR", help="A recording: the folder written by --record.")]
+RenderOpt = Annotated[bool, typer.Option("--render/--no-render", help="Draw the live view (the avatar kicking the "
+                                                                      "ball) in a render process, for the console.")]
 
 
 def _host_config(fusion: str, height_m: float, fps: float, subsets: tuple[tuple[int, ...], ...] = ()):
@@ -69,6 +95,17 @@ def demo(
     rig: Annotated[Path | None, typer.Option("--rig", metavar="FILE", help="A rig TOML instead of the arc.")] = None,
     workdir: Annotated[Path | None, typer.Option(
         "--workdir", metavar="DIR", help="Keep set-up files and edge logs here [default: a temporary folder].")] = None,
+    console: ConsoleOpt = None,
+    no_console: NoConsoleOpt = False,
+    table: TableOpt = True,
+    record: RecordOpt = None,
+    bvh: BvhOpt = None,
+    csv: CsvOpt = None,
+    video: VideoOpt = None,
+    render: RenderOpt = True,
+    robot: RobotOpt = None,
+    robot_profile: RobotProfileOpt = None,
+    dry_run: DryRunOpt = False,
 ) -> None:
     """Run the whole system simulated: edge processes per camera, UDP, fusion, IK, scored.
 
@@ -76,15 +113,26 @@ def demo(
     learned from the simulator's masks) through blobcap-edge, starts one blobcap-edge run per
     camera sending real UDP on loopback, runs the host loop in real time and prints the 3-D error
     against the simulator's ground truth, the latency and the packet counts. Ctrl-C stops
-    everything cleanly.
+    everything cleanly. The live console is served meanwhile (--console, --no-console).
+    --robot sim drives a simulated robot (the profile's, on a pseudo-terminal) from the captured
+    motion and adds the robot link's figures to the summary.
     """
+    from host.console import StatusBoard, console_session
     from host.demo import DemoConfig, format_report, run_demo, write_report
+    from host.export import ExportPaths, require_video
+    from host.render_worker import WorkerConfig
 
+    if video is not None:
+        require_video()   # now, not after the set-up steps
     config = DemoConfig(cameras=cameras, motion=motion, seconds=seconds, rig=rig, workdir=workdir,
-                        host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras)))
+                        host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras)), record=record,
+                        export=ExportPaths(bvh=bvh, csv=csv, video=video), render=WorkerConfig() if render else None,
+                        robot=relay_config(robot, robot_profile, dry_run))
     stop = threading.Event()
-    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
-        result = run_demo(config, stop=stop, progress=lambda text: typer.echo(text, err=True))
+    board = StatusBoard()
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
+            console_session(board, address=console, serve=not no_console, table=table) as session:
+        result = run_demo(config, stop=stop, progress=session.say, board=board)
     typer.echo(format_report(result.report))
     if report is not None:
         write_report(result.report, report)
@@ -102,39 +150,144 @@ def run(
     fusion: FusionOpt = "lsq",
     height: Annotated[float, typer.Option("--height", metavar="M", help="The subject's height, metres.")] = 1.75,
     fps: Annotated[float, typer.Option("--fps", help="The cameras' frame rate (the grouping period).")] = 30.0,
+    console: ConsoleOpt = None,
+    no_console: NoConsoleOpt = False,
+    table: TableOpt = True,
+    record: RecordOpt = None,
+    bvh: BvhOpt = None,
+    csv: CsvOpt = None,
+    video: VideoOpt = None,
+    render: RenderOpt = True,
+    robot: RobotOpt = None,
+    robot_profile: RobotProfileOpt = None,
+    dry_run: DryRunOpt = False,
+    robot_torque_off: RobotTorqueOffOpt = False,
 ) -> None:
     """Receive blob packets, group the views of each instant, fuse them, solve the body.
 
     A stats line every few seconds (poses, latency, cameras alive, loss). Ctrl-C or SIGTERM stops;
-    --report writes the latency, pose rate and packet counts as JSON.
+    --report writes the latency, pose rate and packet counts as JSON. The live console is served
+    meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
+    is served); on a terminal a status table refreshes below the log. --record DIR logs every
+    datagram for `replay`; --bvh / --csv / --video write the poses as they come. --robot URL
+    --robot-profile FILE relays the pose to a servo robot (host.robot_link: limits, watchdog,
+    e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     """
-    import numpy as np
-
     from hal.calibration import Rig
     from hal.clock import SystemClock
+    from host.console import StatusBoard, console_session
+    from host.export import ExportPaths, exporting
     from host.loop import Pipeline
     from host.loop import run as run_loop
     from host.receiver import Receiver, camera_ids_of
+    from host.record import recording
+    from host.render_worker import WorkerConfig, rendering
+    from host.robot_link import relaying
 
+    relay_cfg = relay_config(robot, robot_profile, dry_run, robot_torque_off)
     rig_model = Rig.load(rig)
     config = _host_config(fusion, height, fps)
     clock, stop = SystemClock(), threading.Event()
     latencies: list[int] = []
+    board = StatusBoard(rig_model.names)
+    pipeline = Pipeline(rig_model, config)
     with Receiver.open(listen, camera_ids_of(rig_model), config.receiver, clock) as receiver, \
-            stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
+            stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
+            console_session(board, address=console, serve=not no_console, table=table) as session, \
+            relaying(relay_cfg, clock=clock, board=board, say=session.say) as relay, \
+            rendering(WorkerConfig() if render and session.server is not None else None, pipeline.dims, rig_model,
+                      board=board) as view, \
+            recording(record, receiver, rig_model, config, clock=clock), \
+            exporting(ExportPaths(bvh=bvh, csv=csv, video=video), config, rig_model) as export_sinks:
+        board.attach(stats=receiver.stats)
         logger.info("listening on %s for %d cameras (%s)", listen, len(rig_model), ", ".join(rig_model.names))
-        stats = run_loop(receiver, Pipeline(rig_model, config), clock=clock, frames=frames, stop=stop,
-                         sinks=[lambda pose: latencies.append(pose.latency_ns)])
+        view_sinks = [view.submit] if view is not None else []
+        stats = run_loop(receiver, pipeline, clock=clock, frames=frames, stop=stop,
+                         sinks=[lambda pose: latencies.append(pose.latency_ns), board.on_pose, *view_sinks,
+                                *export_sinks, *([relay.submit] if relay is not None else [])])
         rstats = receiver.stats()
-    lat = np.array(latencies) / 1e6 if latencies else np.array([np.nan])
-    summary = {"poses": stats.poses, "latency_ms": {"p50": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
-                                                    "p99": float(np.percentile(lat, 99))},
-               "packets": {"received": sum(c.received for c in rstats.cameras),
-                           "lost": sum(c.lost for c in rstats.cameras), "malformed": rstats.malformed,
-                           "late": sum(c.late for c in rstats.cameras)}}
+    _summarize(stats, latencies, rstats, report, None if relay is None else {"robot": relay.summary()})
+    if relay is not None:
+        from host.robot_link import format_relay
+
+        logger.info("%s", format_relay(relay.summary()))
+    if signal.SIGINT in caught:
+        raise typer.Exit(130)
+
+
+def _summarize(stats, latencies_ns, rstats, report: Path | None, extra: dict | None = None) -> None:
+    """The end-of-run line (and --report JSON) that `run` and `replay` share."""
+    from host.loop import run_summary
+
+    summary = run_summary(stats, latencies_ns, rstats)
+    summary.update(extra or {})
     logger.info("%d poses; latency p50 %.1f ms; %s", stats.poses, summary["latency_ms"]["p50"], rstats.summary())
     if report is not None:
-        report.write_text(json.dumps(summary, indent=2) + "\n")
+        try:
+            report.write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as exc:
+            from hal.errors import ConfigError
+
+            raise ConfigError(f"report file {report}: cannot write it ({exc.strerror})") from exc
+
+
+@app.command()
+def replay(
+    recording: RecordingArg,
+    rate: Annotated[str, typer.Option("--rate", metavar="realtime|max", help="realtime: paced by the recorded "
+                                      "arrival times; max: as fast as the host can.")] = "realtime",
+    frames: Annotated[int | None, typer.Option("--frames", min=1, metavar="N", help="Stop after N poses.")] = None,
+    report: ReportOpt = None,
+    bvh: BvhOpt = None,
+    csv: CsvOpt = None,
+    video: VideoOpt = None,
+) -> None:
+    """Run a recording through the same host pipeline: the same grouping, fusion and IK, so the
+    same poses (bit-identical). Prints the summary `run` prints (its latency is capture → arrival
+    or deadline: the replay's clock is the log's, without processing time); --bvh / --csv /
+    --video export the poses."""
+    from host.export import ExportPaths, exporting
+    from host.record import RATES, Recording
+    from host.record import replay as replay_recording
+
+    if rate not in RATES:
+        raise typer.BadParameter(f"--rate {rate!r}: choose realtime or max")
+    rec = Recording.load(recording)
+    logger.info("replaying %s: %d datagrams over %.1f s, %d cameras, at %s rate", recording, rec.datagrams,
+                rec.duration_ns / 1e9, len(rec.camera_ids), rate)
+    stop = threading.Event()
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
+            exporting(ExportPaths(bvh=bvh, csv=csv, video=video), rec.config, rec.rig, block=True) as sinks:
+        result = replay_recording(rec, rate=rate, sinks=sinks, stop=stop, frames=frames)
+    _summarize(result.loop, result.latencies_ns, result.receiver, report,
+               {"replay": {"records": result.records, "played": result.records_played, "recorded_s": result.recorded_s,
+                           "wall_s": result.wall_s, "rate": rate}})
+    if signal.SIGINT in caught:
+        raise typer.Exit(130)
+
+
+@app.command("export")
+def export_command(
+    recording: RecordingArg,
+    bvh: BvhOpt = None,
+    csv: CsvOpt = None,
+    video: VideoOpt = None,
+) -> None:
+    """Replay a recording at full speed and write its poses as BVH, CSV and/or MP4."""
+    from host.export import ExportPaths, exporting
+    from host.record import Recording
+    from host.record import replay as replay_recording
+
+    paths = ExportPaths(bvh=bvh, csv=csv, video=video)
+    if not paths:
+        raise typer.BadParameter("give at least one of --bvh, --csv, --video")
+    rec = Recording.load(recording)
+    stop = threading.Event()
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
+            exporting(paths, rec.config, rec.rig, block=True) as sinks:
+        result = replay_recording(rec, rate="max", sinks=sinks, stop=stop)
+    written = ", ".join(str(p) for p in (bvh, csv, video) if p is not None)
+    typer.echo(f"exported {result.loop.poses} poses from {recording} ({result.recorded_s:.1f} s recorded) to {written}")
     if signal.SIGINT in caught:
         raise typer.Exit(130)
 
@@ -144,8 +297,25 @@ def bench(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     cameras: Annotated[int, typer.Option("--cameras", min=2, max=16, help="Cameras per group.")] = 8,
     frames: Annotated[int, typer.Option("--frames", min=10, help="Frames to time.")] = 600,
+    render: Annotated[bool, typer.Option(
+        "--render", help="Instead: time the renderer at 1280×720 (draw + JPEG, one core), then the fusion loop at "
+                         "30 Hz with no renderer, a render thread and a render process (about 40 s).")] = False,
 ) -> None:
-    """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs)."""
+    """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs).
+
+    With --render: the live view's cost, frame time and what it adds to each pose's latency."""
+    if render:
+        from host import render as render_mod
+        from host import render_worker
+
+        drawn = render_mod.bench(min(frames, 300))
+        typer.echo(f"timing the fusion loop with and without the renderer ({cameras} cameras) ...", err=True)
+        loop = render_worker.bench(cameras=cameras)
+        if as_json:
+            typer.echo(json.dumps({"render": drawn, "loop": loop}, sort_keys=True))
+        else:
+            typer.echo(render_mod.format_bench(drawn) + "\n" + render_worker.format_bench(loop))
+        return
     from host import bench as host_bench
 
     result = host_bench.run(cameras=cameras, frames=frames)

@@ -12,7 +12,9 @@ What it does, in the order an operator would (DESIGN.md: the demo orchestrates l
    instant ``t0_ns`` (so their frames are synchronous, like genlocked cameras), sending real UDP
    datagrams to this process on loopback;
 4. the host loop in real time: receive, group, fuse, solve; every pose is scored against the
-   simulator's ground truth at its capture instant;
+   simulator's ground truth at its capture instant; with `record` every datagram is logged for
+   `blobcap-host replay` (`host.record`), with `export` the poses go to BVH / CSV / MP4 files
+   (`host.export`) as they come, with `robot` they drive a (simulated) robot (`host.robot_link`);
 5. a summary table, and with `report` a JSON file.
 
 Ctrl-C (or SIGTERM) stops everything cleanly: the edges are stopped and reaped (and die with
@@ -30,18 +32,27 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hal.calibration import Rig, arc_rig
+from hal import tomlw
+from hal.calibration import Rig, arc_rig, view_deg
 from hal.clock import Clock, SystemClock
 from hal.errors import ConfigError
 from hal.url import build
 from hal.wire import BLOB_NAMES
+from host.body import BodyDims
 from host.edges import EdgeProcesses, EdgeStep, run_steps
+from host.export import ExportPaths, exporting
 from host.loop import HostConfig, Pipeline, PoseFrame, run
 from host.receiver import Receiver, camera_ids_of
+from host.record import recording
+from host.render_worker import WorkerConfig, rendering
+from host.robot_link import RelayConfig, format_relay, relaying
+
+if TYPE_CHECKING:
+    from host.console import StatusBoard
 
 logger = logging.getLogger(__name__)
 
@@ -54,7 +65,11 @@ class DemoConfig:
     exercise | kick | walk | idle or a .bvh path. seconds: how long the live run lasts. workdir:
     where set-up files and logs go (a temporary folder, removed afterwards, when None). startup_s:
     how far ahead the shared start instant is set, so every edge is running before frame 0
-    (None: 2 s plus 0.75 s per camera, what starting N Python processes on two cores takes)."""
+    (None: 2 s plus 0.75 s per camera, what starting N Python processes on two cores takes).
+    record: a folder to record the live run's datagrams in (None: no recording). export: pose
+    files to write while live. render: the live view (`host.render_worker`: the avatar kicking
+    the ball, drawn in its own process, on the board's video); None: no view. robot: relay the
+    poses to a robot (`host.robot_link.relaying`; port "sim" starts the profile's simulated robot)."""
 
     cameras: int = 4
     motion: str = "exercise"
@@ -68,6 +83,10 @@ class DemoConfig:
     startup_s: float | None = None
     workdir: Path | None = None
     host: HostConfig = field(default_factory=HostConfig)
+    record: Path | None = None
+    export: ExportPaths = field(default_factory=ExportPaths)
+    render: WorkerConfig | None = field(default_factory=WorkerConfig)
+    robot: RelayConfig | None = None
 
     def __post_init__(self) -> None:
         if self.rig is None and not 1 <= self.cameras <= 16:
@@ -108,12 +127,25 @@ def setup_steps(config: DemoConfig, rig_path: Path, n: int, work: Path) -> tuple
     return first, second
 
 
+def edge_configs(rig: Rig, work: Path) -> list[Path]:
+    """One edge config per camera, as an operator would deploy them: the camera's view of the
+    subject (`[tracker] view_deg`, from the rig) is what the 2DPM's start-up naming needs."""
+    paths = []
+    for i, cam in enumerate(rig):
+        path = work / f"edge_{i}.toml"
+        path.write_text(tomlw.dumps({"camera_id": i, "tracker": {"view_deg": round(view_deg(cam), 3)}}))
+        paths.append(path)
+    return paths
+
+
 def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int, t0_ns: int) -> list[EdgeStep]:
     w, h = config.processing_size
-    return [EdgeStep(("run", "--camera", sim_url(config, rig_path, i, t0_ns=t0_ns), "--camera-id", str(i),
-                      "--host", f"udp://127.0.0.1:{port}", "--background", str(work / f"background_{i}.npz"),
-                      "--colours", str(work / f"colours_{i}.toml"), "--processing-size", f"{w}x{h}",
-                      "--stats-interval", "5"), work / f"edge_{i}.log", f"camera {i}: blobcap-edge run")
+    configs = edge_configs(Rig.load(rig_path), work)
+    return [EdgeStep(("run", "--config", str(configs[i]), "--camera", sim_url(config, rig_path, i, t0_ns=t0_ns),
+                      "--camera-id", str(i), "--host", f"udp://127.0.0.1:{port}",
+                      "--background", str(work / f"background_{i}.npz"), "--colours", str(work / f"colours_{i}.toml"),
+                      "--processing-size", f"{w}x{h}", "--stats-interval", "5"),
+                     work / f"edge_{i}.log", f"camera {i}: blobcap-edge run")
             for i in range(n)]
 
 
@@ -197,9 +229,10 @@ def _read(path: Path) -> str:
 
 
 def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.Event | None = None,
-             sinks: Sequence[Callable[[PoseFrame], None]] = (), progress: Callable[[str], None] | None = None
-             ) -> DemoResult:
-    """Run the demo end to end (module docstring). Raises DeviceError if an edge step fails."""
+             sinks: Sequence[Callable[[PoseFrame], None]] = (), progress: Callable[[str], None] | None = None,
+             board: StatusBoard | None = None) -> DemoResult:
+    """Run the demo end to end (module docstring). Raises DeviceError if an edge step fails.
+    board: the live console's, fed the receiver's statistics and the poses while live."""
     from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
     from hal.sim.world import World
     from host.body import JOINT_NAMES as BODY_JOINTS
@@ -215,6 +248,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         rig_path = work / "rig.toml"
         rig.dump(rig_path)
         n = len(rig)
+        if board is not None:
+            board.attach(camera_names=rig.names)   # the page lists the cameras during the set-up too
         say(f"set-up: {n} cameras, background and colour models through blobcap-edge (logs in {work})")
         first, second = setup_steps(config, rig_path, n, work)
         run_steps(first)
@@ -224,7 +259,11 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         world = World.from_url(sim_url(config, rig_path, 0))
         host_config = config.host
         poses: list[PoseFrame] = []
-        with Receiver.open("udp://127.0.0.1:0", camera_ids_of(rig), host_config.receiver, clock) as receiver, \
+        with relaying(config.robot, clock=clock, board=board, say=say) as relay, \
+                rendering(config.render, BodyDims.from_height(host_config.height_m), rig, board=board) as view, \
+                Receiver.open("udp://127.0.0.1:0", camera_ids_of(rig), host_config.receiver, clock) as receiver, \
+                recording(config.record, receiver, rig, host_config, clock=clock), \
+                exporting(config.export, host_config, rig) as export_sinks, \
                 EdgeProcesses() as edges:
             port = receiver.address[1]
             startup_s = config.startup_s if config.startup_s is not None else 2.0 + 0.75 * n
@@ -246,18 +285,27 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                 edges.check()
                 return receiver.stats().summary()
 
+            live_sinks = [keep, *sinks, *export_sinks, *([view.submit] if view is not None else []),
+                          *([relay.submit] if relay is not None else [])]
+            if board is not None:
+                board.attach(stats=receiver.stats)
+                live_sinks.append(board.on_pose)
             run(receiver, pipeline, clock=clock, stop=stop, until_ns=end_ns + round(0.5e9),
-                sinks=[keep, *sinks], status=watch)
+                sinks=live_sinks, status=watch)
             edges.check() if not stop.is_set() else None
             rstats = receiver.stats()
             codes = edges.close()
+            render_state = view.state() if view is not None else None
+            robot_live = relay.summary() if relay is not None else None   # while it still follows
+        if relay is not None:   # parked now: the whole state history
+            robot_live.update(states=relay.summary()["states"], parked=relay.link.parked.is_set())
         report = score(poses, world.truth_3d_at, config.fps, BODY_JOINTS, SIM_JOINTS)
         cams = rstats.cameras
         report.update({
             "cameras": n, "motion": config.motion, "seconds": config.seconds, "fusion": host_config.fusion.method,
             "packets": {"received": sum(c.received for c in cams), "lost": sum(c.lost for c in cams),
                         "malformed": rstats.malformed, "late": sum(c.late for c in cams)},
-            "edge_exit_codes": codes, "stopped": stop.is_set(),
+            "edge_exit_codes": codes, "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
         })
         return DemoResult(report, poses)
     finally:
@@ -286,6 +334,8 @@ def format_report(report: dict[str, Any]) -> str:
         f"{k} {v['median']:.0f}/{v['p95']:.0f}" for k, v in report["joint_error_mm"].items()))
     p = report["packets"]
     lines.append(f"packets: {p['received']} received, {p['lost']} lost, {p['malformed']} malformed, {p['late']} late")
+    if report.get("robot"):
+        lines.append(format_relay(report["robot"]))
     return "\n".join(lines)
 
 

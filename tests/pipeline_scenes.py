@@ -19,7 +19,7 @@ import numpy as np
 from edge.background import build_background
 from edge.blobs import Perception, TrackerConfig, extract_blobs, resize_to
 from edge.colour import label_samples, learn
-from hal.calibration import arc_rig
+from hal.calibration import arc_rig, view_deg
 from hal.camera.sim import SimCamera
 from hal.url import build
 from hal.wire import BlobPacket
@@ -44,6 +44,7 @@ def _url(cameras: int, index: int, **options) -> str:
 
 
 def _perception(cameras: int, index: int) -> Perception:
+    view = view_deg(arc_rig(cameras)[index])   # as the demo's edge configs set it
     bg_cam = SimCamera.from_url(_url(cameras, index, performer="off"))
     background = build_background([bg_cam.read().image for _ in range(20)])
     train = SimCamera.from_url(_url(cameras, index, motion="idle", seed=1000))
@@ -52,7 +53,7 @@ def _perception(cameras: int, index: int) -> Perception:
         frame = train.read()
         for name, px in label_samples(frame.image, frame.meta["truth"].labels).items():
             samples.setdefault(name, []).append(px)
-    return Perception.prepare(background, learn(samples), TrackerConfig(), PROCESSING, (640, 480))
+    return Perception.prepare(background, learn(samples), TrackerConfig(view_deg=view), PROCESSING, (640, 480))
 
 
 @functools.lru_cache(maxsize=None)
