@@ -334,6 +334,10 @@ def format_report(report: dict[str, Any]) -> str:
         f"{k} {v['median']:.0f}/{v['p95']:.0f}" for k, v in report["joint_error_mm"].items()))
     p = report["packets"]
     lines.append(f"packets: {p['received']} received, {p['lost']} lost, {p['malformed']} malformed, {p['late']} late")
+    r = report.get("render")
+    if r:
+        lines.append(f"virtual space: {r.get('kicks', 0)} kicks of the ball, rendered at {r.get('render_fps', 0):.1f} "
+                     f"fps ({r.get('frames', 0)} frames, {r.get('poses_dropped', 0)} poses superseded before drawn)")
     if report.get("robot"):
         lines.append(format_relay(report["robot"]))
     return "\n".join(lines)

@@ -764,10 +764,28 @@ class Relay:
     def console_state(self) -> dict[str, Any]:
         """The board's ``robot`` section: the link's state, servos as name → commanded degrees."""
         s = self.link.state()
+        commanded = [v["command_deg"] for v in s["servos"].values()]
         s["servos"] = {n: v["command_deg"] for n, v in s["servos"].items()}
         if self.sim is not None:
             s["sim_port"] = self.sim.port
+        s["figure"] = self._figure(commanded)
         return s
+
+    def _figure(self, commanded_deg: list[float | None]) -> dict[str, Any]:
+        """The console's stick figure (`host.robot_figure`): where the simulated servos are, or
+        what was last commanded to a real robot (which may not report where it is)."""
+        from host.robot_figure import servo_sources, stick_figure
+
+        if self.sim is not None:
+            snap = self.sim.snapshot()
+            units = [snap[s.id].present if s.id in snap and snap[s.id].present else np.nan for s in self.profile.servos]
+            q, what = self.profile.from_units(np.array(units, dtype=np.float64)), "simulated servos' positions"
+        else:
+            q = np.radians([np.nan if d is None else d for d in commanded_deg])
+            what = "commanded positions"
+        fig = stick_figure(servo_sources(self.profile, q))
+        fig["from"] = what
+        return fig
 
     def summary(self) -> dict[str, Any]:
         """The run report's ``robot`` figures: the link's, its state history, and the simulated

@@ -404,7 +404,9 @@ def test_session_off_busy_default_and_busy_explicit(caplog):
 
 def test_page_needs_nothing_from_the_network():
     page = page_html().decode()
-    assert not re.search(r"(?i)\b(?:https?|wss?|ftp):", page)
+    # The SVG namespace (createElementNS) is a name, never fetched; it is the only URL allowed.
+    assert page.count('"http://www.w3.org/2000/svg"') == 1
+    assert not re.search(r"(?i)\b(?:https?|wss?|ftp):", page.replace('"http://www.w3.org/2000/svg"', '""'))
     assert not re.search(r"""(?i)(?:src|href|action)\s*=\s*["']?//""", page)
     assert not re.search(r"(?i)@import|url\(", page)
     assert page.count("<script") == 1 and "<script src" not in page and "<link" not in page

@@ -308,6 +308,9 @@ def test_relaying_feeds_the_console_board_and_parks_at_the_end(tmp_path):
     robot = snap["robot"]
     assert robot["link"] == "dry-run" and robot["port"] == "dry-run" and robot["commands"] > 10
     assert set(robot["servos"]) == set(OP3.names) and isinstance(robot["servos"]["r_sho_pitch"], float)
+    figure = robot["figure"]   # the console's stick figure, from what was commanded (a dry run)
+    assert figure["from"] == "commanded positions" and len(figure["front"]) == len(figure["side"]) == 7
+    assert np.isfinite([p for line in figure["front"] + figure["side"] for p in line]).all()
     assert relay.link.parked.is_set() and not (tmp_path / "c.sock").exists()
     assert any("parking slowly" in s for s in said) and "e-stop: kill -USR1" in said[0]
     summary = relay.summary()
