@@ -96,6 +96,7 @@ camera matrix is ignored, as cv2.projectPoints and cv2.undistortPoints ignore it
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import math
@@ -584,10 +585,14 @@ def fuse_lsq(r: Rays, prev_points_m: np.ndarray, config: FusionConfig) -> Fused3
             w = w * (area / np.maximum(area.max(axis=1, keepdims=True), 1e-300)) ** gamma
         return w
 
+    last_w = np.zeros((B, C))
+
     def solve(active: np.ndarray, kind: str) -> np.ndarray:
         """Solve the active blobs; their B×C out-of-bounds rays (too far, or point behind)."""
-        nonlocal dist2, depth
-        p_new, ok_new = _solve(Qt, weights(kind))
+        nonlocal dist2, depth, last_w
+        w = weights(kind)
+        last_w = w if active.all() else np.where(active[:, None], w, last_w)
+        p_new, ok_new = _solve(Qt, w)
         if active.all():             # the usual frame: no masking
             p[:] = p_new
             ok[:] = ok_new & has
@@ -628,42 +633,46 @@ def fuse_lsq(r: Rays, prev_points_m: np.ndarray, config: FusionConfig) -> Fused3
             reject(retry & has, config.weights)
     valid = has & ok
     use &= valid[:, None]
-    anchor = _anchor_rows(config.anchored, B) & valid
-    if anchor.any():
-        p[:, anchor] = _on_best_ray(r, use[anchor], weights(config.weights)[anchor], anchor)
-        dist2 = np.where(anchor[:, None], _distances(r, p)[0], dist2)
+    anchor = np.flatnonzero(_anchor_index(config.anchored, B) & valid)
+    if len(anchor):
+        # The weights of each blob's last solve (their depths from the point before it): a
+        # fresh weights() call here would cost as much as the anchoring itself.
+        p[:, anchor] = _on_best_ray(r, Qt, last_w * use, anchor)
+        v5 = p[_PAD5][:, anchor, None] - r.o5
+        cr = _cross5(v5, r.d5[:, anchor])
+        dist2[anchor] = _dot(cr, cr, 0)
     return _result("lsq", p.T.copy(), valid, use, dist2, cand, prev_points_m)
 
 
-def _anchor_rows(names: tuple[str, ...], n_blobs: int) -> np.ndarray:
+@functools.lru_cache(maxsize=16)
+def _anchor_index(names: tuple[str, ...], n_blobs: int) -> np.ndarray:
     rows = np.zeros(n_blobs, dtype=bool)
     rows[[BLOB_NAMES.index(b) for b in names if BLOB_NAMES.index(b) < n_blobs]] = True
+    rows.setflags(write=False)
     return rows
 
 
-def _on_best_ray(r: Rays, use: np.ndarray, w: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """3×K: for the K blobs of `rows`, the point of their most reliable used ray (largest R)
-    nearest, in the weighted least-squares sense, to their other used rays.
+def _on_best_ray(r: Rays, Qt: np.ndarray, w: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """3×K: for the K blobs `idx`, the point of their most reliable used ray (largest R; w > 0)
+    nearest, in the w-weighted least-squares sense, to their other used rays.
 
-    p(t) = o_1 + t·d_1 and dist²(p, ray j) = |a_j + t·b_j|² with a_j = P_j(o_1 − o_j),
-    b_j = P_j d_1, P_j = I − d_j d_jᵀ; so t = −Σ w_j a_j·b_j / Σ w_j |b_j|² (j ≠ 1).
+    Σ_j w_j·dist²(p, ray j) = pᵀA p − 2 pᵀ rhs + const with A = Σ w_j P_j, rhs = Σ w_j P_j o_j,
+    P_j = I − d_j d_jᵀ: `_solve`'s sums over the per-ray terms Qt (B×13×C). On p = o_1 + t·d_1
+    the minimum is at t = d_1ᵀ(rhs − A o_1) / d_1ᵀ A d_1; ray 1 itself adds nothing to either
+    (P_1 d_1 = 0), so it needs no special case, and the cost is one small solve.
     """
-    d = r.d[:, rows]                                  # 3×K×C
-    o = r.o                                           # 3×C
-    K = d.shape[1]
-    k = np.arange(K)
-    best = np.argmax(np.where(use, r.reliability[rows], -1.0), axis=1)
-    d1 = d[:, k, best]                                # 3×K
-    o1 = o[:, best]                                   # 3×K
-    a = o1[:, :, None] - o[:, None, :]                # 3×K×C
-    a = a - d * _dot(a, d, 0)[None]
-    b = d1[:, :, None] - d * _dot(d1[:, :, None], d, 0)[None]
-    wj = np.where(use, w, 0.0)
-    wj[k, best] = 0.0
-    num = (wj * _dot(a, b, 0)).sum(axis=1)
-    den = (wj * _dot(b, b, 0)).sum(axis=1)
-    t = np.where(den > 0, -num / np.where(den > 0, den, 1.0), 0.0)
-    return o1 + t * d1
+    wk = w[idx]                                       # K×C, zero where a ray is not used
+    S = np.matmul(Qt[idx], wk[:, :, None])[:, :, 0]   # K×13
+    K = len(idx)
+    A = S[:, 12, None, None] * _EYE3 - S[:, :9].reshape(K, 3, 3)
+    best = np.argmax(np.where(wk > 0, r.reliability[idx], -1.0), axis=1)
+    d1 = r.d[:, idx, best].T                          # K×3
+    o1 = r.o[:, best].T                               # K×3
+    Ad1 = np.matmul(A, d1[:, :, None])[:, :, 0]       # = (d_1ᵀA)ᵀ: A is symmetric
+    num = _dot(d1, S[:, 9:12], -1) - _dot(Ad1, o1, -1)
+    den = _dot(d1, Ad1, -1)
+    t = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    return (o1 + t[:, None] * d1).T
 
 
 # -- the entry points ---------------------------------------------------------------------------

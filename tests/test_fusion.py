@@ -512,3 +512,38 @@ def test_on_simulated_bodies_lsq_beats_the_paper(cameras, motion):
     paper, lsq = np.nanmean(errs["paper"]), np.nanmean(errs["lsq"])
     assert paper < 0.02 and lsq < 0.02
     assert lsq < paper
+
+
+def test_anchored_point_is_the_weighted_nearest_point_on_the_most_reliable_ray():
+    """The anchored torso: on the largest-R used ray, at the t that minimises the weighted sum
+    of squared distances to the other used rays (checked by brute force over t)."""
+    from host.fusion import _on_best_ray, rays
+
+    rig = arc_rig(6)
+    cache = RigCache.of(rig)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        pts = rng.uniform([-0.5, -0.5, 0.2], [0.5, 0.5, 1.8], (6, 3))
+        px = project(rig, pts) + rng.normal(0, 2.0, (len(rig), 6, 2))
+        rel = rng.integers(0, 500, (len(rig), 6)).astype(float)
+        r = rays(cache, Observations(px, rel))
+        B, C = r.reliability.shape
+        w = (r.reliability > 100) * rng.uniform(0.2, 3.0, (B, C))
+        d, o = r.d, r.o
+        Qt = np.empty((B, 13, C))
+        Qt[:, :9] = (d[:, None] * d[None, :]).reshape(9, B, C).transpose(1, 0, 2)
+        oo = o[:, None, :]                                              # 3×1×C
+        Qt[:, 9:12] = (oo - np.sum(d * oo, axis=0) * d).transpose(1, 0, 2)  # (I − d dᵀ)·o per ray
+        Qt[:, 12] = 1.0
+        got = _on_best_ray(r, Qt, w, np.arange(B))
+        for b in range(B):
+            if (w[b] > 0).sum() < 2:
+                continue
+            j1 = int(np.argmax(np.where(w[b] > 0, r.reliability[b], -1.0)))
+            ts = np.linspace(0.0, 12.0, 120_001)
+            cand = o[:, j1, None] + ts * d[:, b, j1, None]            # 3×T points on ray j1
+            cost = sum(w[b, j] * np.sum(np.cross((cand - o[:, j, None]).T, d[:, b, j]) ** 2, axis=1)
+                       for j in range(C) if w[b, j] > 0)
+            want = cand[:, int(np.argmin(cost))]
+            assert line_dist(got[:, b], o[:, j1], d[:, b, j1]) < 1e-9
+            assert np.linalg.norm(got[:, b] - want) < 2e-4, b
