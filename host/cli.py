@@ -60,14 +60,15 @@ RenderOpt = Annotated[bool, typer.Option("--render/--no-render", help="Draw the 
                                                                       "ball) in a render process, for the console.")]
 
 
-def _host_config(fusion: str, height_m: float, fps: float, subsets: tuple[tuple[int, ...], ...] = ()):
+def _host_config(fusion: str, height_m: float, fps: float, subsets: tuple[tuple[int, ...], ...] = (),
+                 compare: bool = True):
     from hal.errors import ConfigError
     from host.fusion import FusionConfig
     from host.loop import HostConfig
     from host.receiver import ReceiverConfig
 
     try:
-        return HostConfig(fusion=FusionConfig(method=fusion), height_m=height_m, subsets=subsets,
+        return HostConfig(fusion=FusionConfig(method=fusion), height_m=height_m, subsets=subsets, compare=compare,
                           receiver=ReceiverConfig(fps=fps))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -186,7 +187,7 @@ def run(
 
     relay_cfg = relay_config(robot, robot_profile, dry_run, robot_torque_off)
     rig_model = Rig.load(rig)
-    config = _host_config(fusion, height, fps)
+    config = _host_config(fusion, height, fps, compare=False)   # live: only the estimator that drives the body
     clock, stop = SystemClock(), threading.Event()
     latencies: list[int] = []
     board = StatusBoard(rig_model.names)

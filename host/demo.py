@@ -30,7 +30,7 @@ import shutil
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -46,7 +46,7 @@ from host.body import BodyDims
 from host.edges import EdgeProcesses, EdgeStep, run_steps
 from host.export import ExportPaths, exporting
 from host.loop import HostConfig, Pipeline, PoseFrame, run
-from host.receiver import Receiver, camera_ids_of
+from host.receiver import Group, Receiver, camera_ids_of
 from host.record import recording
 from host.render_worker import WorkerConfig, rendering
 from host.robot_link import RelayConfig, format_relay, relaying
@@ -228,6 +228,37 @@ def _read(path: Path) -> str:
         return ""
 
 
+class _KeepingPipeline(Pipeline):
+    """A Pipeline that keeps every group it processed, for `side_by_side`."""
+
+    def __init__(self, rig: Rig, config: HostConfig) -> None:
+        super().__init__(rig, config)
+        self.groups: list[Group] = []
+
+    def process(self, group: Group, now_ns: Callable[[], int]) -> PoseFrame:
+        self.groups.append(group)
+        return super().process(group, now_ns)
+
+
+def side_by_side(rig: Rig, config: HostConfig, groups: Sequence[Group], poses: Sequence[PoseFrame]) -> list[PoseFrame]:
+    """`poses` (a subset of what `groups` gave, by index) with the `alternatives` that `config`
+    asks for (its other estimators, its camera subsets): the groups fused again, in order, by a
+    Pipeline of `config`. Fusion is deterministic, so its driving estimator must give the same
+    points as the live one did: a difference is a bug, and raises."""
+    offline = Pipeline(rig, config)
+    by_index = {p.index: p for p in poses}
+    out = []
+    for group in groups:
+        again = offline.process(group, lambda: 0)
+        live = by_index.get(again.index)
+        if live is None:
+            continue
+        if not np.array_equal(live.fused.points_m, again.fused.points_m, equal_nan=True):
+            raise RuntimeError(f"pose {again.index}: fusing the group again gave other points than live")
+        out.append(replace(live, alternatives=again.alternatives))
+    return out
+
+
 def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.Event | None = None,
              sinks: Sequence[Callable[[PoseFrame], None]] = (), progress: Callable[[str], None] | None = None,
              board: StatusBoard | None = None) -> DemoResult:
@@ -274,7 +305,10 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             _wait_ready(steps, edges, clock, t0_ns, stop)
             say(f"live: {n} edge processes on sim:// → udp://127.0.0.1:{port}, {config.motion}, "
                 f"{config.seconds:g} s from t0")
-            pipeline = Pipeline(rig, host_config)
+            # Live, only the driving estimator runs, as in `blobcap-host run`: the side-by-side
+            # estimators and camera subsets are fused afterwards from the same groups (the same
+            # numbers, `side_by_side`), so they do not add to the latency being measured.
+            pipeline = _KeepingPipeline(rig, replace(host_config, compare=False, subsets=()))
             end_ns = t0_ns + round(config.seconds * 1e9)
 
             def keep(pose: PoseFrame) -> None:
@@ -299,6 +333,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             robot_live = relay.summary() if relay is not None else None   # while it still follows
         if relay is not None:   # parked now: the whole state history
             robot_live.update(states=relay.summary()["states"], parked=relay.link.parked.is_set())
+        if host_config.compare or host_config.subsets:
+            poses = side_by_side(rig, host_config, pipeline.groups, poses)
         report = score(poses, world.truth_3d_at, config.fps, BODY_JOINTS, SIM_JOINTS)
         cams = rstats.cameras
         report.update({

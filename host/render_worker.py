@@ -15,7 +15,9 @@ Contract (DESIGN.md §5: fusion never waits on rendering):
   arrives is overwritten and counted as dropped; nothing queues. One producer thread.
 * The worker, on its own (default: a separate **process**, so that its numpy and OpenCV work
   does not compete with the fusion loop for Python's GIL, at a lower scheduling priority, so that
-  on a loaded machine the fusion loop and the edges win the CPU), wakes `fps` times a second,
+  on a loaded machine the fusion loop and the edges win the CPU), draws a frame as soon as a
+  new pose is there (so in the idle part of the camera period), at most one per 3/4 of its
+  period (`fps`: the camera rate gives one frame per pose) and at least one per 5/4 (`_serve`),
   takes the newest pose, steps the scene's physics to the pose's capture time with the feet from
   forward kinematics (`host.scene.step`), draws the frame (`host.render.Renderer`), hands it to
   `on_frame` if given (e.g. an MP4 writer) and JPEG-encodes it into a second latest-value slot.
@@ -71,7 +73,8 @@ MODES = ("process", "thread")
 class WorkerConfig:
     """fps: the render rate. jpeg_quality: 1-100. mode: "process" (default: no GIL shared with
     fusion) or "thread". nice: how much to lower the render process's scheduling priority (0-19;
-    process mode). opencv_threads: OpenCV's threads in the render process (1: one core; process
+    process mode). sched_idle: also put the render process in Linux's SCHED_IDLE class, so it
+    only gets CPU time the edges and the host leave (process mode). opencv_threads: OpenCV's threads in the render process (1: one core; process
     mode). auto_reset_s: reset a ball resting out of reach this long (0: never); reach_m: the
     reach, from the torso on the floor. hold_s: after this long without a pose the scene runs on
     against the last feet seen. render, scene: the renderer's and the physics' configuration."""
@@ -80,6 +83,7 @@ class WorkerConfig:
     jpeg_quality: int = 80
     mode: str = "process"
     nice: int = 10
+    sched_idle: bool = True
     opencv_threads: int = 1
     auto_reset_s: float = 2.0
     reach_m: float = 1.2
@@ -322,17 +326,24 @@ def _serve(shared: _Shared, dims: BodyDims, rig: Rig | None, config: WorkerConfi
     At the end it calls `on_frame.close()` if there is one (e.g. to finish a video file)."""
     session = _Session(shared, dims, rig, config)
     period_ns = round(1e9 / config.fps)
-    next_ns = clock.now_ns()
+    # Poses pace the drawing: a frame is drawn as soon as a new pose is there, but no sooner than
+    # 3/4 of a period after the last one, and at the latest 5/4 of a period after it (no poses:
+    # the ball rolls on at the render rate). Drawn right after a pose is solved, the ~10 ms of a
+    # frame fall in the idle part of the camera period, not on the next capture instant, when the
+    # edges and fusion need the CPU (on one machine, the demo's case, a free-running render clock
+    # overlapped their work in almost half the frames and added 2-3 ms to the median latency).
+    min_gap_ns, max_gap_ns, poll_ns = period_ns * 3 // 4, period_ns * 5 // 4, 1_000_000
+    last_ns = clock.now_ns() - max_gap_ns
     try:
         while not shared.stopping and (frames is None or session.drawn < frames):
-            session.take_pose(clock.now_ns())
+            clock.sleep_until(last_ns + min_gap_ns)
+            while (shared.pose.version == session.seen and clock.now_ns() < last_ns + max_gap_ns
+                   and not shared.stopping):
+                clock.sleep_until(min(clock.now_ns() + poll_ns, last_ns + max_gap_ns))
+            last_ns = now = clock.now_ns()
+            session.take_pose(now)
             session.resets()
             session.draw(on_frame, clock.now_ns())
-            next_ns += period_ns
-            now = clock.now_ns()
-            if next_ns < now - period_ns:
-                next_ns = now            # fell behind (the machine is busy): no burst to catch up
-            clock.sleep_until(next_ns)
     finally:
         close = getattr(on_frame, "close", None)
         if callable(close):
@@ -367,6 +378,11 @@ def _child_main() -> None:
     shared = _Shared(memoryview(mapped), args.layout)
     if args.config.nice and hasattr(os, "nice"):
         os.nice(args.config.nice)       # per thread on Linux: before any other thread starts
+    if args.config.sched_idle and hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except OSError as exc:  # a container may refuse it: nice alone still applies
+            logger.warning("render process: SCHED_IDLE refused (%s); running at nice %d", exc, args.config.nice)
     cv2.setNumThreads(args.config.opencv_threads)
     threading.Thread(target=_watch_host, args=(stdin.fileno(), shared), daemon=True).start()
     _serve(shared, args.dims, args.rig, args.config, args.on_frame, SystemClock())

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -109,6 +110,28 @@ def _free_port() -> int:
     return port
 
 
+def test_side_by_side_gives_the_alternatives_the_live_pipeline_would_have():
+    """The demo fuses only the driving estimator live; fusing its groups again afterwards with
+    the full config gives the very alternatives a compare=True pipeline gives live."""
+    from host.bench import _groups
+    from host.demo import side_by_side
+
+    rig, groups = _groups(4, 40, 0.5, 0)     # noisy views, some lost: rejection paths run too
+    full = HostConfig(compare=True, subsets=((1, 2),))
+    live = Pipeline(rig, dataclasses.replace(full, compare=False, subsets=()))
+    poses = [live.process(g, time.monotonic_ns) for g in groups]
+    assert all(not p.alternatives for p in poses)
+    reference = Pipeline(rig, full)
+    want = [reference.process(g, time.monotonic_ns) for g in groups]
+    got = side_by_side(rig, full, groups, poses[5:])          # a subset, as the demo keeps
+    assert [p.index for p in got] == [p.index for p in poses[5:]]
+    for a, b in zip(got, want[5:]):
+        assert set(a.alternatives) == {"paper", "cams 1,2"}
+        for name in a.alternatives:
+            assert np.array_equal(a.alternatives[name].points_m, b.alternatives[name].points_m, equal_nan=True)
+        assert a.t_solved_ns == poses[a.index].t_solved_ns   # the live pose's timing is kept
+
+
 def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     rig, world = scene
     rig_path = tmp_path / "rig.toml"
@@ -177,6 +200,9 @@ def test_demo_end_to_end_report_and_ctrl_c_leaves_no_edge_behind(tmp_path):
     assert data["error_mm"]["head"]["median"] < 30
     assert {"p50", "p95", "p99"} <= set(data["latency_ms"])
     assert {"received", "lost", "malformed", "late"} <= set(data["packets"])
+    # the paper's estimator beside the driving one, fused after the live run from the same groups
+    # (n counts fused values: a blob the paper's estimator has not fused yet is not scored)
+    assert data["alternatives"]["paper"]["error_mm"]["all"]["n"] >= 6 * (data["frames"] - 5)
     assert "3-D error mm" in proc.stdout
     assert not _edge_processes(str(work))
 
