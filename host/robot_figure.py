@@ -32,7 +32,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from host.body import LIMB_SIDE, BodyDims
+from host.body import LIMB_SIDE, BodyDims, rot_x, rot_y
 from host.robot import FIXED, RobotProfile, _mirrored
 
 __all__ = ["servo_sources", "stick_figure", "limb_points"]
@@ -55,16 +55,6 @@ def servo_sources(profile: RobotProfile, q_rad: np.ndarray) -> dict[str, float]:
     return out
 
 
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
 def limb_points(sources: Mapping[str, float], dims: BodyDims = _FIGURE_DIMS) -> dict[str, np.ndarray]:
     """The figure's joints in the torso frame (module docstring), metres: per limb name
     (left_arm … right_leg) a k×3 array root → middle joint → wrist / ankle (→ toe for legs), and
@@ -79,7 +69,7 @@ def limb_points(sources: Mapping[str, float], dims: BodyDims = _FIGURE_DIMS) -> 
             root = np.array([side * dims.shoulder_half_width_m, 0.0, dims.torso_up_m])
             p, a, r, e = (g(f"{name}_shoulder_flexion"), g(f"{name}_shoulder_abduction"),
                           g(f"{name}_shoulder_rotation"), g(f"{name}_elbow_flexion"))
-            frame = _rx(p) @ _ry(-side * a)
+            frame = rot_x(p) @ rot_y(-side * a)
             fore = np.array([-math.sin(e) * math.sin(side * r), math.sin(e) * math.cos(side * r), -math.cos(e)])
             mid = root + frame @ down * dims.upper_arm_m
             end = mid + frame @ fore * (dims.forearm_m + dims.hand_m)
@@ -88,7 +78,7 @@ def limb_points(sources: Mapping[str, float], dims: BodyDims = _FIGURE_DIMS) -> 
             root = np.array([side * dims.hip_half_width_m, 0.0, -dims.torso_down_m])
             p, a, r, k = (g(f"{name}_hip_flexion"), g(f"{name}_hip_abduction"), g(f"{name}_hip_rotation"),
                           g(f"{name}_knee_flexion"))
-            frame = _ry(-side * a) @ _rx(p)
+            frame = rot_y(-side * a) @ rot_x(p)
             shin = np.array([math.sin(k) * math.sin(side * r), -math.sin(k) * math.cos(side * r), -math.cos(k)])
             mid = root + frame @ down * dims.thigh_m
             ankle = mid + frame @ shin * dims.shin_m
