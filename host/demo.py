@@ -372,8 +372,9 @@ def format_report(report: dict[str, Any]) -> str:
     lines.append(f"packets: {p['received']} received, {p['lost']} lost, {p['malformed']} malformed, {p['late']} late")
     r = report.get("render")
     if r:
-        lines.append(f"virtual space: {r.get('kicks', 0)} kicks of the ball, rendered at {r.get('render_fps', 0):.1f} "
-                     f"fps ({r.get('frames', 0)} frames, {r.get('poses_dropped', 0)} poses superseded before drawn)")
+        lines.append(f"virtual space: {r.get('kicks', 0)} kicks of the ball; {r.get('frames', 0)} frames drawn (at the "
+                     f"full rate while the console's view is watched, else one a second), "
+                     f"{r.get('poses_dropped', 0)} poses superseded before the scene took them")
     if report.get("robot"):
         lines.append(format_relay(report["robot"]))
     return "\n".join(lines)

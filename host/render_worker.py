@@ -74,7 +74,10 @@ class WorkerConfig:
     """fps: the render rate. jpeg_quality: 1-100. mode: "process" (default: no GIL shared with
     fusion) or "thread". nice: how much to lower the render process's scheduling priority (0-19;
     process mode). sched_idle: also put the render process in Linux's SCHED_IDLE class, so it
-    only gets CPU time the edges and the host leave (process mode). opencv_threads: OpenCV's threads in the render process (1: one core; process
+    only gets CPU time the edges and the host leave (process mode). idle_after_s: when nobody
+    has asked for a frame (`RenderWorker.latest_jpeg`) this long and there is no `on_frame`,
+    draw one frame a second only (the scene still steps with every pose: kicks are counted);
+    0: always draw at the full rate. opencv_threads: OpenCV's threads in the render process (1: one core; process
     mode). auto_reset_s: reset a ball resting out of reach this long (0: never); reach_m: the
     reach, from the torso on the floor. hold_s: after this long without a pose the scene runs on
     against the last feet seen. render, scene: the renderer's and the physics' configuration."""
@@ -84,6 +87,7 @@ class WorkerConfig:
     mode: str = "process"
     nice: int = 10
     sched_idle: bool = True
+    idle_after_s: float = 1.5
     opencv_threads: int = 1
     auto_reset_s: float = 2.0
     reach_m: float = 1.2
@@ -102,7 +106,7 @@ class WorkerConfig:
             raise ValueError(f"WorkerConfig.nice must be an integer 0-19, not {self.nice!r}")
         if not (isinstance(self.opencv_threads, int) and 0 <= self.opencv_threads <= 64):
             raise ValueError(f"WorkerConfig.opencv_threads must be an integer 0-64, not {self.opencv_threads!r}")
-        for name in ("auto_reset_s", "reach_m", "hold_s"):
+        for name in ("auto_reset_s", "reach_m", "hold_s", "idle_after_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"WorkerConfig.{name} must be a finite number ≥ 0, not {v!r}")
@@ -165,7 +169,8 @@ class _Slot:
 
 _POSE = struct.Struct("<qqqq26d")      # index, t_capture_ns, latency_ns, has body; Pose.as_vector()
 _STATE_CAPACITY = 4096
-_CONTROL_WORDS = 8                      # stop, reset requests, spare
+_CONTROL_WORDS = 8                      # stop, reset requests, last viewer's ns (CLOCK_MONOTONIC), spare
+_WANTED = 2
 
 
 @dataclass(frozen=True)
@@ -241,6 +246,7 @@ class _Session:
         self.rest_since: float | None = None
         self.draw_ms = 0.0
         self.fps = _FpsMeter()
+        self.watched = True
 
     def take_pose(self, now_ns: int) -> None:
         """Step the scene to the newest pose's capture time with its feet; without a new pose for
@@ -309,6 +315,10 @@ class _Session:
             self.shared.frame.write(jpeg.tobytes())
         self.drawn += 1
         self.hud = Hud(fps=self.fps.tick(now_ns), latency_ms=self.hud.latency_ms, pose=self.hud.pose)
+        self.publish_state()
+
+    def publish_state(self) -> None:
+        """The scene's and the counters' state, for `RenderWorker.state` (also between frames)."""
         self.shared.state.write(json.dumps(self.status()).encode())
 
     def status(self) -> dict[str, Any]:
@@ -317,7 +327,7 @@ class _Session:
                 "ball_velocity_mps": list(sc.velocity_mps), "ball_speed_mps": sc.speed_mps,
                 "render_fps": self.hud.fps, "frames": self.drawn, "poses_received": self.received,
                 "poses_dropped": self.dropped, "draw_ms": self.draw_ms, "frame_sink_errors": self.sink_errors,
-                "subject": self.body is not None}
+                "subject": self.body is not None, "watched": self.watched}
 
 
 def _serve(shared: _Shared, dims: BodyDims, rig: Rig | None, config: WorkerConfig,
@@ -332,8 +342,11 @@ def _serve(shared: _Shared, dims: BodyDims, rig: Rig | None, config: WorkerConfi
     # frame fall in the idle part of the camera period, not on the next capture instant, when the
     # edges and fusion need the CPU (on one machine, the demo's case, a free-running render clock
     # overlapped their work in almost half the frames and added 2-3 ms to the median latency).
+    # Unwatched (no viewer asked for a frame lately, no on_frame sink) it steps the scene as poses
+    # come but draws one frame a second: the CPU is the edges' and fusion's when nobody looks.
     min_gap_ns, max_gap_ns, poll_ns = period_ns * 3 // 4, period_ns * 5 // 4, 1_000_000
-    last_ns = clock.now_ns() - max_gap_ns
+    idle_ns, unwatched_gap_ns = round(config.idle_after_s * 1e9), 1_000_000_000
+    last_ns = last_drawn_ns = clock.now_ns() - unwatched_gap_ns
     try:
         while not shared.stopping and (frames is None or session.drawn < frames):
             clock.sleep_until(last_ns + min_gap_ns)
@@ -343,7 +356,14 @@ def _serve(shared: _Shared, dims: BodyDims, rig: Rig | None, config: WorkerConfi
             last_ns = now = clock.now_ns()
             session.take_pose(now)
             session.resets()
-            session.draw(on_frame, clock.now_ns())
+            watched = (on_frame is not None or idle_ns == 0
+                       or time.monotonic_ns() - int(shared.control[_WANTED]) < idle_ns)
+            session.watched = watched
+            if watched or now - last_drawn_ns >= unwatched_gap_ns:
+                session.draw(on_frame, clock.now_ns())
+                last_drawn_ns = now
+            else:
+                session.publish_state()
     finally:
         close = getattr(on_frame, "close", None)
         if callable(close):
@@ -447,8 +467,12 @@ class RenderWorker:
             args = pickle.dumps(_ChildArgs(self._path, self._layout, self.dims, self.rig, self.config, self.on_frame))
             # Its own session: a Ctrl-C at the terminal goes to the host, which stops the worker
             # in order (the stop word, else its stdin closing when the host exits).
+            # One BLAS thread: numpy's OpenBLAS starts its thread pool at import, before the child
+            # lowers its priority (per thread on Linux), so a pool would run the renderer's big
+            # products at full priority on every core, against the edges and fusion.
+            env = {**os.environ, **{k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
             self._runner = subprocess.Popen([sys.executable, "-m", "host.render_worker"], stdin=subprocess.PIPE,
-                                            close_fds=True, start_new_session=True)
+                                            close_fds=True, start_new_session=True, env=env)
             self._runner.stdin.write(struct.pack("<Q", len(args)) + args)
             self._runner.stdin.flush()
         else:
@@ -530,10 +554,13 @@ class RenderWorker:
             self._shared.control[1] += 1
 
     def latest_jpeg(self) -> tuple[int, bytes] | None:
-        """(frame counter, JPEG bytes) of the newest frame, None before the first."""
+        """(frame counter, JPEG bytes) of the newest frame, None before the first. Calling it is
+        what asks for frames: without a call for `WorkerConfig.idle_after_s` (nobody watching the
+        console's view), the worker only steps the scene and draws one frame a second."""
         with self._frame_lock:
             shared = self._shared
             if shared is not None:
+                shared.control[_WANTED] = time.monotonic_ns()
                 got = shared.frame.read(after=self._frame[0] if self._frame else 0)
                 if got is not None:
                     self._frame = got
@@ -614,6 +641,8 @@ def bench(seconds: float = 10.0, cameras: int = 4, modes: tuple[str, ...] = ("no
                 if worker is not None:
                     worker.submit(pose)
                 t1 = clock.now_ns()
+                if worker is not None:
+                    worker.latest_jpeg()     # a viewer (untimed, as a console thread): drawn at the full rate
                 late.append((t0 - tick) / 1e6)
                 steps.append((t1 - t0) / 1e6)
                 tick += period

@@ -31,7 +31,7 @@ from hal.sim.world import SimConfig, World
 from hal.wire import BLOB_NAMES, encode
 from host.console import (STAGES, ConsoleConfig, ConsoleServer, StatusBoard, TerminalStatus, console_session,
                           format_table)
-from host.console.server import BOUNDARY, page_html
+from host.console.server import _STATUS_MAX_AGE_S, BOUNDARY, page_html
 from host.loop import HostConfig, Pipeline
 from host.receiver import ReceiverConfig
 
@@ -304,6 +304,7 @@ def test_a_stalled_client_blocks_nothing(served):
     (h1, b1), (h2, b2) = read_parts(resp, 2)
     assert b1 != b2 and time.perf_counter() - t < 3.0
     conn.close()
+    time.sleep(2 * _STATUS_MAX_AGE_S)     # past the shared status snapshot taken above
     status = strict_json(urllib.request.urlopen(server.url + "status.json", timeout=5).read())
     assert status["poses"] == 1000
     t = time.perf_counter()

@@ -243,3 +243,33 @@ def test_the_worker_process_serves_frames_and_stops_cleanly():
     finally:
         worker.stop()
     assert process.returncode == 0 and not os.path.exists(path) and not worker.running
+
+
+def test_unwatched_the_worker_steps_the_scene_but_draws_once_a_second_and_a_viewer_restores_the_rate():
+    """Nobody asking for frames (no console viewer, no video sink): the scene still follows
+    every pose, but only a frame a second is drawn, leaving the CPU to the edges and fusion; a
+    viewer calling latest_jpeg() brings the full rate back at once."""
+    ik, _ = posed_body()
+    config = WorkerConfig(mode="thread", idle_after_s=0.3, render=RenderConfig(view=ViewCamera(size=(320, 180))))
+    with rendering(config, DIMS) as worker:
+        time.sleep(0.6)                               # past idle_after_s with no viewer
+        before = worker.state()["frames"]
+        t_end = time.monotonic() + 2.0
+        k = 0
+        while time.monotonic() < t_end:               # 2 s of poses at ~30 Hz, nobody watching
+            worker.submit(fake_pose(k, ik.pose))
+            k += 1
+            time.sleep(1 / 30)
+        state = worker.state()
+        assert state["watched"] is False
+        assert state["frames"] - before <= 3          # about one a second
+        assert state["poses_received"] >= 0.8 * k     # ... while the scene took the poses
+        drawn = state["frames"]
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:               # a viewer now
+            worker.submit(fake_pose(k, ik.pose))
+            k += 1
+            worker.latest_jpeg()
+            time.sleep(1 / 30)
+        state = worker.state()
+        assert state["watched"] is True and state["frames"] - drawn >= 15

@@ -129,6 +129,29 @@ def test_realtime_pacing_on_a_fake_clock():
     assert cam.read().seq == 7
 
 
+def test_a_frame_rendered_after_its_instant_is_counted_late_and_reported(caplog):
+    """A busy machine that renders a frame after its capture instant: the frame is delivered at
+    once (never held back), counted, and the count is logged when the camera closes, since those
+    frames' latency includes the simulator's delay."""
+    clock = FakeClock(start_ns=0)
+    cam = open_camera("sim://?camera=0&t0_ns=1000000000&fps=25", clock=clock)
+    slow = cam.render
+
+    def render_slowly(seq):
+        frame = slow(seq)
+        if seq == 1:
+            clock.advance(30_000_000)      # rendering frame 1 took until 10 ms past its instant
+        return frame
+
+    cam.render = render_slowly
+    frames = [cam.read() for _ in range(3)]
+    assert [f.seq for f in frames] == [0, 1, 2]
+    assert cam.late_frames == 1 and cam.late_max_ns == 10_000_000 and cam.delivered == 3
+    with caplog.at_level("WARNING", logger="hal.camera.sim"):
+        cam.close()
+    assert "1 of 3 frames were rendered late, up to 10.0 ms" in caplog.text
+
+
 def test_realtime_default_t0_is_the_open_instant():
     clock = FakeClock(start_ns=123_456_789)
     cam = open_camera("sim://?camera=0", clock=clock)

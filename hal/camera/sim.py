@@ -27,6 +27,7 @@ Each frame's ``meta`` holds ``"truth"`` (`hal.sim.truth.Truth`, with the label i
 
 from __future__ import annotations
 
+import logging
 import threading
 
 from hal.calibration import Rig
@@ -36,6 +37,11 @@ from hal.errors import DeviceError
 from hal.sim.truth import Truth3D
 from hal.sim.world import SIM_SCHEME, SimConfig, World, bad_url, first_seq_at_or_after, frame_instant_ns
 from hal.url import DeviceURL, build, parse
+
+logger = logging.getLogger(__name__)
+
+LATE_NS = 1_000_000
+"""A realtime frame rendered more than this after its capture instant is counted late."""
 
 
 class SimCamera(CameraBase):
@@ -61,6 +67,11 @@ class SimCamera(CameraBase):
         self._next_seq = 0
         self._lead_ns = int(0.5e9 / self.fps)
         self._stop = threading.Event()
+        self.late_frames = 0
+        """Realtime frames delivered more than LATE_NS after their instant (the machine could
+        not render them in time): their latency includes the simulator's delay, not only blobcap's."""
+        self.late_max_ns = 0
+        self.delivered = 0
 
     @classmethod
     def open(cls, url: DeviceURL, clock: Clock) -> "SimCamera":
@@ -113,8 +124,14 @@ class SimCamera(CameraBase):
                 raise DeviceError(f"{self.url}: camera closed while waiting for frame {seq}")
         frame = self.render(seq)
         self._next_seq = seq + 1
-        if self.rate == "realtime" and not self.clock.sleep_until(frame.t_capture_ns, self._stop):
-            raise DeviceError(f"{self.url}: camera closed while waiting for frame {seq}")
+        if self.rate == "realtime":
+            late_ns = self.clock.now_ns() - frame.t_capture_ns
+            if late_ns > LATE_NS:
+                self.late_frames += 1
+                self.late_max_ns = max(self.late_max_ns, late_ns)
+            elif not self.clock.sleep_until(frame.t_capture_ns, self._stop):
+                raise DeviceError(f"{self.url}: camera closed while waiting for frame {seq}")
+        self.delivered += 1
         return frame
 
     @property
@@ -132,4 +149,8 @@ class SimCamera(CameraBase):
         return self.world.truth_3d(t_s)
 
     def close(self) -> None:
+        if self.late_frames and not self._stop.is_set():
+            logger.warning("%s: %d of %d frames were rendered late, up to %.1f ms after their capture instant "
+                           "(the machine is busy): their latency includes the simulator's delay", self.url,
+                           self.late_frames, self.delivered, self.late_max_ns / 1e6)
         self._stop.set()
