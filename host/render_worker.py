@@ -77,8 +77,8 @@ class WorkerConfig:
     only gets CPU time the edges and the host leave (process mode). idle_after_s: when nobody
     has asked for a frame (`RenderWorker.latest_jpeg`) this long and there is no `on_frame`,
     draw one frame a second only (the scene still steps with every pose: kicks are counted);
-    0: always draw at the full rate. opencv_threads: OpenCV's threads in the render process (1: one core; process
-    mode). auto_reset_s: reset a ball resting out of reach this long (0: never); reach_m: the
+    0: always draw at the full rate. opencv_threads: OpenCV's threads in the render process (1:
+    one core; process mode). auto_reset_s: reset a ball resting out of reach this long (0: never); reach_m: the
     reach, from the torso on the floor. hold_s: after this long without a pose the scene runs on
     against the last feet seen. render, scene: the renderer's and the physics' configuration."""
 
