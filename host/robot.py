@@ -73,7 +73,8 @@ Top level: ``name`` (text), ``protocol`` (dynamixel2 | dynamixel1 | maestro | ss
 ``safe_pose_after_ms`` (3000: → SAFE_POSE), ``ramp_speed_dps`` (30: start-up and re-engage),
 ``safe_speed_dps`` (20: moves to the safe pose), ``min_move_ms`` (500: the shortest blend),
 ``park_hold_ms`` (500: shutdown's hold before parking), ``max_step_ms`` (100: the largest dt the
-velocity limit accepts), ``settle_deg`` (1: "reached").
+velocity limit accepts), ``settle_deg`` (1: "reached"), ``max_accel_dps2`` (3000: how fast a
+servo's commanded speed may change, °/s²).
 ``[filter]`` (optional): the 1€ filter on the servo angles, ``min_cutoff`` (Hz), ``beta`` (per
 rad/s), ``d_cutoff`` (Hz).
 ``[[servos]]``, one table per servo: ``name``, ``id`` (or ``channel`` for Maestro / SSC-32),
@@ -87,7 +88,12 @@ An invalid profile raises `hal.errors.ConfigError` with one line naming the file
 Command shaping (every tick, per servo; robot.md §7.1.4)
 --------------------------------------------------------
 clamp to [min, max] → velocity limit against the *last commanded* value with the tick's explicit
-dt (capped at ``max_step_ms``) → a non-finite result is rejected (the servo holds).
+dt (capped at ``max_step_ms``) → acceleration limit: the commanded speed changes by at most
+``max_accel_dps2``·dt per tick and is at most the speed from which it can still stop at the goal
+(`_stopping_speed`), so the servo brakes in time and a still goal is reached without overshoot
+(robot.md's |Δq − Δq_prev| ≤ a·dt²: a jerk in the stream or a lost pose re-found becomes a
+smooth start and stop) → a non-finite result is rejected (the servo holds). ESTOP is exempt: it
+freezes at once.
 
 The safety state machine (`Governor`)
 -------------------------------------
@@ -375,6 +381,7 @@ class SafetyConfig:
     park_hold_ms: float = 500.0
     max_step_ms: float = 100.0
     settle_deg: float = 1.0
+    max_accel_dps2: float = 3000.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -680,6 +687,8 @@ class Governor:
         self._park_hold_ns = round(c.park_hold_ms * 1e6)
         self._max_dt_s = c.max_step_ms / 1e3
         self._settle = math.radians(c.settle_deg)
+        self._amax = math.radians(c.max_accel_dps2)
+        self._vel = np.zeros_like(self._safe)   # N rad/s, the last command's speed (for the acceleration limit)
         self.state = SafetyState.DISARMED
         self.last: np.ndarray | None = None     # N, the last commanded angles
         self.target: np.ndarray | None = None   # N, the newest accepted target (unclamped)
@@ -703,6 +712,7 @@ class Governor:
             raise ValueError(f"start_rad must have {self._safe.shape[0]} servo angles, got shape {start.shape}")
         start = np.where(np.isfinite(start), start, self._safe)
         self.last = start
+        self._vel = np.zeros_like(self._safe)
         self._t_armed_ns = now_ns
         self._t_tick_ns = None
         self._move = None
@@ -766,6 +776,7 @@ class Governor:
         self._t_tick_ns = now_ns
         st = self.state
         if st is SafetyState.ESTOP:
+            self._vel = np.zeros_like(self._safe)
             return Command(st, self.last.copy())   # frozen: no clamp, no motion at all
 
         speed = self._ramp_v
@@ -822,13 +833,36 @@ class Governor:
         self._move = _Move(self.last.copy(), now_ns, max(self._min_move_s, dist / speed_rad_s))
 
     def _shape(self, goal: np.ndarray, dt_s: float, speed_rad_s: float) -> np.ndarray:
-        """clamp → velocity limit against the last command (explicit dt) → reject non-finite."""
+        """clamp → velocity limit against the last command (explicit dt) → acceleration limit with
+        braking → reject non-finite (module docstring)."""
         q = self._clamp(goal)
-        step = np.minimum(self._vmax, speed_rad_s) * dt_s
-        q = self.last + np.clip(q - self.last, -step, step)
-        q = np.where(np.isfinite(q), q, self.last)
+        if dt_s <= 0:
+            return self.last.copy()
+        dist = q - self.last
+        vmax = np.minimum(self._vmax, speed_rad_s)
+        dv = self._amax * dt_s
+        brake = _stopping_speed(np.abs(dist) / dt_s, dv)
+        want = np.sign(dist) * np.minimum(np.abs(dist) / dt_s, np.minimum(vmax, brake))
+        v = np.clip(want, self._vel - dv, self._vel + dv)
+        v = np.clip(v, -vmax, vmax)                   # a lower speed limit (a slow move) applies at once
+        # No clamp of q itself: a start outside the limits is pulled in at the speed limit, not in
+        # one tick; from inside, braking onto a clamped goal never leaves them (each tick brakes
+        # at least as hard as the curve that stops at the goal).
+        q = self.last + v * dt_s
+        ok = np.isfinite(q)
+        q = np.where(ok, q, self.last)
+        self._vel = np.where(ok, (q - self.last) / dt_s, 0.0)
         self.last = q
         return q.copy()
+
+
+def _stopping_speed(u: np.ndarray, dv: float) -> np.ndarray:
+    """The largest speed v (per tick: distance u and speeds in the same units per tick) from which
+    ticks of v, v − dv, v − 2·dv, ... cover at most u: with m whole steps of dv below v,
+    u = (m + 1)·(v − m·dv/2). Braking on this curve lands on the goal exactly (each tick's
+    remaining distance gives the previous speed minus dv), never past it."""
+    m = np.floor((np.sqrt(1.0 + 8.0 * u / dv) - 1.0) / 2.0)
+    return np.minimum(u / (m + 1.0) + m * dv / 2.0, (m + 1.0) * dv)
 
 
 def format_units(profile: RobotProfile, units: Sequence[int]) -> str:

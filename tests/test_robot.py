@@ -264,6 +264,45 @@ def test_limits_velocity_limit_and_nan():
     assert 120 - np.degrees(c.q_rad[0]) == pytest.approx(90 * 0.1)
 
 
+def test_acceleration_limit_starts_and_stops_smoothly_without_overshoot():
+    """robot.md §7.1.4's last shaping step: a 60° step of the target at 600 °/s² and 90 °/s: the
+    speed grows by at most 12 °/s per 20 ms tick, peaks at the velocity limit, brakes in time and
+    lands on the goal without passing it; a moving target is followed at the same bounds."""
+    d = Driver(_small_profile(max_accel_dps2=600), start_deg=[10.0, 0.0])
+    d.run(1.0, feed=lambda: [10.0, 0.0])
+    assert d.g.state is SafetyState.ENGAGED
+    q = np.concatenate([[10.0], d.run(2.0, feed=lambda: [70.0, 0.0])[:, 0]])
+    v = np.diff(q) / 0.02                                   # °/s per tick
+    assert np.abs(np.diff(v)).max() <= 600 * 0.02 + 1e-6    # the acceleration limit, both ways
+    assert v.max() == pytest.approx(90)                     # the velocity limit still applies
+    assert q.max() <= 70 + 1e-9 and q[-1] == pytest.approx(70)   # no overshoot, arrived
+    # Time to go 60° at a = 600, v = 90: 90/600 s up, 90/600 s down, the rest at 90 °/s: ~0.82 s.
+    arrived = int(np.argmax(np.isclose(q, 70))) * 0.02
+    assert 0.8 <= arrived <= 0.92
+    # A target sweeping back and forth within the limits (1 Hz, ±10°: 63 °/s, 395 °/s² at most):
+    # followed closely, every step within the limits.
+    t = [0.0]
+
+    def sweep():
+        t[0] += 0.02
+        return [40.0 + 10.0 * math.sin(2 * math.pi * t[0]), 0.0]
+
+    q = d.run(3.0, feed=sweep)[:, 0]
+    v = np.diff(q) / 0.02
+    assert np.abs(np.diff(v)).max() <= 600 * 0.02 + 1e-6 and np.abs(v).max() <= 90 + 1e-9
+    want = np.array([40.0 + 10.0 * math.sin(2 * math.pi * 0.02 * k) for k in range(1, len(q) + 1)])
+    assert np.abs(q[-50:] - want[-50:]).max() < 3.0         # lags a little, never runs away
+
+
+def test_estop_freezes_at_once_whatever_the_speed():
+    d = Driver(_small_profile(max_accel_dps2=600), start_deg=[10.0, 0.0])
+    d.run(1.0, feed=lambda: [10.0, 0.0])
+    d.run(0.3, feed=lambda: [110.0, 0.0])                   # moving fast now
+    d.g.estop(d.clock.now_ns())
+    q = d.run(0.2, feed=lambda: [110.0, 0.0])
+    assert np.ptp(q[:, 0]) == 0.0                           # not one more degree
+
+
 def test_watchdog_holds_then_moves_slowly_to_the_safe_pose():
     d = Driver(_small_profile(), start_deg=[60.0, 0.0])
     d.run(1.0, feed=lambda: [60.0, 0.0])
