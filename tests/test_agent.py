@@ -162,7 +162,10 @@ def test_capture_never_waits_for_processing(models):
     # A queue would make the wait for processing grow by ~90 ms a frame (over 1 s by the 12th).
     ages_ms = [(p.t_processed_ns - p.t_capture_ns) / 1e6 for p in packets]
     assert np.median(ages_ms) < 50 and max(ages_ms) < 250, ages_ms
-    assert not any(p.flags & wire.FLAG_FRAMES_LOST for p in packets)  # drops are not camera losses
+    # Drops (dozens here) are not camera losses: only frames the camera itself skipped (a busy
+    # machine can make the simulator late, counted in stats.lost) may raise the flag.
+    flagged = sum(1 for p in packets if p.flags & wire.FLAG_FRAMES_LOST)
+    assert flagged <= stats.lost < stats.drops, (flagged, stats)
 
 
 def test_an_unreachable_host_only_counts_send_errors(models):
