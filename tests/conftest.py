@@ -8,11 +8,19 @@ BLOBCAP_SHARED_DATA overrides the location. Tests that need it skip with a reaso
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def free_udp_port() -> int:
+    """A loopback UDP port nobody listens on now (for a process the test starts to bind)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def shared_data_dir() -> Path | None:

@@ -48,7 +48,7 @@ def models(tmp_path_factory) -> tuple[Path, Path]:
     bg = blobcap_edge("background", "capture", "--camera", "sim://?camera=0&performer=off&rate=max",
                       "--frames", "5", "--out", str(d / "bg.npz"))
     assert bg.returncode == 0, bg.stderr
-    assert "5/5 frames" in bg.stderr and f"background of 5 frames 640×480 from sim://" in bg.stderr
+    assert "5/5 frames" in bg.stderr and "background of 5 frames 640×480 from sim://" in bg.stderr
     rec = blobcap_edge("record", "--camera", f"{CAMERA}&rate=max", "--frames", "8", "--out", str(d / "take"))
     assert rec.returncode == 0, rec.stderr
     col = blobcap_edge("colours", "learn", "--take", str(d / "take"), "--out", str(d / "colours.toml"))

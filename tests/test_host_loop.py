@@ -5,18 +5,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import REPO, free_udp_port
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
 from hal.link import open_sender
@@ -25,7 +23,6 @@ from hal.wire import Blob, BlobPacket, Status, encode
 from host.loop import HostConfig, Pipeline, run
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def synthetic_packets(rig, seq: int, t_ns: int, world: World) -> list[BlobPacket]:
@@ -102,14 +99,6 @@ def test_camera_subsets_are_fused_beside_the_rig(scene):
         Pipeline(rig, HostConfig(subsets=((1,),)))
 
 
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def test_side_by_side_gives_the_alternatives_the_live_pipeline_would_have():
     """The demo fuses only the driving estimator live; fusing its groups again afterwards with
     the full config gives the very alternatives a compare=True pipeline gives live."""
@@ -136,7 +125,7 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     rig, world = scene
     rig_path = tmp_path / "rig.toml"
     rig.dump(rig_path)
-    port = _free_port()
+    port = free_udp_port()
     report = tmp_path / "run.json"
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
                              f"udp://127.0.0.1:{port}", "--frames", "30", "--report", str(report)],
@@ -144,7 +133,6 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     clock = SystemClock()
     with open_sender(f"udp://127.0.0.1:{port}") as tx:
         time.sleep(1.5)                                        # the host imports and binds
-        t0 = clock.now_ns()
         for k in range(60):
             if proc.poll() is not None:
                 break

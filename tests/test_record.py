@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -20,6 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import REPO, free_udp_port
 from hal import tomlw
 from hal.calibration import arc_rig
 from hal.clock import FakeClock, SystemClock
@@ -35,7 +35,6 @@ from host.receiver import Receiver, ReceiverConfig, camera_ids_of
 from host.record import LOG_NAME, Recorder, Recording, host_config_from, recording, replay, settings_dict
 from test_host_loop import synthetic_packets
 
-REPO = Path(__file__).resolve().parents[1]
 GOLDEN = Path(__file__).parent / "fixtures" / "packet_log_v1.hex"
 BLOB_PACKET = Path(__file__).parent / "fixtures" / "blob_packet_v1.hex"
 PERIOD_NS = 33_333_333
@@ -188,14 +187,6 @@ def test_appending_never_writes_and_a_full_buffer_drops(tmp_path):
     assert w.pending_bytes == 4 * 221
 
 
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 @pytest.fixture(scope="module")
 def scene():
     rig = arc_rig(4)
@@ -207,7 +198,7 @@ def test_a_killed_recording_loses_at_most_the_last_second(tmp_path, scene):
     rig, world = scene
     rig_path = tmp_path / "rig.toml"
     rig.dump(rig_path)
-    port, out = _free_port(), tmp_path / "rec"
+    port, out = free_udp_port(), tmp_path / "rec"
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
                              f"udp://127.0.0.1:{port}", "--record", str(out), "--no-console", "--no-table"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, free_udp_port
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
 from hal.link import open_sender
@@ -233,12 +233,7 @@ def test_pose_command_ramps_and_holds():
 
 def test_run_command_dry_run_relays_hex(tmp_path):
     """`run --robot X --dry-run`: the relay logs its Sync Write frames; no port is opened."""
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_udp_port()
     rig = tmp_path / "rig.toml"
     arc_rig(4).dump(rig)
     env = dict(os.environ, XDG_RUNTIME_DIR=str(tmp_path))
