@@ -30,10 +30,6 @@ _debug = False
 DebugOpt = Annotated[bool, typer.Option("--debug", help="Show tracebacks and debug logging.")]
 
 
-def debug_enabled() -> bool:
-    return _debug
-
-
 def make_app(help: str) -> typer.Typer:
     """A Typer app with blobcap's settings: plain output, help on no arguments."""
     app = typer.Typer(help=help, no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False,

@@ -127,7 +127,7 @@ import collections
 import enum
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
@@ -864,7 +864,3 @@ def _stopping_speed(u: np.ndarray, dv: float) -> np.ndarray:
     m = np.floor((np.sqrt(1.0 + 8.0 * u / dv) - 1.0) / 2.0)
     return np.minimum(u / (m + 1.0) + m * dv / 2.0, (m + 1.0) * dv)
 
-
-def format_units(profile: RobotProfile, units: Sequence[int]) -> str:
-    """"name=units" pairs, for logs."""
-    return " ".join(f"{n}={int(u)}" for n, u in zip(profile.names, units))
