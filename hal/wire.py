@@ -43,6 +43,64 @@ With six blobs a packet is 252 bytes (268 with a 16-byte tag), far below the 120
 keeps datagrams clear of IP fragmentation. Decoding checks length, magic, version, type, counts,
 CRC, ids, statuses and that every float is finite, and raises `WireError` saying which; it never
 returns a half-parsed packet.
+
+Besides the blob packet, three small messages share the magic, version, type, flags and camera
+id at the same offsets, so one datagram socket carries all of them (`peek_type`,
+`decode_message`). Clock sync is NTP's four timestamps (hal.md §3.2): the edge sends a request
+stamped t0 on its clock, the host stamps its arrival t1 and its reply's departure t2 on the
+host clock, the edge stamps the reply's arrival t3. Each request also carries the edge's current
+model of the two clocks (`hal.clocksync.ClockModel`), which is what the host converts capture
+times with, and, for replayed takes, a request to place the take on the host's shared timeline::
+
+    SYNC REQUEST (type 2, edge -> host), 88 bytes
+      0  10  magic, version, type, flags (0), camera id: as above
+     10   2  reserved, 0
+     12   4  epoch: random per edge process start (a restart is a new epoch)
+     16   4  exchange number, counting from 0 in each epoch
+     20   4  reserved, 0
+     24   8  t0_ns: the edge's CLOCK_MONOTONIC just before sending, int64
+     32   8  model offset_ns: host minus edge clock at the model's reference instant, int64
+     40   8  model t_ref_ns: that reference instant, edge clock, int64
+     48   8  model drift: d(host - edge)/d(edge), float64 (1e-6 = 1 ppm)
+     56   4  model uncertainty_ns, uint32 (0xFFFFFFFF: unknown)
+     60   4  model rtt_ns: the best round trip among the samples used, uint32
+     64   2  samples the model was fitted to, uint16
+     66   1  model state: 0 none yet, 1 offset only, 2 offset and drift
+     67   1  reserved, 0
+     68   8  timeline domain, uint64 (0: no request): the clock a replayed take was recorded on
+     76   8  timeline first_ns, int64: the take's first recorded instant on that clock
+     84   4  CRC-32 of bytes 0..83
+
+    SYNC REPLY (type 3, host -> edge), 84 bytes
+      0  10  magic, version, type, flags (0), camera id (the request's)
+     10   2  reserved, 0
+     12   4  epoch, echoed
+     16   4  exchange number, echoed
+     20   8  host clock id, uint64: names the host's CLOCK_MONOTONIC (its boot and time
+             namespace); when it changes the edge starts its estimate again
+     28   8  t0_ns, echoed
+     36   8  t1_ns: the host clock when the request arrived, int64
+     44   8  t2_ns: the host clock just before this reply was sent, int64
+     52   8  timeline domain, echoed
+     60   8  anchor rec_ns, int64: the recorded instant on that domain that plays ...
+     68   8  anchor host_ns, int64: ... at this host instant
+     76   1  timeline state: 0 no request, 1 pending (the host waits for the rig's other
+             cameras), 2 set (the anchor is valid)
+     77   3  reserved, 0
+     80   4  CRC-32 of bytes 0..79
+
+    END OF STREAM (type 4, edge -> host), 48 bytes: this camera sends no more frames
+      0  10  magic, version, type, flags (0), camera id
+     10   2  reserved, 0
+     12   4  epoch
+     16   8  counter: the blob packets this edge sent (the next packet's counter)
+     24   4  the last frame's seq
+     28   4  frames processed
+     32   8  the last frame's t_capture_ns, edge clock (0: no frame)
+     40   1  why: 1 the source ended, 2 stopped, 3 the frame count was reached, 4 failed
+     41   3  reserved, 0
+     44   4  CRC-32 of bytes 0..43
+    The edge sends it three times (UDP may lose one); the host acts on the first.
 """
 
 from __future__ import annotations
@@ -53,6 +111,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 
+from hal.clock import ClockModel
 from hal.errors import WireError
 
 BLOB_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand", "left_foot", "right_foot", "torso")
@@ -60,6 +119,10 @@ BLOB_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand", "left_foot", "
 MAGIC = b"BLBC"
 VERSION = 1
 MSG_BLOBS = 1
+MSG_SYNC_REQUEST = 2
+MSG_SYNC_REPLY = 3
+MSG_END_OF_STREAM = 4
+MESSAGE_TYPES = (MSG_BLOBS, MSG_SYNC_REQUEST, MSG_SYNC_REPLY, MSG_END_OF_STREAM)
 MAX_DATAGRAM = 1200
 
 FLAG_DAMAGED_FRAME = 0x1
@@ -160,6 +223,8 @@ def decode(data: bytes) -> BlobPacket:
     if version != VERSION:
         raise WireError(f"blob packet: version {version}, this host reads version {VERSION}; upgrade the older side")
     if msg_type != MSG_BLOBS:
+        if msg_type in MESSAGE_TYPES:
+            raise WireError(f"blob packet: message type {msg_type} is not a blob packet (decode_message reads it)")
         raise WireError(f"blob packet: unknown message type {msg_type}")
     if n > MAX_BLOBS or tag_len > MAX_AUTH_TAG:
         raise WireError(f"blob packet: header claims {n} blobs and a {tag_len}-byte tag, more than fit")
@@ -186,3 +251,174 @@ def decode(data: bytes) -> BlobPacket:
     return BlobPacket(camera_id=camera_id, seq=seq, counter=counter, t_capture_ns=t_capture_ns,
                       t_processed_ns=t_processed_ns, t_sent_ns=t_sent_ns, width=width, height=height,
                       blobs=tuple(blobs), flags=flags, auth_tag=bytes(data[crc_at + _CRC.size:]), key_id=key_id)
+
+
+# -- clock sync and end of stream ---------------------------------------------------------------------
+
+_SYNC_REQUEST = struct.Struct("<4sBBHHHIIIqqqdIIHBBQq")
+_SYNC_REPLY = struct.Struct("<4sBBHHHIIQqqqQqqBBH")
+_END = struct.Struct("<4sBBHHHIQIIqBBH")
+SYNC_REQUEST_SIZE = _SYNC_REQUEST.size + _CRC.size
+SYNC_REPLY_SIZE = _SYNC_REPLY.size + _CRC.size
+END_OF_STREAM_SIZE = _END.size + _CRC.size
+UNKNOWN_NS = 0xFFFFFFFF
+
+assert (SYNC_REQUEST_SIZE, SYNC_REPLY_SIZE, END_OF_STREAM_SIZE) == (88, 84, 48)
+
+
+class TimelineState(enum.IntEnum):
+    """Where the host is with placing a replayed take on its shared timeline."""
+
+    NONE = 0       # no request (or, in a request, nothing asked)
+    PENDING = 1    # the host is waiting for the rig's other cameras before it starts the timeline
+    SET = 2        # the anchor is valid
+
+
+class EndReason(enum.IntEnum):
+    """Why an edge stopped sending frames."""
+
+    SOURCE_ENDED = 1
+    STOPPED = 2
+    FRAMES = 3
+    FAILED = 4
+
+
+@dataclass(frozen=True)
+class SyncRequest:
+    """An edge's clock-sync request (module docstring): t0_ns on the edge clock, the edge's
+    current clock model, and optionally a timeline request (domain != 0) for a replayed take."""
+
+    camera_id: int
+    epoch: int
+    exchange: int
+    t0_ns: int
+    model: ClockModel = ClockModel()
+    timeline_domain: int = 0
+    timeline_first_ns: int = 0
+
+
+@dataclass(frozen=True)
+class SyncReply:
+    """The host's answer: t0 echoed, t1/t2 on the host clock, and the timeline's state for the
+    domain asked about (anchor: `anchor_rec_ns` on the domain plays at host `anchor_host_ns`)."""
+
+    camera_id: int
+    epoch: int
+    exchange: int
+    host_clock_id: int
+    t0_ns: int
+    t1_ns: int
+    t2_ns: int
+    timeline_domain: int = 0
+    anchor_rec_ns: int = 0
+    anchor_host_ns: int = 0
+    timeline: TimelineState = TimelineState.NONE
+
+
+@dataclass(frozen=True)
+class EndOfStream:
+    """An edge's last word: it sent `counter` blob packets, the last of frame `last_seq`."""
+
+    camera_id: int
+    epoch: int
+    counter: int
+    last_seq: int
+    frames: int
+    t_last_capture_ns: int
+    reason: EndReason
+
+
+Message = BlobPacket | SyncRequest | SyncReply | EndOfStream
+
+
+def _u32_ns(value: int) -> int:
+    return UNKNOWN_NS if value < 0 or value >= UNKNOWN_NS else int(value)
+
+
+def _seal(body: bytes) -> bytes:
+    return body + _CRC.pack(zlib.crc32(body))
+
+
+def encode_message(message: Message) -> bytes:
+    """The datagram for any message (raises WireError if a field does not fit its slot)."""
+    if isinstance(message, BlobPacket):
+        return encode(message)
+    try:
+        if isinstance(message, SyncRequest):
+            m = message.model
+            return _seal(_SYNC_REQUEST.pack(
+                MAGIC, VERSION, MSG_SYNC_REQUEST, 0, message.camera_id, 0, message.epoch, message.exchange, 0,
+                message.t0_ns, m.offset_ns, m.t_ref_ns, m.drift, _u32_ns(m.uncertainty_ns), _u32_ns(m.rtt_ns),
+                min(m.samples, 0xFFFF), int(m.state), 0, message.timeline_domain, message.timeline_first_ns))
+        if isinstance(message, SyncReply):
+            return _seal(_SYNC_REPLY.pack(
+                MAGIC, VERSION, MSG_SYNC_REPLY, 0, message.camera_id, 0, message.epoch, message.exchange,
+                message.host_clock_id, message.t0_ns, message.t1_ns, message.t2_ns, message.timeline_domain,
+                message.anchor_rec_ns, message.anchor_host_ns, int(message.timeline), 0, 0))
+        if isinstance(message, EndOfStream):
+            return _seal(_END.pack(
+                MAGIC, VERSION, MSG_END_OF_STREAM, 0, message.camera_id, 0, message.epoch, message.counter,
+                message.last_seq & 0xFFFFFFFF, message.frames & 0xFFFFFFFF, message.t_last_capture_ns,
+                int(message.reason), 0, 0))
+    except struct.error as exc:
+        raise WireError(f"{type(message).__name__} from camera {getattr(message, 'camera_id', '?')}: "
+                        f"a field is out of range ({exc})") from exc
+    raise TypeError(f"not a blobcap message: {message!r}")
+
+
+def peek_type(data: bytes) -> int | None:
+    """The message type of a datagram that starts like a blobcap message, else None (no checks
+    beyond magic and version: `decode_message` does them)."""
+    if len(data) < 6 or data[:4] != MAGIC or data[4] != VERSION:
+        return None
+    return data[5]
+
+
+def _checked(data: bytes, struct_: struct.Struct, what: str) -> tuple:
+    size = len(data)
+    expected = struct_.size + _CRC.size
+    if size != expected:
+        kind = "truncated" if size < expected else "oversized"
+        raise WireError(f"{what}: {kind}, {size} bytes where it has {expected}")
+    (crc,) = _CRC.unpack_from(data, struct_.size)
+    fields = struct_.unpack_from(data, 0)
+    if zlib.crc32(memoryview(data)[:struct_.size]) != crc:
+        raise WireError(f"{what} from camera {fields[4]}: bad checksum")
+    return fields
+
+
+def decode_message(data: bytes) -> Message:
+    """Parse a datagram of any type. Raises WireError naming what is wrong; never half-parses."""
+    if len(data) > MAX_DATAGRAM:
+        raise WireError(f"blobcap message: {len(data)} bytes, more than the {MAX_DATAGRAM}-byte maximum")
+    if len(data) < 6:
+        raise WireError(f"blobcap message: truncated, {len(data)} bytes")
+    if data[:4] != MAGIC:
+        raise WireError(f"blobcap message: bad magic {bytes(data[:4])!r}, not a blobcap packet")
+    if data[4] != VERSION:
+        raise WireError(f"blobcap message: version {data[4]}, this side reads version {VERSION}; "
+                        f"upgrade the older side")
+    kind = data[5]
+    if kind == MSG_BLOBS:
+        return decode(data)
+    if kind == MSG_SYNC_REQUEST:
+        (_m, _v, _t, _f, cam, _r, epoch, exchange, _r2, t0, offset, t_ref, drift, unc, rtt, samples, state, _r3,
+         domain, first) = _checked(data, _SYNC_REQUEST, "sync request")
+        if state > 2 or not math.isfinite(drift) or abs(drift) > 0.01:
+            raise WireError(f"sync request from camera {cam}: bad clock model (state {state}, drift {drift!r})")
+        model = ClockModel(offset_ns=offset, t_ref_ns=t_ref, drift=drift, uncertainty_ns=-1 if unc == UNKNOWN_NS
+                           else unc, rtt_ns=-1 if rtt == UNKNOWN_NS else rtt, samples=samples, state=state)
+        return SyncRequest(cam, epoch, exchange, t0, model, domain, first)
+    if kind == MSG_SYNC_REPLY:
+        (_m, _v, _t, _f, cam, _r, epoch, exchange, clock_id, t0, t1, t2, domain, a_rec, a_host, state, _r2,
+         _r3) = _checked(data, _SYNC_REPLY, "sync reply")
+        if state > TimelineState.SET:
+            raise WireError(f"sync reply for camera {cam}: bad timeline state {state}")
+        return SyncReply(cam, epoch, exchange, clock_id, t0, t1, t2, domain, a_rec, a_host, TimelineState(state))
+    if kind == MSG_END_OF_STREAM:
+        (_m, _v, _t, _f, cam, _r, epoch, counter, last_seq, frames, t_last, reason, _r2,
+         _r3) = _checked(data, _END, "end of stream")
+        if reason not in EndReason._value2member_map_:
+            raise WireError(f"end of stream from camera {cam}: bad reason {reason}")
+        return EndOfStream(cam, epoch, counter, last_seq, frames, t_last, EndReason(reason))
+    raise WireError(f"blobcap message: unknown message type {kind}")

@@ -16,8 +16,10 @@ Two layers:
 
 Grouping rule (DESIGN.md section 5, hal.md section 3.3):
 
-* A packet's instant is its capture time on the host clock: ``t_capture_ns + offset_ns[camera]``.
-  The offsets are zero on one machine; `Assembler.set_offset` is the hook for clock sync.
+* A packet's instant is its capture time on the host clock: the edge's clock model
+  (`hal.clock.ClockModel`, from the edge's clock-sync requests, `hal.clocksync`) applied to
+  ``t_capture_ns``. Until an edge has reported a model its clock is taken to be the host's (one
+  machine); `Assembler.set_offset` fixes a constant offset instead (tests, old recordings).
 * A packet joins the open group whose reference time (the instant of the packet that opened it) is
   nearest, if that is within half a frame period; otherwise it opens a new group. At most one
   packet per camera per group: a second one keeps whichever is nearer the reference time and the
@@ -36,7 +38,21 @@ Grouping rule (DESIGN.md section 5, hal.md section 3.3):
   half a period after the last emitted reference time) is ``late``: counted, dropped, never used.
 * A packet whose host-clock capture time is more than ``max_clock_error_ns`` from its arrival
   time (default 1 s, ahead or behind) is counted as ``bad_time`` and dropped: an edge on another
-  machine without clock sync would otherwise open a group of its own for every frame.
+  machine without clock sync would otherwise open a group of its own for every frame. The
+  warning names the likely cause: no clock sync from that edge, capture times falling behind (the
+  edge or its source is slower than real time), or ahead (a replay at rate=max).
+* An end-of-stream message (`hal.wire.EndOfStream`) marks its camera ended: not waited for from
+  then on, and `all_ended` once every camera has ended (``blobcap-host run --until-end``). A
+  blob packet from it later (a restarted edge) makes it live again.
+
+Clock sync (`hal.clocksync`): a sync request carries the edge's clock model, which the camera's
+capture times are converted with from then on, and is answered at once (t1 = its arrival
+stamp, t2 = just before the reply leaves). A request may also ask where a replayed take plays
+(`Timelines`): the host places every take of one recorded clock ("domain") on one timeline,
+starting it once every camera of the rig has asked, or `timeline_gather_ns` after the first
+did, a lead of `timeline_lead_ns` ahead, the earliest first frame of the domain at its start.
+A camera that asks later, while the timeline still plays, joins it; once every camera that
+played it has ended or died, the next request starts a new one.
 
 Link statistics per camera come from the packet ``counter``, strictly increasing per sender (the
 frame ``seq`` restarts when an edge reopens its camera): a forward gap counts as lost, a counter
@@ -58,9 +74,10 @@ from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any, Protocol
 
-from hal.clock import Clock, SystemClock
+from hal import wire
+from hal.clock import IDENTITY, Anchor, Clock, ClockModel, SystemClock, clock_id
 from hal.link import open_receiver
-from hal.wire import FLAG_DAMAGED_FRAME, FLAG_FRAMES_LOST, BlobPacket, decode
+from hal.wire import FLAG_DAMAGED_FRAME, FLAG_FRAMES_LOST, BlobPacket, decode_message
 
 __all__ = ["REASONS", "Group", "CameraStats", "ReceiverStats", "Assembler", "ReceiverConfig", "Receiver",
            "ReceiverTap", "camera_ids_of"]
@@ -128,6 +145,9 @@ class CameraStats:
     address that did not decode. edge_lost_frames, damaged_frames: packets whose flags say the
     edge lost frames before, or the frame was damaged. latency_ms: median arrival minus capture
     (host clock) over recent packets. silent_s: since the last packet (None: never heard).
+    offset_ns: the clock offset now (host − edge). clock: the edge's clock model (state 0: none
+    reported; then this camera's capture times are taken as host times). sync_requests: clock-sync
+    requests answered. ended: the edge said its stream ended.
     """
 
     camera_id: int
@@ -152,6 +172,13 @@ class CameraStats:
     last_seq: int | None
     last_counter: int | None
     offset_ns: int
+    clock: ClockModel = IDENTITY
+    sync_requests: int = 0
+    ended: bool = False
+
+    @property
+    def clock_synced(self) -> bool:
+        return self.clock.synced
 
 
 @dataclass(frozen=True)
@@ -198,9 +225,19 @@ class ReceiverStats:
                             ("hand-off dropped", self.handoff_dropped)):
             if value:
                 parts.append(f"{name} {value}")
-        dead = [c.camera_id for c in self.cameras if not c.alive]
+        dead = [c.camera_id for c in self.cameras if not c.alive and not c.ended]
         if dead:
             parts.append("dead: " + ", ".join(map(str, dead)))
+        ended = [c.camera_id for c in self.cameras if c.ended]
+        if ended:
+            parts.append("ended: " + ", ".join(map(str, ended)))
+        synced = [c for c in self.cameras if c.clock.synced]
+        if synced:
+            worst = max(synced, key=lambda c: c.clock.uncertainty_ns)
+            parts.append(f"clock sync {len(synced)}/{n} (worst ±{worst.clock.uncertainty_ns / 1e3:.0f} µs)")
+        bad_time = sum(c.bad_time for c in self.cameras)
+        if bad_time:
+            parts.append(f"bad time {bad_time}")
         return "; ".join(parts)
 
 
@@ -209,7 +246,10 @@ class _Camera:
 
     def __init__(self, camera_id: int, offset_ns: int, window: int) -> None:
         self.id = camera_id
-        self.offset_ns = offset_ns
+        self.clock = ClockModel(offset_ns=offset_ns) if offset_ns else IDENTITY
+        self.sync_epoch: int | None = None
+        self.sync_requests = 0
+        self.ended = False
         self.alive = True
         self.last_seen_ns: int | None = None
         self.last_counter: int | None = None
@@ -259,8 +299,13 @@ class _Camera:
         self.remember(c)
         return True
 
+    @property
+    def offset_ns(self) -> int:
+        """host − edge now (at the newest capture time seen)."""
+        return self.clock.offset_at(self.newest_capture_ns if self.newest_capture_ns is not None else self.clock.t_ref_ns)
+
     def newest_host_ns(self) -> int | None:
-        return None if self.newest_capture_ns is None else self.newest_capture_ns + self.offset_ns
+        return None if self.newest_capture_ns is None else self.clock.to_host(self.newest_capture_ns)
 
 
 @dataclass
@@ -282,12 +327,15 @@ class Assembler:
     per camera for duplicates and reordering. max_clock_error_ns: packets whose host-clock capture
     time is farther than this from their arrival are dropped (None: never). t_start_ns: when the
     cameras that have not reported yet started being waited for (None: the first push or poll).
+    timeline_gather_ns, timeline_lead_ns: how long the host waits for the rig's cameras to ask
+    for a replay timeline, and how far ahead it starts it (module docstring).
     """
 
     def __init__(self, camera_ids: Iterable[int], period_ns: int, *, deadline_ns: int | None = None,
                  dead_after_ns: int = 1_000_000_000, offsets_ns: Mapping[int, int] | None = None,
                  emit_overtaken: bool = True, max_open: int = 16, counter_window: int = 1024,
-                 max_clock_error_ns: int | None = 1_000_000_000, t_start_ns: int | None = None) -> None:
+                 max_clock_error_ns: int | None = 1_000_000_000, t_start_ns: int | None = None,
+                 timeline_gather_ns: int = 3_000_000_000, timeline_lead_ns: int = 500_000_000) -> None:
         ids = [int(c) for c in camera_ids]
         if not ids:
             raise ValueError("an assembler needs at least one camera id")
@@ -327,15 +375,60 @@ class Assembler:
         self._bad_sources: dict[str, int] = {}
         self._source_camera: dict[str, int] = {}
         self._malformed = 0
+        self.timelines = Timelines(self, timeline_gather_ns, timeline_lead_ns)
 
     # -- configuration hooks --------------------------------------------------------------------
 
     def set_offset(self, camera_id: int, offset_ns: int) -> None:
-        """Edge->host clock offset for one camera (host = edge + offset); for the clock-sync issue."""
-        self._cams[camera_id].offset_ns = int(offset_ns)
+        """A constant edge->host clock offset for one camera (host = edge + offset)."""
+        self._cams[camera_id].clock = ClockModel(offset_ns=int(offset_ns))
+
+    def set_clock(self, camera_id: int, model: ClockModel) -> None:
+        """The edge's clock model for one camera (what its sync requests report)."""
+        self._cams[camera_id].clock = model
 
     def offset_ns(self, camera_id: int) -> int:
         return self._cams[camera_id].offset_ns
+
+    def clock(self, camera_id: int) -> ClockModel:
+        return self._cams[camera_id].clock
+
+    # -- clock sync and end of stream -------------------------------------------------------------
+
+    def sync_request(self, request: wire.SyncRequest, t_received_ns: int) -> tuple[wire.TimelineState, Anchor | None]:
+        """Take an edge's sync request (its clock model, its timeline question) -> the timeline's
+        state and anchor for the reply. Requests from ids not in the rig still get their answer
+        (a recorder syncing to this host is not one of its cameras) but change nothing here."""
+        self._advance(t_received_ns)
+        cam = self._cams.get(request.camera_id)
+        if cam is not None:
+            cam.sync_requests += 1
+            if request.model.synced:
+                if cam.sync_epoch is not None and cam.sync_epoch != request.epoch:
+                    logger.info("camera %d: a new edge process (sync epoch %08x)", cam.id, request.epoch)
+                cam.sync_epoch = request.epoch
+                cam.clock = request.model
+        if not request.timeline_domain:
+            return wire.TimelineState.NONE, None
+        return self.timelines.request(request.timeline_domain, request.camera_id, request.epoch,
+                                      request.timeline_first_ns, self._now_ns)
+
+    def end_of_stream(self, message: wire.EndOfStream, t_received_ns: int) -> list[Group]:
+        """An edge's end of stream: its camera is not waited for from now -> groups now ready."""
+        self._advance(t_received_ns)
+        cam = self._cams.get(message.camera_id)
+        if cam is not None and not cam.ended:
+            cam.ended = True
+            logger.info("camera %d: its stream ended (%s) after %d frames", cam.id,
+                        message.reason.name.lower().replace("_", " "), message.frames)
+        return self._collect(self._now_ns)
+
+    def all_ended(self) -> bool:
+        """Every camera's edge has sent its end of stream."""
+        return all(c.ended for c in self._cams.values())
+
+    def ended(self, camera_id: int) -> bool:
+        return self._cams[camera_id].ended
 
     # -- input ----------------------------------------------------------------------------------
 
@@ -364,16 +457,18 @@ class Assembler:
         n["damaged_frames"] += bool(packet.flags & FLAG_DAMAGED_FRAME)
         cam.last_seq = packet.seq
         cam.arrivals.append(now)
-        t_cap = packet.t_capture_ns + cam.offset_ns
+        t_cap = cam.clock.to_host(packet.t_capture_ns)
         if self.max_clock_error_ns is not None and abs(now - t_cap) > self.max_clock_error_ns:
             # Not a sign of life for grouping: a camera whose frames can never join a group must
             # not be waited for, so it goes dead after dead_after_ns like a silent one.
             n["bad_time"] += 1
             if not cam.warned_time:
                 cam.warned_time = True
-                logger.warning("camera %d: capture time %.3f s from the host clock; dropped (an edge on "
-                               "another machine needs a clock offset)", cam.id, (t_cap - now) / 1e9)
+                logger.warning("camera %d: %s; its packets are dropped", cam.id, _bad_time_cause(cam, t_cap, now))
             return out
+        if cam.ended:
+            cam.ended = False
+            logger.info("camera %d: packets again after its end of stream (a restarted edge)", cam.id)
         if not cam.alive:
             cam.alive = True
             logger.info("camera %d is back" if cam.last_seen_ns is not None else "camera %d is up", cam.id)
@@ -452,7 +547,9 @@ class Assembler:
         self._now_ns = now
         for cam in self._cams.values():
             ref = cam.last_seen_ns if cam.last_seen_ns is not None else self._t_start_ns
-            if cam.alive and now - ref > self.dead_after_ns:
+            if cam.alive and cam.ended:
+                cam.alive = False   # said goodbye: neither waited for nor a death
+            elif cam.alive and now - ref > self.dead_after_ns:
                 cam.alive = False
                 cam.counts["deaths"] += 1
                 if cam.last_seen_ns is None:  # never heard yet (still starting): not worth a warning
@@ -525,12 +622,74 @@ class Assembler:
                 edge_lost_frames=n["edge_lost_frames"], damaged_frames=n["damaged_frames"], packets_per_s=rate,
                 latency_ms=lat, last_seen_ns=c.last_seen_ns,
                 silent_s=None if c.last_seen_ns is None else (now - c.last_seen_ns) / 1e9,
-                last_seq=c.last_seq, last_counter=c.last_counter, offset_ns=c.offset_ns))
+                last_seq=c.last_seq, last_counter=c.last_counter, offset_ns=c.offset_ns, clock=c.clock,
+                sync_requests=c.sync_requests, ended=c.ended))
         return ReceiverStats(t_ns=now, cameras=tuple(cams), groups=self._emitted,
                              groups_by_reason=MappingProxyType(dict(self._reasons)),
                              mean_cameras_per_group=self._views / self._emitted if self._emitted else 0.0,
                              open_groups=len(self._open), unknown_cameras=MappingProxyType(dict(self._unknown)),
                              malformed=self._malformed, malformed_by_source=MappingProxyType(dict(self._bad_sources)))
+
+
+def _bad_time_cause(cam: _Camera, t_cap: int, now: int) -> str:
+    """The likely reason a camera's capture times are far from the host clock, for its warning."""
+    lag_s = (now - t_cap) / 1e9
+    if not cam.clock.synced:
+        return (f"capture time {-lag_s:+.3f} s from the host clock and no clock sync from its edge: an edge on "
+                f"another PC needs the host's clock-sync replies (is UDP from the host to the edge blocked?)")
+    if lag_s > 0:
+        return (f"frames arrive {lag_s:.2f} s after their capture instant: the edge (or its source: a replay "
+                f"decoding slower than real time, a busy PC) has fallen behind real time")
+    return (f"capture time {-lag_s:.2f} s ahead of the host clock although the clock is synced: a replay at "
+            f"rate=max (use blobcap-host process for offline takes), or a wrong clock model")
+
+
+class Timelines:
+    """Where replayed takes play on the host clock, one timeline per recorded clock ("domain").
+
+    Pure bookkeeping inside the Assembler (module docstring): `request` -> (state, anchor).
+    """
+
+    def __init__(self, assembler: "Assembler", gather_ns: int, lead_ns: int) -> None:
+        if gather_ns < 0 or lead_ns < 0:
+            raise ValueError("timeline gather and lead times must be >= 0")
+        self._asm = assembler
+        self.gather_ns = int(gather_ns)
+        self.lead_ns = int(lead_ns)
+        self._domains: dict[int, dict[str, Any]] = {}
+        self._warned_domains = False
+
+    def request(self, domain: int, camera_id: int, epoch: int, first_ns: int, now: int
+                ) -> tuple[wire.TimelineState, Anchor | None]:
+        d = self._domains.get(domain)
+        if d is not None and d["anchor"] is not None and not self._playing(d) and (camera_id, epoch) not in d["epochs"]:
+            d = None   # everyone who played it is gone: a new session of these takes
+        if d is None:
+            d = {"since": now, "firsts": {}, "epochs": set(), "anchor": None}
+            self._domains[domain] = d
+            others = [k for k, v in self._domains.items() if k != domain and self._playing(v)]
+            if others and not self._warned_domains:
+                self._warned_domains = True
+                logger.warning("cameras replay takes recorded on different clocks (different PCs without clock "
+                               "sync when recording): each clock's takes are aligned by their first frames only")
+        d["epochs"].add((camera_id, epoch))
+        if d["anchor"] is None:
+            d["firsts"][camera_id] = int(first_ns)
+            asked = {c for v in self._domains.values() for c in v["firsts"]}
+            if set(self._asm.camera_ids) <= asked or now - d["since"] >= self.gather_ns:
+                d["anchor"] = Anchor(min(d["firsts"].values()), now + self.lead_ns)
+                logger.info("replay timeline starts in %.1f s for cameras %s", self.lead_ns / 1e9,
+                            ", ".join(map(str, sorted(d["firsts"]))))
+            else:
+                return wire.TimelineState.PENDING, None
+        return wire.TimelineState.SET, d["anchor"]
+
+    def _playing(self, d: Mapping[str, Any]) -> bool:
+        """Some camera of the timeline is still alive and has not ended (or it is still gathering)."""
+        if d["anchor"] is None:
+            return True
+        cams = self._asm._cams
+        return any(c in cams and cams[c].alive and not cams[c].ended for c, _ in d["epochs"])
 
 
 def _rate(arrivals: Sequence[int], now: int) -> float:
@@ -554,7 +713,9 @@ class ReceiverConfig:
     dead_after_s: silence before a camera is not waited for. max_clock_error_s: capture times
     farther than this from arrival are dropped (None: never). emit_overtaken, max_open_groups:
     see `Assembler`. handoff_depth: groups kept for a slow consumer in threaded mode (the oldest
-    dropped and counted). poll_s: the thread's longest wait per receive call."""
+    dropped and counted). poll_s: the thread's longest wait per receive call.
+    timeline_gather_s, timeline_lead_s: replayed takes share a timeline that starts once every
+    camera has asked for it or gather_s after the first, lead_s ahead (`Timelines`)."""
 
     fps: float = 30.0
     deadline_ms: float | None = None
@@ -564,6 +725,8 @@ class ReceiverConfig:
     max_open_groups: int = 16
     handoff_depth: int = 2
     poll_s: float = 0.05
+    timeline_gather_s: float = 3.0
+    timeline_lead_s: float = 0.5
 
     def __post_init__(self) -> None:
         if not (isinstance(self.fps, (int, float)) and 0 < self.fps <= 10_000):
@@ -578,6 +741,8 @@ class ReceiverConfig:
             raise ValueError("max_open_groups and handoff_depth must be >= 1")
         if not self.poll_s > 0:
             raise ValueError(f"poll_s must be > 0, not {self.poll_s!r}")
+        if not (self.timeline_gather_s >= 0 and self.timeline_lead_s >= 0):
+            raise ValueError("timeline_gather_s and timeline_lead_s must be >= 0")
 
     @property
     def period_ns(self) -> int:
@@ -590,7 +755,9 @@ class ReceiverConfig:
                          deadline_ns=None if self.deadline_ms is None else round(self.deadline_ms * 1e6),
                          dead_after_ns=round(self.dead_after_s * 1e9), offsets_ns=offsets_ns,
                          emit_overtaken=self.emit_overtaken, max_open=self.max_open_groups,
-                         max_clock_error_ns=clock_error, t_start_ns=t_start_ns)
+                         max_clock_error_ns=clock_error, t_start_ns=t_start_ns,
+                         timeline_gather_ns=round(self.timeline_gather_s * 1e9),
+                         timeline_lead_ns=round(self.timeline_lead_s * 1e9))
 
 
 class ReceiverTap(Protocol):
@@ -627,6 +794,9 @@ class Receiver:
         self._dropped = 0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self.host_clock_id = clock_id()
+        self.replies = 0
+        self.reply_errors = 0
 
     @classmethod
     def open(cls, url: str, camera_ids: Iterable[int], config: ReceiverConfig | None = None,
@@ -648,7 +818,7 @@ class Receiver:
                 self.tap.datagram(data, t_received_ns, source)
             self._datagrams += 1
             try:
-                packet = decode(data)
+                message = decode_message(data)
             except ValueError as exc:  # WireError is a ValueError; decode raises nothing else on purpose
                 logger.debug("malformed datagram from %s: %s", source, exc)
                 self.assembler.note_malformed(source)
@@ -657,7 +827,31 @@ class Receiver:
                 logger.warning("undecodable datagram from %s (%s: %s)", source, type(exc).__name__, exc)
                 self.assembler.note_malformed(source)
                 return self.assembler.poll(t_received_ns)
-            return self.assembler.push(packet, t_received_ns, source)
+            if isinstance(message, BlobPacket):
+                return self.assembler.push(message, t_received_ns, source)
+            if isinstance(message, wire.SyncRequest):
+                self._answer(message, t_received_ns, source)
+            elif isinstance(message, wire.EndOfStream):
+                return self.assembler.end_of_stream(message, t_received_ns)
+            else:  # a reply is the host's own kind of message: nothing sends one to a host
+                self.assembler.note_malformed(source)
+            return self.assembler.poll(t_received_ns)
+
+    def _answer(self, request: wire.SyncRequest, t1_ns: int, source: str) -> None:
+        """Take a clock-sync request and answer it at once (t2 stamped just before sending)."""
+        state, anchor = self.assembler.sync_request(request, t1_ns)
+        send_to = getattr(self.link, "send_to", None)
+        if send_to is None:   # a replayed log: nobody to answer, the model change is what matters
+            return
+        # t2 as late as it can be: what happens after it (encoding, a few µs) counts as the
+        # return leg's delay, which the edge's minimum filter sees.
+        reply = wire.SyncReply(request.camera_id, request.epoch, request.exchange, self.host_clock_id, request.t0_ns,
+                               t1_ns, self.clock.now_ns(), request.timeline_domain,
+                               anchor.rec_ns if anchor else 0, anchor.host_ns if anchor else 0, state)
+        if send_to(wire.encode_message(reply), source):
+            self.replies += 1
+        else:
+            self.reply_errors += 1
 
     def poll(self, now_ns: int) -> list[Group]:
         """Advance the assembler to `now_ns` without a datagram -> the groups that became ready

@@ -136,3 +136,105 @@ def test_positions_travel_as_float32():
     got = decode(encode(BlobPacket(**{**p.__dict__, "blobs": (blob,)}))).blobs[0]
     assert got.x_px == float(np.float32(x)) and abs(got.x_px - x) < 1e-4
     assert got.name == BLOB_NAMES[0]
+
+
+# -- clock sync and end of stream ---------------------------------------------------------------------
+
+from hal.clock import ClockModel  # noqa: E402
+from hal.wire import (END_OF_STREAM_SIZE, SYNC_REPLY_SIZE, SYNC_REQUEST_SIZE, EndOfStream, EndReason,  # noqa: E402
+                      SyncReply, SyncRequest, TimelineState, decode_message, encode_message, peek_type)
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+def golden_messages():
+    request = SyncRequest(camera_id=2, epoch=0xA1B2C3D4, exchange=17, t0_ns=1_000_000_123_456,
+                          model=ClockModel(offset_ns=-3_600_000_250_000, t_ref_ns=999_900_000_000, drift=25e-6,
+                                           uncertainty_ns=41_500, rtt_ns=83_000, samples=12, state=2),
+                          timeline_domain=0x0123456789ABCDEF, timeline_first_ns=5_000_000_000)
+    reply = SyncReply(camera_id=2, epoch=0xA1B2C3D4, exchange=17, host_clock_id=0xFEDCBA9876543210,
+                      t0_ns=1_000_000_123_456, t1_ns=4_600_000_400_000, t2_ns=4_600_000_420_000,
+                      timeline_domain=0x0123456789ABCDEF, anchor_rec_ns=5_000_000_000,
+                      anchor_host_ns=4_601_500_000_000, timeline=TimelineState.SET)
+    end = EndOfStream(camera_id=2, epoch=0xA1B2C3D4, counter=900, last_seq=905, frames=900,
+                      t_last_capture_ns=1_030_000_000_000, reason=EndReason.SOURCE_ENDED)
+    return {"sync_request": request, "sync_reply": reply, "end_of_stream": end}
+
+
+@pytest.mark.parametrize("name", ["sync_request", "sync_reply", "end_of_stream"])
+def test_golden_bytes_of_the_other_messages(name):
+    message = golden_messages()[name]
+    expected = bytes.fromhex("".join((FIXTURES / f"{name}_v1.hex").read_text().split()))
+    assert encode_message(message) == expected
+    assert decode_message(expected) == message
+    assert peek_type(expected) == expected[5]
+    assert expected[:4] == b"BLBC" and struct.unpack_from("<H", expected, 8)[0] == 2   # camera id, shared offset
+
+
+def test_message_sizes_and_documented_offsets():
+    m = golden_messages()
+    req, rep, end = (encode_message(m[k]) for k in ("sync_request", "sync_reply", "end_of_stream"))
+    assert (len(req), len(rep), len(end)) == (SYNC_REQUEST_SIZE, SYNC_REPLY_SIZE, END_OF_STREAM_SIZE) == (88, 84, 48)
+    assert struct.unpack_from("<IIIq", req, 12)[::3] == (0xA1B2C3D4, 1_000_000_123_456) and req[5] == 2
+    assert struct.unpack_from("<qqd", req, 32) == (-3_600_000_250_000, 999_900_000_000, 25e-6)
+    assert struct.unpack_from("<IIHB", req, 56) == (41_500, 83_000, 12, 2)
+    assert struct.unpack_from("<Qq", req, 68) == (0x0123456789ABCDEF, 5_000_000_000)
+    assert struct.unpack_from("<Q", rep, 20)[0] == 0xFEDCBA9876543210
+    assert struct.unpack_from("<qqq", rep, 28) == (1_000_000_123_456, 4_600_000_400_000, 4_600_000_420_000)
+    assert struct.unpack_from("<qqB", rep, 60) == (5_000_000_000, 4_601_500_000_000, 2)
+    assert struct.unpack_from("<QIIqB", end, 16) == (900, 905, 900, 1_030_000_000_000, 1)
+    for data in (req, rep, end):
+        assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
+
+
+models = st.builds(ClockModel, offset_ns=i64, t_ref_ns=i64, drift=st.floats(-1e-3, 1e-3),
+                   uncertainty_ns=st.integers(-1, 2**32 - 2), rtt_ns=st.integers(-1, 2**32 - 2),
+                   samples=st.integers(0, 65535), state=st.integers(0, 2))
+u64 = st.integers(0, 2**64 - 1)
+messages = st.one_of(
+    st.builds(SyncRequest, camera_id=st.integers(0, 65535), epoch=u32, exchange=u32, t0_ns=i64, model=models,
+              timeline_domain=u64, timeline_first_ns=i64),
+    st.builds(SyncReply, camera_id=st.integers(0, 65535), epoch=u32, exchange=u32, host_clock_id=u64, t0_ns=i64,
+              t1_ns=i64, t2_ns=i64, timeline_domain=u64, anchor_rec_ns=i64, anchor_host_ns=i64,
+              timeline=st.sampled_from(list(TimelineState))),
+    st.builds(EndOfStream, camera_id=st.integers(0, 65535), epoch=u32, counter=st.integers(0, 2**64 - 1),
+              last_seq=u32, frames=u32, t_last_capture_ns=i64, reason=st.sampled_from(list(EndReason))),
+    packets())
+
+
+@settings(max_examples=300, deadline=None)
+@given(messages)
+def test_every_message_round_trips(message):
+    assert decode_message(encode_message(message)) == message
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=120), st.sampled_from([1, 2, 3, 4, 9]))
+def test_garbage_with_a_valid_prefix_never_half_parses(tail, kind):
+    data = b"BLBC\x01" + bytes([kind]) + tail
+    try:
+        decode_message(data)
+    except WireError:
+        return
+    pytest.fail(f"random bytes decoded as a message of type {kind}")
+
+
+@pytest.mark.parametrize("name, make, why", [
+    ("sync_request", lambda d: d[:-1], "truncated, 87 bytes where it has 88"),
+    ("sync_reply", lambda d: d + b"\0", "oversized, 85 bytes"),
+    ("end_of_stream", lambda d: _corrupt(d, 20, b"\x01", fix_crc=False), "bad checksum"),
+    ("sync_request", lambda d: _corrupt(d, 66, b"\x07"), "bad clock model"),
+    ("sync_request", lambda d: _corrupt(d, 48, struct.pack("<d", float("nan"))), "bad clock model"),
+    ("sync_reply", lambda d: _corrupt(d, 76, b"\x09"), "bad timeline state 9"),
+    ("end_of_stream", lambda d: _corrupt(d, 40, b"\x00"), "bad reason 0"),
+    ("end_of_stream", lambda d: _corrupt(d, 4, b"\x02"), "version 2"),
+])
+def test_bad_messages_raise_wire_error_saying_why(name, make, why):
+    with pytest.raises(WireError, match=why):
+        decode_message(make(encode_message(golden_messages()[name])))
+
+
+def test_the_blob_decoder_names_a_message_of_another_type():
+    with pytest.raises(WireError, match="is not a blob packet"):
+        decode(encode_message(golden_messages()["sync_request"]))
+    assert peek_type(b"nope") is None and peek_type(encode(golden_packet())) == 1
