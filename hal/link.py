@@ -6,14 +6,22 @@
     sender.send(packet_bytes)                        # never blocks, never raises for the network
     got = receiver.recv(timeout_s=0.1)               # (bytes, t_received_ns) or None
     got = receiver.recv_from(timeout_s=0.1)          # (bytes, t_received_ns, "host:port") or None
+    receiver.send_to(reply_bytes, source)            # back to that sender (clock sync)
+    got = sender.recv(timeout_s=0.1)                 # a reply: (bytes, t_received_ns) or None
 
 Schemes:
 
 * ``udp://HOST:PORT``: a UDP socket. For a sender, HOST:PORT is where to send; for a receiver, the
   address to bind (``0.0.0.0`` for every interface, port 0 for any free port; `address` tells
-  which). Options: ``rcvbuf`` (receiver socket buffer, bytes).
+  which). Options: ``rcvbuf`` (receiver socket buffer, bytes). Two-way: the host answers an
+  edge's clock-sync requests on the same socket pair (`hal.clocksync`).
 * ``mem://NAME``: an in-process pair for tests, a bounded queue per name (oldest dropped when
-  full, like a socket buffer overflowing).
+  full, like a socket buffer overflowing). Two-way like udp://: each sender is a source of its
+  own.
+* ``file://PATH``: a sender only, appending every datagram to a packet log (`hal.packetlog`) at
+  PATH, relative to the working directory (``file:///abs/path`` for an absolute one). What an
+  edge agent writes when it processes a take offline (`blobcap-host process`): nothing is lost,
+  nothing answers. Options: ``fsync`` (push each flush to the disk).
 
 A sender is fire and forget, as UDP is: a full socket buffer or an unreachable host (the ICMP
 "port unreachable" a connected UDP socket reports on the next send) makes `send` return False and
@@ -30,7 +38,7 @@ import threading
 from dataclasses import dataclass
 
 from hal.clock import Clock, SystemClock
-from hal.errors import BadURL, DeviceError
+from hal.errors import BadURL, ConfigError, DeviceError
 from hal.url import Opt, Scheme, parse
 
 UDP_SEND = Scheme("udp", "HOST:PORT", {}, target_required=True, summary="send datagrams to HOST:PORT")
@@ -38,6 +46,8 @@ UDP_RECV = Scheme("udp", "HOST:PORT", {"rcvbuf": Opt(int, 4 << 20, "socket recei
                   target_required=True, summary="receive datagrams on HOST:PORT (0.0.0.0 = every interface)")
 MEM = Scheme("mem", "NAME", {"depth": Opt(int, 1024, "datagrams kept before the oldest is dropped", min=1)},
              target_required=True, summary="an in-process queue, for tests")
+FILE = Scheme("file", "PATH", {"fsync": Opt(bool, False, "push each flush to the disk")}, target_required=True,
+              summary="append every datagram to a packet log (offline processing)")
 
 
 def _host_port(url: str, target: str) -> tuple[str, int]:
@@ -56,8 +66,11 @@ class LinkStats:
 
 
 class UdpSender:
-    def __init__(self, url: str, host: str, port: int) -> None:
+    two_way = True
+
+    def __init__(self, url: str, host: str, port: int, clock: Clock | None = None) -> None:
         self.url = url
+        self.clock = clock or SystemClock()
         self.stats = LinkStats()
         try:
             infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
@@ -86,6 +99,26 @@ class UdpSender:
             return False
         self.stats.sent += 1
         return True
+
+    def recv(self, timeout_s: float) -> tuple[bytes, int] | None:
+        """A datagram from the host (the connected address only), stamped on arrival, or None.
+        An ICMP "port unreachable" left on the socket by an earlier send is consumed as None."""
+        for attempt in (0, 1):
+            try:
+                data = self._sock.recv(65535)
+            except BlockingIOError:
+                if attempt:
+                    return None
+                ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout_s))
+                if not ready:
+                    return None
+                continue
+            except ConnectionRefusedError:
+                return None
+            t_received_ns = self.clock.now_ns()
+            self.stats.received += 1
+            return data, t_received_ns
+        return None
 
     def close(self) -> None:
         self._sock.close()
@@ -138,6 +171,17 @@ class UdpReceiver:
         self.stats.received += 1
         return data, t_received_ns, f"{addr[0]}:{addr[1]}"
 
+    def send_to(self, data: bytes, source: str) -> bool:
+        """Send `data` back to a sender named as `recv_from` named it; False (counted) on failure."""
+        host, _, port = source.rpartition(":")
+        try:
+            self._sock.sendto(data, (host.strip("[]"), int(port)))
+        except (OSError, ValueError):
+            self.stats.errors += 1
+            return False
+        self.stats.sent += 1
+        return True
+
     def close(self) -> None:
         self._sock.close()
 
@@ -150,14 +194,29 @@ class UdpReceiver:
 
 class _MemQueue:
     def __init__(self, depth: int) -> None:
-        self.items: collections.deque[bytes] = collections.deque()
+        self.items: collections.deque[tuple[bytes, str]] = collections.deque()
         self.depth = depth
         self.cond = threading.Condition()
         self.dropped = 0
 
+    def put(self, data: bytes, source: str) -> None:
+        with self.cond:
+            if len(self.items) >= self.depth:
+                self.items.popleft()
+                self.dropped += 1
+            self.items.append((bytes(data), source))
+            self.cond.notify()
+
+    def get(self, timeout_s: float) -> tuple[bytes, str] | None:
+        with self.cond:
+            if not self.items:
+                self.cond.wait(max(0.0, timeout_s))
+            return self.items.popleft() if self.items else None
+
 
 _MEM: dict[str, _MemQueue] = {}
 _MEM_LOCK = threading.Lock()
+_MEM_SENDERS = iter(range(1, 1 << 62))
 
 
 def _mem_queue(name: str, depth: int) -> _MemQueue:
@@ -166,27 +225,38 @@ def _mem_queue(name: str, depth: int) -> _MemQueue:
 
 
 class MemSender:
-    def __init__(self, url: str, queue: _MemQueue) -> None:
+    two_way = True
+
+    def __init__(self, url: str, queue: _MemQueue, clock: Clock | None = None) -> None:
         self.url = url
+        self.clock = clock or SystemClock()
         self.stats = LinkStats()
         self._q = queue
+        with _MEM_LOCK:
+            # Each sender is a source of its own (replies find it by this name).
+            self.source = f"{url}#{next(_MEM_SENDERS)}"
+        self._replies = _mem_queue(self.source, queue.depth)
 
     @property
     def errors(self) -> int:
         return self.stats.errors
 
     def send(self, data: bytes) -> bool:
-        with self._q.cond:
-            if len(self._q.items) >= self._q.depth:
-                self._q.items.popleft()
-                self._q.dropped += 1
-            self._q.items.append(bytes(data))
-            self._q.cond.notify()
+        self._q.put(data, self.source)
         self.stats.sent += 1
         return True
 
+    def recv(self, timeout_s: float) -> tuple[bytes, int] | None:
+        """A reply sent to this sender, stamped on arrival, or None after `timeout_s`."""
+        got = self._replies.get(timeout_s)
+        if got is None:
+            return None
+        self.stats.received += 1
+        return got[0], self.clock.now_ns()
+
     def close(self) -> None:
-        pass
+        with _MEM_LOCK:
+            _MEM.pop(self.source, None)
 
     def __enter__(self) -> "MemSender":
         return self
@@ -204,20 +274,28 @@ class MemReceiver:
         self.address = (url, 0)
 
     def recv(self, timeout_s: float) -> tuple[bytes, int] | None:
-        with self._q.cond:
-            if not self._q.items:
-                self._q.cond.wait(max(0.0, timeout_s))
-            if not self._q.items:
-                return None
-            data = self._q.items.popleft()
-        self.stats.received += 1
-        self.stats.dropped = self._q.dropped
-        return data, self.clock.now_ns()
+        got = self.recv_from(timeout_s)
+        return None if got is None else (got[0], got[1])
 
     def recv_from(self, timeout_s: float) -> tuple[bytes, int, str] | None:
-        """As `recv`, plus a source name (the queue's URL: in-process senders have no address)."""
-        got = self.recv(timeout_s)
-        return None if got is None else (got[0], got[1], self.url)
+        """As `recv`, plus the sender's name (its URL with a number: each sender is a source)."""
+        got = self._q.get(timeout_s)
+        if got is None:
+            return None
+        self.stats.received += 1
+        self.stats.dropped = self._q.dropped
+        return got[0], self.clock.now_ns(), got[1]
+
+    def send_to(self, data: bytes, source: str) -> bool:
+        """Send `data` to the sender named `source`; False if it is gone."""
+        with _MEM_LOCK:
+            queue = _MEM.get(source)
+        if queue is None or "#" not in source:
+            self.stats.errors += 1
+            return False
+        queue.put(data, self.url)
+        self.stats.sent += 1
+        return True
 
     def close(self) -> None:
         pass
@@ -229,19 +307,73 @@ class MemReceiver:
         self.close()
 
 
-DatagramSender = UdpSender | MemSender
+class FileSender:
+    """Appends every datagram to a packet log (`hal.packetlog`): nothing dropped, nothing answers.
+
+    Each record is stamped with `clock` at the send; the source is ``"file"``. The log is
+    flushed every half second of that clock and at `close`, so a crash loses at most that.
+    """
+
+    two_way = False
+
+    def __init__(self, url: str, path: str, fsync: bool, clock: Clock | None = None) -> None:
+        import time
+
+        from hal.packetlog import PacketLogWriter
+
+        self.url = url
+        self.path = path
+        self.clock = clock or SystemClock()
+        self.stats = LinkStats()
+        try:
+            stream = open(path, "wb")
+        except OSError as exc:
+            raise ConfigError(f"{url}: cannot write {path!r} ({exc.strerror or exc})") from exc
+        self._writer = PacketLogWriter(stream, self.clock.now_ns(), time.time_ns(), fsync=fsync)
+
+    @property
+    def errors(self) -> int:
+        return self.stats.errors
+
+    def send(self, data: bytes) -> bool:
+        now = self.clock.now_ns()
+        self._writer.append_datagram(now, "file", data)
+        self._writer.flush_if_due(now)
+        if self._writer.failed is not None or self._writer.dropped:
+            self.stats.errors += 1
+            return False
+        self.stats.sent += 1
+        return True
+
+    def close(self) -> None:
+        self._writer.close()
+        if self._writer.failed is not None:
+            raise DeviceError(f"{self.url}: writing failed ({self._writer.failed}); is the disk full?")
+
+    def __enter__(self) -> "FileSender":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+DatagramSender = UdpSender | MemSender | FileSender
 DatagramReceiver = UdpReceiver | MemReceiver
+SENDER_SCHEMES = {"udp": UDP_SEND, "mem": MEM, "file": FILE}
 
 
-def open_sender(url: str) -> DatagramSender:
-    """A sender for ``udp://HOST:PORT`` or ``mem://NAME``. Raises BadURL or DeviceError."""
-    parsed = parse(url, {"udp": UDP_SEND, "mem": MEM}, kind="link")
+def open_sender(url: str, clock: Clock | None = None) -> DatagramSender:
+    """A sender for ``udp://HOST:PORT``, ``mem://NAME`` or ``file://PATH``; `clock` stamps the
+    replies it receives (and a file's records). Raises BadURL, DeviceError or ConfigError."""
+    parsed = parse(url, SENDER_SCHEMES, kind="link")
     if parsed.scheme == "mem":
-        return MemSender(url, _mem_queue(parsed.target, parsed["depth"]))
+        return MemSender(url, _mem_queue(parsed.target, parsed["depth"]), clock)
+    if parsed.scheme == "file":
+        return FileSender(url, parsed.target, parsed["fsync"], clock)
     host, port = _host_port(url, parsed.target)
     if port == 0:
         raise BadURL(f"bad link URL {url!r}: a sender needs the host's port, not 0")
-    return UdpSender(url, host, port)
+    return UdpSender(url, host, port, clock)
 
 
 def open_receiver(url: str, clock: Clock | None = None) -> DatagramReceiver:

@@ -3,7 +3,9 @@
 
 One module for both directions (DESIGN.md §2), pinned by a golden-bytes fixture
 (``tests/fixtures/packet_log_v1.hex``). `host.record` puts a log beside the rig and the host
-settings to make a recording; this module knows only the bytes.
+settings to make a recording; an edge agent writes one through the ``file://`` link
+(`hal.link`) when it processes a take offline for `blobcap-host process`. This module knows
+only the bytes (it lives in `hal` because both sides write it).
 
 What is logged is what reached `host.receiver.Receiver`, before decoding: the raw datagram bytes
 (malformed ones too, so a replay counts them again), the arrival stamp the link gave it and the

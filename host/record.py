@@ -4,7 +4,7 @@
 A recording is a folder::
 
     packets.bclog   every datagram the receiver got, raw, with its arrival time and source, and a
-                    tick for every poll between datagrams (byte format: `host.packetlog`)
+                    tick for every poll between datagrams (byte format: `hal.packetlog`)
     rig.toml        the rig (hal.calibration.Rig, anipose TOML)
     host.toml       the host settings: `HostConfig` with its fusion, IK and receiver tables, the
                     camera ids and the clock offsets the receiver started with (below)
@@ -65,7 +65,7 @@ from hal.calibration import Rig
 from hal.clock import Clock, FakeClock, SystemClock
 from hal.errors import ConfigError
 from host.loop import HostConfig, LoopStats, Pipeline, PoseFrame, run
-from host.packetlog import Datagram, PacketLog, PacketLogWriter, read_log
+from hal.packetlog import Datagram, PacketLog, PacketLogWriter, read_log
 from host.receiver import Group, Receiver, ReceiverStats
 
 __all__ = ["LOG_NAME", "RIG_NAME", "SETTINGS_NAME", "RATES", "Recorder", "recording", "Recording", "LogReplay",

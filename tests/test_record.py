@@ -29,7 +29,7 @@ from hal.sim.world import SimConfig, World
 from hal.wire import encode
 from host.fusion import FusionConfig
 from host.loop import HostConfig, Pipeline, run
-from host.packetlog import (HEADER_SIZE, Datagram, Header, PacketLogWriter, Tick, decode_log, encode_datagram,
+from hal.packetlog import (HEADER_SIZE, Datagram, Header, PacketLogWriter, Tick, decode_log, encode_datagram,
                             encode_header, encode_tick, read_log)
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
 from host.record import LOG_NAME, Recorder, Recording, host_config_from, recording, replay, settings_dict
