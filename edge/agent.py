@@ -8,9 +8,15 @@ Two threads, one latest-value slot between them::
 
 Capture never waits for processing: the capture thread reads the camera as fast as the camera
 delivers and only ever replaces the frame in the slot, so a slow 2DPM costs dropped frames
-(counted) and never latency; the processing loop always takes the newest frame. Processing
-never waits on the network: the sender never blocks, a failed send (unreachable host, full
-buffer) is counted and the loop goes on.
+(counted) and never latency; the processing loop always takes the newest frame. The exception is
+a source that is not a real-time camera (``camera.paced`` false: a replay or simulation at
+``rate=max``): there nothing is lost by waiting, so the slot holds the capture thread until the
+frame is taken and every frame is processed. Processing never waits on the network: the sender
+never blocks, a failed send (unreachable host, full buffer) is counted and the loop goes on.
+
+Clock sync (`hal.clocksync.SyncClient`, started by the caller on a two-way link) runs beside
+the loop; its figures are in the stats line. When the run ends the agent sends an end of stream
+(`hal.wire.EndOfStream`, three times: UDP may lose one) so the host stops waiting for it.
 
 Timestamps, all from the injected clock (CLOCK_MONOTONIC ns in production): ``t_capture_ns`` is
 the frame's, stamped once by the camera; ``t_processed_ns`` when extract_blobs returns;
@@ -30,13 +36,16 @@ with the URL and the error. `EndOfStream` (a replayed take ran out) ends the run
 Every ``stats_interval_s`` one INFO line (also while no frames come, so a dead camera shows):
 fps and per-stage medians (wait for a frame, resize, 2dpm, send) over the interval, latency
 capture->sent, and the running totals of drops, camera losses, send errors, camera failures and
-reopens. At the end one summary line of the whole run, which `run` also returns (`AgentStats`).
+reopens; frames that reached the agent more than two frame periods after their capture instant
+("late": this PC, or the source, is slower than real time) and the clock sync. At the end one
+summary line of the whole run, which `run` also returns (`AgentStats`).
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import secrets
 import statistics
 import threading
 from collections.abc import Callable, Mapping
@@ -61,6 +70,10 @@ _SAMPLES = 10_000        # stage timings kept for the final summary: the last th
 _POLL_S = 0.1            # how often a waiting loop looks at the stop event
 _JOIN_S = 5.0            # a camera read returns within a frame period or its own timeout
 _ENDINGS = {"frames": "done", "stopped": "stopped", "camera ended": "the camera ended"}
+_END_REASONS = {"frames": wire.EndReason.FRAMES, "stopped": wire.EndReason.STOPPED,
+                "camera ended": wire.EndReason.SOURCE_ENDED}
+_LATE_PERIODS = 2        # a frame this many periods past its capture instant is "late"
+_END_COPIES = 3          # end-of-stream messages sent (UDP may lose one)
 
 
 class Sender(Protocol):
@@ -96,19 +109,25 @@ class FrameSlot:
     """A latest-value hand-off of one frame, with the camera's losses since the last take.
 
     `put` never blocks and replaces an untaken frame (counted in `overwritten`); `take` waits for
-    a frame, for `close`, or for its timeout.
+    a frame, for `close`, or for its timeout. With ``block=True`` (a source that is not a real-time
+    camera) `put` instead waits until the previous frame was taken, or `halt` is set: nothing is
+    dropped.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, block: bool = False) -> None:
         self._lock = threading.Lock()
         self._ready = threading.Event()
+        self._taken = threading.Condition(self._lock)
         self._frame: Frame | None = None
         self._lost = 0
         self._closed = False
+        self.block = block
         self.overwritten = 0
 
-    def put(self, frame: Frame, lost: int = 0) -> None:
+    def put(self, frame: Frame, lost: int = 0, halt: threading.Event | None = None) -> None:
         with self._lock:
+            while self.block and self._frame is not None and not self._closed and not (halt and halt.is_set()):
+                self._taken.wait(_POLL_S)
             if self._frame is not None:
                 self.overwritten += 1
             self._frame = frame
@@ -126,6 +145,7 @@ class FrameSlot:
             self._frame, self._lost = None, 0
             if not self._closed:
                 self._ready.clear()
+            self._taken.notify_all()
         return None if frame is None else (frame, lost)
 
     def close(self) -> None:
@@ -133,6 +153,7 @@ class FrameSlot:
         with self._lock:
             self._closed = True
             self._ready.set()
+            self._taken.notify_all()
 
     @property
     def closed(self) -> bool:
@@ -147,7 +168,9 @@ class AgentStats:
     frames: frames processed (one packet each). captured: frames read from the camera. drops:
     frames overwritten before processing. lost: frames the camera lost (seq gaps). sent /
     send_errors: packets the sender took / refused. camera_failures: failed reads or reopen
-    attempts; reopens: successful reopens. ended: "frames", "stopped" or "camera ended".
+    attempts; reopens: successful reopens. late: frames that reached the agent more than two
+    frame periods after their capture instant. ended: "frames", "stopped" or "camera ended".
+    sync: the clock sync's one-line state ("" without it).
     """
 
     frames: int = 0
@@ -162,6 +185,8 @@ class AgentStats:
     stage_ms: Mapping[str, float] = field(default_factory=dict)
     latency_ms: float = float("nan")
     ended: str = ""
+    late: int = 0
+    sync: str = ""
 
     @property
     def fps(self) -> float:
@@ -173,8 +198,14 @@ class AgentStats:
                 f"{_format_stages(self.stage_ms, self.latency_ms)}; {self.counts()}")
 
     def counts(self) -> str:
-        return (f"drops {self.drops}, camera lost {self.lost}, send errors {self.send_errors}, "
+        text = (f"drops {self.drops}, camera lost {self.lost}, send errors {self.send_errors}, "
                 f"camera failures {self.camera_failures}, reopens {self.reopens}")
+        if self.late:
+            text += (f"; {self.late} frames late (over {_LATE_PERIODS} frame periods after capture: this PC or "
+                     f"the source is slower than real time)")
+        if self.sync:
+            text += f"; {self.sync}"
+        return text
 
 
 def _format_stages(stage_ms: Mapping[str, float], latency_ms: float) -> str:
@@ -229,8 +260,12 @@ class _Capture(threading.Thread):
         self.lost = 0
         self.failures = 0
         self.reopens = 0
+        self.late = 0
         self.ended = False
         self.error: BaseException | None = None
+        self.paced = bool(getattr(camera, "paced", True))
+        fps = float(getattr(camera, "fps", 0.0) or 0.0)
+        self._late_ns = round(_LATE_PERIODS * 1e9 / fps) if fps > 0 else None
 
     def run(self) -> None:
         try:
@@ -280,7 +315,9 @@ class _Capture(threading.Thread):
             previous_seq = frame.seq
             self.lost += lost
             self.captured += 1
-            self.slot.put(frame, lost + pending_lost)
+            if self.paced and self._late_ns is not None and self.clock.now_ns() - frame.t_capture_ns > self._late_ns:
+                self.late += 1
+            self.slot.put(frame, lost + pending_lost, self.halt)
             pending_lost = 0
 
     def _reopen(self, delay_s: float) -> float:
@@ -319,7 +356,7 @@ def _flags(frame: Frame, lost: int) -> int:
 
 def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perception, config: EdgeConfig, *,
         clock: Clock, camera: Camera | None = None, frames: int | None = None,
-        stop: threading.Event | None = None) -> AgentStats:
+        stop: threading.Event | None = None, sync: Any = None) -> AgentStats:
     """Capture, extract and send until `frames` packets went out, `stop` is set or the camera ends.
 
     open_camera: makes a new camera (the first, unless `camera` is given, and every reopen).
@@ -327,6 +364,8 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     size against it). The agent owns the cameras: it closes every one it read from. The sender
     stays open (the caller's). perception: `prepare_perception` for the camera's frame size.
     Errors opening the first camera propagate; later camera failures are logged and retried.
+    sync: the `hal.clocksync.SyncClient` running on the sender's link (the caller starts and
+    closes it), for the stats line and the end-of-stream's epoch; None without clock sync.
     Returns the run's statistics (also logged as the final summary line).
     """
     if frames is not None and frames < 0:
@@ -336,11 +375,12 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     url = getattr(camera, "url", "") or config.camera
     width, height = config.calibrated_size or tuple(camera.size)
     camera_id = config.camera_id if config.camera_id is not None else 0
-    slot = FrameSlot()
+    slot = FrameSlot(block=not getattr(camera, "paced", True))
     capture = _Capture(camera, open_camera, slot, config, clock, url)
     timings = _Timings()
     interval_ns = round(config.stats_interval_s * 1e9)
     processed = sent = send_errors = 0
+    last_seq, last_capture_ns = 0, 0
     state: TrackState | None = None
     ended = "frames"
     t_start_ns = t_report_ns = clock.now_ns()
@@ -350,7 +390,8 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
         return AgentStats(frames=processed, captured=capture.captured, drops=slot.overwritten, lost=capture.lost,
                           sent=sent, send_errors=send_errors, camera_failures=capture.failures,
                           reopens=capture.reopens, elapsed_s=(clock.now_ns() - t_start_ns) / 1e9,
-                          stage_ms=stage_ms, latency_ms=latency_ms, ended=ended)
+                          stage_ms=stage_ms, latency_ms=latency_ms, ended=ended, late=capture.late,
+                          sync=sync.stats().summary() if sync is not None else "")
 
     def report_if_due(now_ns: int) -> None:
         # Also called while waiting for frames, so a dead camera still shows in the log (0 fps).
@@ -367,6 +408,7 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     logger.info("camera %d %s: %d×%d frames -> 2DPM at %d×%d -> %s (centroids in %d×%d px)", camera_id, url,
                 *camera.size, *config.processing_size, config.host or getattr(sender, "url", "sender"), width, height)
     capture.start()
+    completed = False
     try:
         while frames is None or processed < frames:
             t_wait_ns = clock.now_ns()
@@ -395,14 +437,22 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
                 send_errors += 1
             t_done_ns = clock.now_ns()
             processed += 1
+            last_seq, last_capture_ns = frame.seq, frame.t_capture_ns
             timings.add(wait=t_got_ns - t_wait_ns, resize=t_resized_ns - t_got_ns, **{"2dpm": t_processed_ns - t_resized_ns},
                         send=t_done_ns - t_sent_ns, latency=t_sent_ns - frame.t_capture_ns)
             report_if_due(t_done_ns)
+        completed = True
     finally:
         capture.halt.set()
         capture.join(_JOIN_S)
         if capture.is_alive():
             logger.warning("camera %s: the capture thread did not stop within %.0f s", url, _JOIN_S)
+        reason = _END_REASONS[ended] if completed and capture.error is None else wire.EndReason.FAILED
+        end = wire.encode_message(wire.EndOfStream(
+            camera_id=camera_id, epoch=getattr(sync, "epoch", None) or secrets.randbits(32), counter=processed,
+            last_seq=last_seq & 0xFFFFFFFF, frames=processed, t_last_capture_ns=last_capture_ns, reason=reason))
+        for _ in range(_END_COPIES):
+            sender.send(end)
     if capture.error is not None:
         raise capture.error
     stats = snapshot(*timings.medians(timings.run))

@@ -48,21 +48,32 @@ def record(
     lossless: Annotated[bool, typer.Option("--lossless/--lossy",
                                            help="PNG per frame (exact), or a Motion-JPEG AVI (smaller).")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace the take already in DIR.")] = False,
+    sync: Annotated[str | None, typer.Option(
+        "--sync", metavar="URL", help="Also stamp every frame on this host's clock (udp://HOST:PORT of a running "
+                                      "blobcap-host), so takes recorded on several PCs replay on one timeline.")] = None,
+    camera_id: Annotated[int, typer.Option("--camera-id", min=0, max=65535, metavar="N",
+                                           help="This camera's index in the rig (with --sync).")] = 0,
 ) -> None:
     """Record a camera to a take directory.
 
     A take holds the frames with their seq numbers and capture timestamps, and for sim:// cameras
-    the rig and the ground truth; replay it with --camera replay://DIR. Ctrl-C stops cleanly and
-    leaves a valid take.
+    the rig and the ground truth; replay it with --camera replay://DIR. Takes recorded on one PC
+    share its clock and replay in step; on several PCs, give each recorder --sync with the host's
+    address (a running blobcap-host answers clock sync) so that they share the host's. Ctrl-C
+    stops cleanly and leaves a valid take.
     """
     from hal.camera import open_camera
     from hal.take import record as record_take
 
     stop = threading.Event()
     progress = _Progress(out)
-    with open_camera(camera) as cam, _stop_on_ctrl_c(stop):
+    with _synced(sync, camera_id) as clock_sync, open_camera(camera) as cam, _stop_on_ctrl_c(stop):
+        host_time = host_timeline = None
+        if clock_sync is not None:
+            host_time, host_timeline = clock_sync.to_host, clock_sync.host_timeline()
         try:
-            info = record_take(cam, out, frames, lossless=lossless, force=force, stop=stop, progress=progress)
+            info = record_take(cam, out, frames, lossless=lossless, force=force, stop=stop, progress=progress,
+                               host_time=host_time, host_timeline=host_timeline or "")
         finally:
             progress.end()
     if info.ended == "stopped":
@@ -70,6 +81,23 @@ def record(
         raise typer.Exit(130)
     reason = "; the source ended" if info.ended == "end of stream" else ""
     typer.echo(f"recorded {info.frames} frames {info.size[0]}×{info.size[1]} to {out}{reason}", err=True)
+
+
+@contextlib.contextmanager
+def _synced(url: str | None, camera_id: int) -> Iterator[Any]:
+    """A running clock sync with the host at `url` (None: none), synced before it is handed out."""
+    if url is None:
+        yield None
+        return
+    from hal.clocksync import SyncClient
+    from hal.errors import DeviceError
+    from hal.link import open_sender
+
+    with open_sender(url) as link, SyncClient(link, camera_id) as client:
+        if not client.wait_synced(timeout_s=5.0):
+            raise DeviceError(f"--sync {url}: no clock-sync reply in 5 s; start blobcap-host there first (it "
+                              f"answers clock sync on its --listen address), and let UDP from it reach this PC")
+        yield client
 
 
 # -- run --------------------------------------------------------------------------------------
@@ -125,13 +153,24 @@ def run(
     # often share a PC; spare threads would only contend with each other and add latency.
     import cv2
     cv2.setNumThreads(1)
-    with open_sender(config.host) as sender, contextlib.ExitStack() as closing:
-        cam = open_camera(config.camera, clock=clock)
+    from hal.clocksync import SyncClient
+
+    with open_sender(config.host, clock=clock) as sender, contextlib.ExitStack() as closing:
+        # Clock sync: the host converts capture times with it, and a camera whose frames are
+        # placed on the host's timeline (a shared sim start, a replay) maps instants through it.
+        sync = SyncClient(sender, config.camera_id, clock=clock) if getattr(sender, "two_way", False) else None
+        cam = open_camera(config.camera, clock=clock, timeline=sync)
         closing.callback(cam.close)  # the agent closes it too; closing twice is harmless
         perception = agent.prepare_perception(background_model, colour_model, config, cam.size, config.camera)
+        if sync is not None:
+            closing.enter_context(sync)
+            # A few ms on a LAN, before the first frame: otherwise a camera on the host's timeline
+            # would start off by the clock offset. A host that does not answer costs this wait
+            # (and the client's warning), and capture times stay this PC's.
+            sync.wait_synced(timeout_s=3.0)
         with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
-            agent.run(lambda: open_camera(config.camera, clock=clock), sender, perception, config, clock=clock,
-                      camera=cam, frames=frames, stop=stop)
+            agent.run(lambda: open_camera(config.camera, clock=clock, timeline=sync), sender, perception, config,
+                      clock=clock, camera=cam, frames=frames, stop=stop, sync=sync)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
 

@@ -6,7 +6,7 @@ One file per camera PC (``deploy/edge/edge-cam0.toml`` is the example; the syste
 
     camera = "v4l2:///dev/v4l/by-id/usb-046d_HD_Pro_Webcam_C920_ABC-video-index0?fourcc=MJPG&width=640&height=480&fps=30"
     camera_id = 0                          # this camera's index in the rig: the packets' camera id
-    host = "udp://192.168.1.10:5005"       # where the blob packets go
+    host = "udp://192.168.1.10:5005"       # where the blob packets go (file://PATH: into a packet log)
     background = "cam0-background.npz"     # `blobcap-edge background capture` wrote it
     colours = "colours.toml"               # `blobcap-edge colours learn` wrote it
     processing_size = [320, 240]           # px, what 2DPM works at (the paper: 320×240)
@@ -112,7 +112,7 @@ class EdgeConfig:
         if self.camera:
             split(self.camera)  # the syntax now; the backend checks its options when opening
         if self.host:
-            parse(self.host, {"udp": link.UDP_SEND, "mem": link.MEM}, kind="host link")
+            parse(self.host, link.SENDER_SCHEMES, kind="host link")
         if self.camera_id is not None and (isinstance(self.camera_id, bool) or not isinstance(self.camera_id, int)
                                            or not 0 <= self.camera_id <= 65535):
             raise ConfigError(f"camera_id = {self.camera_id!r} is not an integer 0..65535 (the camera's index in the rig)")

@@ -5,7 +5,7 @@ One module holds both directions, so the writer and the reader cannot disagree. 
 directory::
 
     take.toml            manifest (below)
-    timestamps.csv       header "seq,t_capture_ns", then one row per frame, in frame order
+    timestamps.csv       header "seq,t_capture_ns" (",t_host_ns" when synced), one row per frame
     frames/000000.png    format "png": one lossless PNG per frame, named by frame index (not seq)
     frames.avi           format "mjpg": all frames in one Motion-JPEG AVI (lossy, ~10x smaller)
     rig.toml             sim:// takes only: the simulated rig (hal.calibration.Rig, anipose TOML)
@@ -14,7 +14,10 @@ directory::
 
 Row i of ``timestamps.csv`` belongs to frame i: ``seq`` is the source's sequence number (gaps
 mean frames the source lost), ``t_capture_ns`` its capture instant on the recording machine's
-CLOCK_MONOTONIC, integer ns. ``truth.npz`` holds the arrays ``t_s`` (N), ``camera`` (N),
+CLOCK_MONOTONIC, integer ns, and, when the recorder was synced to a host
+(``blobcap-edge record --sync udp://HOST:PORT``), ``t_host_ns`` the same instant on that host's
+clock. The manifest's ``timeline`` names the clock a replay places the take by: takes with the
+same timeline were recorded on one clock and play in step (`hal.camera.replay`). ``truth.npz`` holds the arrays ``t_s`` (N), ``camera`` (N),
 ``blob_centres_m`` (N×6×3), ``joints_m`` (N×12×3), ``visible_px`` (N×6), ``own_px`` (N×6) and
 ``centroid_px`` (N×6×2), as `hal.sim.truth.Truth` defines them.
 
@@ -34,6 +37,8 @@ The manifest ``take.toml``::
     camera_index = 0             # sim:// takes only: which camera of rig.toml this is
     truth = true                 # truth.npz present
     labels = true                # labels/ present
+    timeline = "monotonic:35f6..."   # the recorded times' clock: this PC's CLOCK_MONOTONIC
+                                 # (hal.clock.clock_id), or "host:..." with a t_host_ns column
 
 Crash safety: each frame's image (and label image) is written, then its timestamp row, and the
 CSV is flushed after every row, so a row always has its image. The manifest and ``truth.npz``
@@ -64,6 +69,7 @@ import hal
 from hal import tomlw
 from hal.calibration import Rig
 from hal.camera._convert import as_bgr
+from hal.clock import clock_id
 from hal.errors import ConfigError, DeviceError, EndOfStream
 from hal.sim.truth import Truth
 
@@ -114,6 +120,7 @@ class TakeInfo:
     camera_index: int | None = None
     truth: bool = False
     labels: bool = False
+    timeline: str = ""
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
@@ -134,6 +141,8 @@ class TakeInfo:
             data["camera_index"] = int(self.camera_index)
         data["truth"] = bool(self.truth)
         data["labels"] = bool(self.labels)
+        if self.timeline:
+            data["timeline"] = self.timeline
         return data
 
     @classmethod
@@ -149,7 +158,7 @@ class TakeInfo:
                        closed=bool(data["closed"]), ended=str(data.get("ended", "")),
                        created=str(data.get("created", "")), blobcap=str(data.get("blobcap", "")),
                        camera_index=None if index is None else int(index), truth=bool(data.get("truth", False)),
-                       labels=bool(data.get("labels", False)))
+                       labels=bool(data.get("labels", False)), timeline=str(data.get("timeline", "")))
         except KeyError as exc:
             raise ConfigError(f"take {source}: {MANIFEST} has no {exc.args[0]!r} key") from None
         except (TypeError, ValueError) as exc:
@@ -193,12 +202,15 @@ class TakeWriter:
 
     Use as a context manager: leaving the block closes the take (also on Ctrl-C or an error), so
     what was written is a valid take. `rig` and `camera_index` come from a sim:// camera; ground
-    truth is taken from ``frame.meta["truth"]`` when the first frame has it.
+    truth is taken from ``frame.meta["truth"]`` when the first frame has it. host_time: maps a
+    capture instant onto a host's clock (the recorder's clock sync, `hal.clocksync.SyncClient`)
+    for the ``t_host_ns`` column, with `host_timeline` naming that clock; None: this PC's clock only.
     """
 
     def __init__(self, out: str | Path, *, camera_url: str, fps: float, size: tuple[int, int] = (0, 0),
                  lossless: bool = True, rig: Rig | None = None, camera_index: int | None = None,
-                 force: bool = False, flush_every: int = 30) -> None:
+                 force: bool = False, flush_every: int = 30, host_time: Callable[[int], int] | None = None,
+                 host_timeline: str = "") -> None:
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, not {flush_every}")
         self.path = Path(out)
@@ -210,6 +222,8 @@ class TakeWriter:
         self.flush_every = flush_every
         self.frames = 0
         self.closed = False
+        self.host_time = host_time
+        self.timeline = host_timeline if host_time is not None else f"monotonic:{clock_id():016x}"
         self._created = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
         self._truth: list[dict[str, Any]] | None = None  # None: this take has no ground truth
         self._labels = False
@@ -222,7 +236,7 @@ class TakeWriter:
             if rig is not None:
                 rig.dump(self.path / RIG)
             self._csv = open(self.path / TIMESTAMPS, "w", encoding="ascii", newline="")
-            self._csv.write("seq,t_capture_ns\n")
+            self._csv.write("seq,t_capture_ns,t_host_ns\n" if host_time is not None else "seq,t_capture_ns\n")
             self._csv.flush()
             self._write_manifest(ended="")
         except OSError as exc:
@@ -239,7 +253,8 @@ class TakeWriter:
     def info(self) -> TakeInfo:
         return TakeInfo(camera=self.camera_url, size=self.size, fps=self.fps, frames=self.frames, format=self.format,
                         closed=self.closed, ended=self._ended, created=self._created,
-                        camera_index=self.camera_index, truth=self._truth is not None, labels=self._labels)
+                        camera_index=self.camera_index, truth=self._truth is not None, labels=self._labels,
+                        timeline=self.timeline)
 
     def write(self, frame: Any) -> None:
         """Append one `hal.camera.Frame` (image, seq, t_capture_ns, meta)."""
@@ -281,7 +296,8 @@ class TakeWriter:
                     _atomic_write(self.path / LABELS_DIR / frame_name(index),
                                   _encode_png(labels, f"take {self.path}"))
         # The row last: a row in the CSV promises that the frame's files are complete.
-        self._csv.write(f"{int(frame.seq)},{int(frame.t_capture_ns)}\n")
+        host = f",{int(self.host_time(int(frame.t_capture_ns)))}" if self.host_time is not None else ""
+        self._csv.write(f"{int(frame.seq)},{int(frame.t_capture_ns)}{host}\n")
         self._csv.flush()
         self.frames += 1
         if self.frames % self.flush_every == 0:
@@ -348,19 +364,21 @@ class TakeWriter:
 
 def record(camera: Any, out: str | Path, frames: int | None = None, *, lossless: bool = True,
            force: bool = False, stop: threading.Event | None = None,
-           progress: Callable[[int, int | None], None] | None = None, flush_every: int = 30) -> TakeInfo:
+           progress: Callable[[int, int | None], None] | None = None, flush_every: int = 30,
+           host_time: Callable[[int], int] | None = None, host_timeline: str = "") -> TakeInfo:
     """Record `frames` frames (None: until the source ends or `stop` is set) from an open camera.
 
     The camera stays open (the caller owns it). `progress(done, total)` is called after each
     frame. A sim:// camera's ``rig``, ``camera_index`` and per-frame ground truth are kept. Ctrl-C
     (KeyboardInterrupt) closes the take before propagating, so it stays valid. Returns the
     manifest; its ``ended`` says why recording stopped ("frames", "stopped", "end of stream").
+    host_time, host_timeline: see `TakeWriter` (a recorder synced to a host).
     """
     if frames is not None and frames < 0:
         raise ValueError(f"frames must be >= 0, not {frames}")
     writer = TakeWriter(out, camera_url=camera.url, fps=camera.fps, size=camera.size, lossless=lossless,
                         rig=getattr(camera, "rig", None), camera_index=getattr(camera, "camera_index", None),
-                        force=force, flush_every=flush_every)
+                        force=force, flush_every=flush_every, host_time=host_time, host_timeline=host_timeline)
     ended = "frames"
     with writer:
         while frames is None or writer.frames < frames:
@@ -379,7 +397,7 @@ def record(camera: Any, out: str | Path, frames: int | None = None, *, lossless:
     return writer.info
 
 
-def _read_timestamps(path: Path, source: str) -> tuple[np.ndarray, np.ndarray]:
+def _read_timestamps(path: Path, source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     try:
         with open(path, encoding="ascii", newline="") as f:
             rows = list(csv.reader(f))
@@ -387,26 +405,33 @@ def _read_timestamps(path: Path, source: str) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError(f"take {source}: no {TIMESTAMPS}; it is not a complete take") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"take {source}: cannot read {TIMESTAMPS} ({exc})") from exc
-    if not rows or [c.strip() for c in rows[0]] != ["seq", "t_capture_ns"]:
-        raise ConfigError(f"take {source}: {TIMESTAMPS} does not start with the header seq,t_capture_ns")
-    seqs, stamps = [], []
+    header = [c.strip() for c in rows[0]] if rows else []
+    if header not in (["seq", "t_capture_ns"], ["seq", "t_capture_ns", "t_host_ns"]):
+        raise ConfigError(f"take {source}: {TIMESTAMPS} does not start with the header seq,t_capture_ns "
+                          f"(or seq,t_capture_ns,t_host_ns)")
+    width = len(header)
+    values: list[tuple[int, ...]] = []
     for n, row in enumerate(rows[1:], start=2):
         try:
-            seq, t_ns = (int(c) for c in row)
+            numbers = tuple(int(c) for c in row)
+            if len(numbers) != width:
+                raise ValueError
         except ValueError:
             if n == len(rows):  # a torn last row: the recorder died while writing it
                 logger.warning("take %s: ignoring the torn last row of %s", source, TIMESTAMPS)
                 break
-            raise ConfigError(f"take {source}: {TIMESTAMPS} line {n} is not two integers: {','.join(row)!r}") from None
-        seqs.append(seq)
-        stamps.append(t_ns)
-    return np.asarray(seqs, dtype=np.int64), np.asarray(stamps, dtype=np.int64)
+            raise ConfigError(f"take {source}: {TIMESTAMPS} line {n} is not {width} integers: {','.join(row)!r}") from None
+        values.append(numbers)
+    table = np.asarray(values, dtype=np.int64).reshape(-1, width)
+    return table[:, 0].copy(), table[:, 1].copy(), table[:, 2].copy() if width == 3 else None
 
 
 class Take:
     """A take directory opened for reading.
 
-    seq, t_capture_ns: N int64 each, as recorded. rig: the sim rig or None. len(take) = N frames.
+    seq, t_capture_ns: N int64 each, as recorded; t_host_ns: N int64 on the synced host's clock, or
+    None. rig: the sim rig or None. len(take) = N frames. timeline and recorded_ns: the clock a
+    replay places the take by and the frames' instants on it.
     Raises ConfigError naming the file when the take is missing or malformed.
     """
 
@@ -421,7 +446,7 @@ class Take:
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"take {source}: cannot read {MANIFEST} ({exc})") from exc
         self.info = TakeInfo.from_dict(data, source)
-        self.seq, self.t_capture_ns = _read_timestamps(self.path / TIMESTAMPS, source)
+        self.seq, self.t_capture_ns, self.t_host_ns = _read_timestamps(self.path / TIMESTAMPS, source)
         if not self.info.closed:
             logger.warning("take %s was not closed (still recording, or the recorder crashed); "
                            "reading the %d frames it has", source, len(self.seq))
@@ -443,6 +468,17 @@ class Take:
     @property
     def fps(self) -> float:
         return self.info.fps
+
+    @property
+    def timeline(self) -> str:
+        """The clock `recorded_ns` is on; takes of older blobcap versions name no clock and are
+        taken to share one (recorded together on one PC, the common case)."""
+        return self.info.timeline or "monotonic:unknown"
+
+    @property
+    def recorded_ns(self) -> np.ndarray:
+        """Each frame's instant on `timeline`: the host's clock when synced, else this PC's."""
+        return self.t_host_ns if self.t_host_ns is not None else self.t_capture_ns
 
     @property
     def size(self) -> tuple[int, int]:

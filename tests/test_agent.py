@@ -54,13 +54,18 @@ def perception(models, cfg: EdgeConfig, size=(640, 480)):
     return prepare_perception(*models, cfg, size)
 
 
-def drain(receiver, n: int | None = None, timeout_s: float = 0.2) -> list[wire.BlobPacket]:
+def drain(receiver, n: int | None = None, timeout_s: float = 0.2, ends: list | None = None) -> list[wire.BlobPacket]:
+    """The blob packets waiting (the end-of-stream messages go to `ends`)."""
     packets = []
     while n is None or len(packets) < n:
         got = receiver.recv(timeout_s)
         if got is None:
             break
-        packets.append(wire.decode(got[0]))
+        message = wire.decode_message(got[0])
+        if isinstance(message, wire.BlobPacket):
+            packets.append(message)
+        elif ends is not None:
+            ends.append(message)
     return packets
 
 
@@ -314,3 +319,40 @@ def test_a_background_of_another_size_is_refused(models):
     text = str(exc.value)
     assert "\n" not in text and "/models/cam0-bg.npz" in text and "640×480" in text and "1280×720" in text
     assert f"blobcap-edge background capture --camera '{CAMERA}'" in text
+
+
+def test_the_run_ends_with_an_end_of_stream_the_host_can_act_on(models):
+    clock = FakeClock(T0_NS)
+    cfg = config(host="mem://agent-eos")
+    ends: list = []
+    with open_sender(cfg.host) as sender, open_receiver(cfg.host) as receiver:
+        agent.run(lambda: open_camera(f"{CAMERA}&rate=realtime", clock=clock), sender, perception(models, cfg), cfg,
+                  clock=clock, frames=5)
+        packets = drain(receiver, ends=ends)
+    assert len(packets) == 5 and len(ends) == 3
+    assert len(set(ends)) == 1                      # three copies of one message
+    end = ends[0]
+    assert isinstance(end, wire.EndOfStream) and end.reason == wire.EndReason.FRAMES
+    assert (end.camera_id, end.counter, end.frames) == (7, 5, 5)
+    assert (end.last_seq, end.t_last_capture_ns) == (packets[-1].seq, packets[-1].t_capture_ns)
+
+
+def test_a_source_that_is_not_real_time_is_processed_frame_by_frame(models, tmp_path):
+    """replay://...?rate=max is not a camera: nothing is gained by dropping, so every frame of the
+    take is processed once, in order, however slow the processing, and the run ends with the take."""
+    from hal import take as takes
+
+    with open_camera(f"{CAMERA}&rate=max") as cam:
+        takes.record(cam, tmp_path / "take", 15)
+    clock = SystemClock()
+    cfg = config(host="mem://agent-every-frame")
+    ends: list = []
+    with open_sender(cfg.host) as sender, open_receiver(cfg.host) as receiver:
+        stats = agent.run(lambda: open_camera(f"replay://{tmp_path / 'take'}?rate=max", clock=clock),
+                          SlowSender(sender, 0.02), perception(models, cfg), cfg, clock=clock)
+        packets = drain(receiver, ends=ends)
+    assert stats.ended == "camera ended" and stats.drops == 0
+    assert [p.seq for p in packets] == list(range(15))
+    recorded = takes.Take(tmp_path / "take").t_capture_ns.tolist()
+    assert [p.t_capture_ns for p in packets] == recorded          # the recorded instants
+    assert ends and ends[0].reason == wire.EndReason.SOURCE_ENDED and ends[0].frames == 15

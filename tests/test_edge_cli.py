@@ -9,6 +9,7 @@ its real UDP datagrams on loopback.
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
@@ -25,7 +26,7 @@ from conftest import REPO
 from edge.cli import app
 from edge.colour import load_colours
 from hal import wire
-from hal.link import open_receiver
+from host.receiver import Receiver
 
 runner = CliRunner()
 CAMERA = "sim://?camera=0&motion=exercise"
@@ -57,22 +58,43 @@ def models(tmp_path_factory) -> tuple[Path, Path]:
     return d / "bg.npz", d / "colours.toml"
 
 
+class _Tap:
+    """Every datagram a host receiver gets, raw, with its arrival time."""
+
+    def __init__(self) -> None:
+        self.items: queue.Queue = queue.Queue()
+
+    def datagram(self, data: bytes, t_received_ns: int, source: str) -> None:
+        self.items.put((data, t_received_ns))
+
+    def tick(self, now_ns: int) -> None:
+        pass
+
+
 @pytest.fixture
 def receiver():
-    with open_receiver("udp://127.0.0.1:0") as rx:
+    """A host receiver (it answers the agent's clock sync) whose raw datagrams the test reads."""
+    tap = _Tap()
+    with Receiver.open("udp://127.0.0.1:0", range(8)) as rx:
+        rx.tap = tap
+        rx.start()
         yield rx
 
 
 def receive(rx, n: int, proc: subprocess.Popen, timeout_s: float = 60) -> list[tuple[wire.BlobPacket, int]]:
-    """n decoded packets with their arrival times, failing early if the agent died."""
+    """n decoded blob packets with their arrival times, failing early if the agent died."""
     got = []
     deadline = time.monotonic() + timeout_s
     while len(got) < n and time.monotonic() < deadline:
-        item = rx.recv(0.2)
-        if item is not None:
-            got.append((wire.decode(item[0]), item[1]))
-        elif proc.poll() is not None and rx.recv(0.0) is None:
-            break
+        try:
+            data, t_ns = rx.tap.items.get(timeout=0.2)
+        except queue.Empty:
+            if proc.poll() is not None and rx.tap.items.empty():
+                break
+            continue
+        message = wire.decode_message(data)
+        if isinstance(message, wire.BlobPacket):
+            got.append((message, t_ns))
     if len(got) < n:
         proc.kill()
         _, err = proc.communicate()

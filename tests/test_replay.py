@@ -43,10 +43,10 @@ def test_a_lossless_take_replays_bit_exact_with_seq_timestamps_and_truth(sim_tak
         assert np.array_equal(got.image, want.image)
         assert got.seq == want.seq
         assert got.meta["t_recorded_ns"] == want.t_capture_ns
-        # On the current clock, offsets from the first frame kept exactly.
-        assert got.t_capture_ns - frames[0].t_capture_ns == want.t_capture_ns - sent[0].t_capture_ns
+        # rate=max: every frame at its recorded instant (offline processing groups by them).
+        assert got.t_capture_ns == want.t_capture_ns
         assert truth_equal(got.meta["truth"], want.meta["truth"])
-    assert frames[0].t_capture_ns == 77_000_000_000  # the first frame is "now"
+    assert clock.now_ns() == 77_000_000_000 and not cam.paced   # never slept
     cam.close()
 
 
@@ -91,14 +91,25 @@ def test_realtime_paces_by_the_recorded_timestamps(sim_take):
         cam.read()
 
 
-def test_realtime_does_not_sleep_when_behind(sim_take):
-    path, _ = sim_take
+def test_realtime_skips_the_frames_whose_instant_passed_and_says_they_were_lost(sim_take):
+    path, sent = sim_take
     clock = FakeClock(0)
     cam = open_camera(f"replay://{path}", clock=clock)
-    cam.read()
-    clock.advance(10_000_000_000)  # the consumer was busy for 10 s
+    first = cam.read()
+    period = round(1e9 / 30)
+    clock.advance(3 * period + period // 2)   # the consumer was busy for 3.5 periods
     frame = cam.read()
-    assert clock.now_ns() == 10_000_000_000 and frame.t_capture_ns < clock.now_ns()
+    # Frames 1 and 2 (seq 1, 2) are more than a period past: skipped undecoded; the next (seq 4),
+    # half a period past, is delivered at once, stamped with its own instant.
+    assert frame.seq == 4 and frame.meta["lost"] == 2 and cam.skipped == 2
+    assert frame.t_capture_ns == first.t_capture_ns + sent[3].t_capture_ns - sent[0].t_capture_ns
+    assert clock.now_ns() - frame.t_capture_ns == period // 2
+    frame = cam.read()                        # the next one is in the future: slept for
+    assert frame.seq == 5 and "lost" not in frame.meta and clock.now_ns() == frame.t_capture_ns
+    clock.advance(10_000_000_000)             # and far behind: the rest has passed, the take is over
+    with pytest.raises(EndOfStream):
+        cam.read()
+    assert cam.skipped == 3
 
 
 def test_end_of_stream_names_the_url(sim_take):
@@ -224,3 +235,101 @@ def test_discover_lists_the_takes_in_the_working_directory(sim_take, monkeypatch
     assert open_camera(found[0][0]).read().seq == 0
     monkeypatch.chdir(path)
     assert [url for url, _ in ReplayCamera.discover()] == ["replay://."]
+
+
+class SharedTimeline:
+    """A host's timeline as a SyncClient gives it: this PC's clock is `offset_ns` behind the host's,
+    and the host has placed recorded instant `rec_ns` at host instant `host_ns`."""
+
+    shared = True
+
+    def __init__(self, offset_ns: int, rec_ns: int, host_ns: int) -> None:
+        self.offset_ns, self.rec_ns, self.host_ns = offset_ns, rec_ns, host_ns
+        self.asked = []
+
+    def to_local(self, t_host_ns):
+        return t_host_ns - self.offset_ns
+
+    def to_host(self, t_local_ns):
+        return t_local_ns + self.offset_ns
+
+    def anchor(self, domain, first_ns, stop=None):
+        from hal.clock import Anchor
+
+        self.asked.append((domain, first_ns))
+        return Anchor(self.rec_ns, self.host_ns)
+
+
+def test_realtime_plays_on_the_hosts_timeline_mapped_onto_this_clock(sim_take):
+    path, sent = sim_take
+    take = takes.Take(path)
+    assert take.timeline.startswith("monotonic:") and take.t_host_ns is None
+    clock = FakeClock(1_000)
+    shared = SharedTimeline(offset_ns=7 * 3_600_000_000_000, rec_ns=int(take.t_capture_ns[0]) - 40_000_000,
+                            host_ns=9 * 3_600_000_000_000)
+    cam = open_camera(f"replay://{path}", clock=clock, timeline=shared)
+    frames = read_all(cam)
+    assert shared.asked == [(take.timeline, int(take.t_capture_ns[0]))]
+    for got, want in zip(frames, sent):
+        host_instant = shared.host_ns + want.t_capture_ns - shared.rec_ns
+        assert got.t_capture_ns == host_instant - shared.offset_ns   # on this PC's clock
+
+
+def test_folders_and_videos_play_on_the_index_timeline(tmp_path):
+    write_png_folder(tmp_path / "imgs", n=3)
+    shared = SharedTimeline(offset_ns=-5_000, rec_ns=0, host_ns=2_000_000_000)
+    cam = open_camera(f"replay://{tmp_path / 'imgs'}?fps=10", clock=FakeClock(0), timeline=shared)
+    frames = read_all(cam)
+    assert shared.asked == [("index", 0)]
+    assert [f.t_capture_ns for f in frames] == [2_000_005_000, 2_100_005_000, 2_200_005_000]
+
+
+def test_a_take_recorded_in_sync_with_a_host_replays_by_the_hosts_clock(tmp_path):
+    src = FakeSimCamera()
+    takes.record(src, tmp_path / "t", 4, host_time=lambda t: t + 1_000_000_000_000, host_timeline="host:00ff")
+    take = takes.Take(tmp_path / "t")
+    assert take.timeline == "host:00ff"
+    assert (take.t_host_ns - take.t_capture_ns).tolist() == [1_000_000_000_000] * 4
+    assert (tmp_path / "t" / "timestamps.csv").read_text().splitlines()[0] == "seq,t_capture_ns,t_host_ns"
+    frames = read_all(open_camera(f"replay://{tmp_path / 't'}?rate=max"))
+    assert [f.t_capture_ns for f in frames] == take.t_host_ns.tolist()   # the timeline's instants
+
+
+def test_a_replay_waiting_for_the_host_is_ended_by_close(sim_take):
+    import threading
+
+    from hal.errors import DeviceError
+
+    class Waiting:
+        shared = True
+
+        def __init__(self):
+            self.waiting = threading.Event()
+
+        def to_local(self, t):
+            return t
+
+        def to_host(self, t):
+            return t
+
+        def anchor(self, domain, first_ns, stop=None):
+            self.waiting.set()
+            stop.wait()
+            return None
+
+    timeline = Waiting()
+    cam = open_camera(f"replay://{sim_take[0]}", timeline=timeline)
+    errors = []
+
+    def reader():
+        try:
+            cam.read()
+        except DeviceError as exc:
+            errors.append(str(exc))
+
+    t = threading.Thread(target=reader)
+    t.start()
+    assert timeline.waiting.wait(10)
+    cam.close()
+    t.join(10)
+    assert errors and "waiting for the host's replay timeline" in errors[0]

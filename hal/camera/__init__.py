@@ -22,7 +22,9 @@ scheme is used.
 
 `read()` blocks until the next frame, stamps ``t_capture_ns`` on CLOCK_MONOTONIC once (at exposure
 where the device tells, else at arrival), and raises `DeviceError`/`DeviceTimeout` when the device
-fails, `EndOfStream` when a finite source ends.
+fails, `EndOfStream` when a finite source ends. A camera's ``paced`` attribute (default true) says
+whether it delivers in real time; a source that does not (``rate=max``) may be read without
+dropping anything.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from hal.clock import Clock, SystemClock
+from hal.clock import Clock, SystemClock, Timeline
 from hal.errors import BadURL
 from hal.url import DeviceURL, Scheme, parse, split
 
@@ -150,10 +152,19 @@ def parse_camera_url(url: str) -> DeviceURL:
     return parse(url, {scheme: _backend(scheme).SCHEME}, kind="camera")
 
 
-def open_camera(url: str, *, clock: Clock | None = None) -> Camera:
-    """Open the camera `url` names. Raises BadURL, DeviceNotFound, BackendUnavailable, NotSupported."""
+def open_camera(url: str, *, clock: Clock | None = None, timeline: Timeline | None = None) -> Camera:
+    """Open the camera `url` names. Raises BadURL, DeviceNotFound, BackendUnavailable, NotSupported.
+
+    timeline: for backends whose frame instants the rig sets rather than the device (``sim://``
+    with a shared start, ``replay://``; they declare ``TIMELINE = True``): the edge's
+    `hal.clocksync.SyncClient`, which maps the host's instants onto this PC's clock. Default:
+    `hal.clock.LocalTimeline`, this PC alone. Real cameras stamp their own instants and ignore it.
+    """
     parsed = parse_camera_url(url)
-    return _backend(parsed.scheme).open(parsed, clock or SystemClock())
+    backend = _backend(parsed.scheme)
+    if timeline is not None and getattr(backend, "TIMELINE", False):
+        return backend.open(parsed, clock or SystemClock(), timeline=timeline)
+    return backend.open(parsed, clock or SystemClock())
 
 
 def discover() -> list[tuple[str, str]]:

@@ -7,13 +7,20 @@
     sim://?motion=/data/14_14.bvh&seed=3&noise=4&flicker=0.05
     sim://?performer=off                       the empty room, for background models
     sim://?t0_ns=123456789000&rate=max         a shared start instant; no pacing (tests)
+    sim://?camera=1&phase=0.4                  a free-running camera, 0.4 of a period late
+    sim://?camera=2&phase=random&seed=3        a random phase, fixed by seed and camera
 
 The options are declared once, in `hal.sim.world.SIM_SCHEME` (``blobcap-edge devices list``
 prints examples; a bad option raises BadURL naming it).
 
-Timing. Frame ``seq`` shows scene time ``seq / fps`` and is captured at ``t0_ns + seq / fps``
-(CLOCK_MONOTONIC; ``t0_ns`` defaults to the instant the camera is opened), so processes given
-the same ``t0_ns`` agree on every instant. With ``rate=realtime`` `read()` picks the next frame
+Timing. Frame ``seq`` is captured at ``t0_ns + (seq + phase) / fps`` and shows the scene at that
+instant, scene time ``(seq + phase) / fps`` (``phase`` 0 unless given: triggered cameras; a
+fraction of the period for a free-running one). ``t0_ns`` defaults to the instant the camera is
+opened, on this PC's CLOCK_MONOTONIC. Given, it is on the host's clock when the camera has an
+edge's `hal.clocksync.SyncClient` for timeline, and each instant is mapped onto this PC's clock
+through the clock sync, so edges on other PCs (other clocks) still show the same instant of the
+performance; without a host it is this PC's clock. Processes given the same ``t0_ns`` agree on
+every instant. With ``rate=realtime`` `read()` picks the next frame
 whose instant has not passed (a late caller sees a gap in ``seq``, as when a real camera drops
 frames), renders it in the half frame period before its instant ("exposure"), sleeps on the
 injected clock until the instant and returns it stamped with that instant; latency measured downstream is then blobcap's, not the renderer's.
@@ -32,10 +39,11 @@ import threading
 
 from hal.calibration import Rig
 from hal.camera import CameraBase, Frame
-from hal.clock import Clock, SystemClock
+from hal.clock import Clock, LocalTimeline, SystemClock, Timeline
 from hal.errors import DeviceError
 from hal.sim.truth import Truth3D
-from hal.sim.world import SIM_SCHEME, SimConfig, World, bad_url, first_seq_at_or_after, frame_instant_ns
+from hal.sim.world import (SIM_SCHEME, SimConfig, World, bad_url, capture_phase, first_seq_at_or_after,
+                           frame_instant_ns)
 from hal.url import DeviceURL, build, parse
 
 logger = logging.getLogger(__name__)
@@ -48,9 +56,11 @@ class SimCamera(CameraBase):
     """One camera of a simulated `World`."""
 
     SCHEME = SIM_SCHEME
+    TIMELINE = True   # open_camera hands it the edge's timeline
 
     def __init__(self, world: World, camera: int = 0, *, rate: str = "realtime", t0_ns: int | None = None,
-                 clock: Clock | None = None, url: str = "") -> None:
+                 clock: Clock | None = None, url: str = "", phase: float = 0.0,
+                 timeline: Timeline | None = None) -> None:
         if rate not in ("realtime", "max"):
             raise ValueError(f"rate={rate!r} is not realtime or max")
         if not 0 <= camera < len(world.rig):
@@ -63,7 +73,15 @@ class SimCamera(CameraBase):
         self.renderer = world.renderer(self.camera)
         self.size = self.renderer.size
         self.fps = float(world.config.fps)
+        if not 0.0 <= phase < 1.0:
+            raise ValueError(f"phase={phase} is not in [0, 1)")
+        self.phase = float(phase)
+        self._phase_ns = round(self.phase * 1e9 / self.fps)
+        self.timeline = timeline or LocalTimeline(self.clock)
+        # A given start instant is the rig's (the host's clock, through the sync); an own one is ours.
+        self.shared = t0_ns is not None and bool(getattr(self.timeline, "shared", False))
         self.t0_ns = int(self.clock.now_ns() if t0_ns is None else t0_ns)
+        self.paced = rate == "realtime"
         self._next_seq = 0
         self._lead_ns = int(0.5e9 / self.fps)
         self._stop = threading.Event()
@@ -74,14 +92,16 @@ class SimCamera(CameraBase):
         self.delivered = 0
 
     @classmethod
-    def open(cls, url: DeviceURL, clock: Clock) -> "SimCamera":
+    def open(cls, url: DeviceURL, clock: Clock, timeline: Timeline | None = None) -> "SimCamera":
         config = SimConfig.from_url(url)
-        world = World(config)
         cam = url["camera"]
+        phase = capture_phase(url["phase"], config.seed, cam, url.text)
+        world = World(config)
         if cam >= len(world.rig):
             n = len(world.rig)
             raise bad_url(url.text, f"camera={cam} is not in the rig, which has {n} cameras (0–{n - 1})")
-        return cls(world, cam, rate=url["rate"], t0_ns=url["t0_ns"], clock=clock, url=url.text)
+        return cls(world, cam, rate=url["rate"], t0_ns=url["t0_ns"], clock=clock, url=url.text, phase=phase,
+                   timeline=timeline)
 
     @classmethod
     def from_url(cls, url: str, clock: Clock | None = None) -> "SimCamera":
@@ -100,13 +120,22 @@ class SimCamera(CameraBase):
 
     # -- reading ------------------------------------------------------------------------------
 
+    def shared_instant_ns(self, seq: int) -> int:
+        """Capture instant of frame `seq` on the shared clock (the host's when synced), ns."""
+        return frame_instant_ns(self.t0_ns, seq, self.fps) + self._phase_ns
+
     def instant_ns(self, seq: int) -> int:
-        """Capture instant of frame `seq` (CLOCK_MONOTONIC ns)."""
-        return frame_instant_ns(self.t0_ns, seq, self.fps)
+        """Capture instant of frame `seq` on this process's CLOCK_MONOTONIC, ns."""
+        t = self.shared_instant_ns(seq)
+        return self.timeline.to_local(t) if self.shared else t
+
+    def scene_time_s(self, seq: int) -> float:
+        """The performance's time in frame `seq`: its capture instant after t0, s."""
+        return (seq + self.phase) / self.fps
 
     def render(self, seq: int) -> Frame:
         """Frame `seq`, rendered now, without pacing (stamped with its capture instant)."""
-        t_s = self.world.scene_time_s(seq)
+        t_s = self.scene_time_s(seq)
         image, truth = self.renderer.render(self.world.solids(t_s), t_s, seq)
         return Frame(image=image, seq=seq, t_capture_ns=self.instant_ns(seq), meta={"truth": truth, "t_s": t_s})
 
@@ -115,7 +144,9 @@ class SimCamera(CameraBase):
             raise DeviceError(f"{self.url}: camera is closed")
         seq = self._next_seq
         if self.rate == "realtime":
-            seq = max(seq, first_seq_at_or_after(self.t0_ns, self.clock.now_ns(), self.fps))
+            now = self.clock.now_ns()
+            now_shared = self.timeline.to_host(now) if self.shared else now
+            seq = max(seq, first_seq_at_or_after(self.t0_ns + self._phase_ns, now_shared, self.fps))
             # Expose, then deliver: render in the half period before the instant, as a camera
             # integrates light before it hands the frame over. Rendering earlier would compete for
             # the CPU (and the GIL) with the caller's processing of the previous frame, and the

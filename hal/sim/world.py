@@ -24,10 +24,13 @@ in_place, bvh_up, bvh_unit  BVH conversion: remove travel (auto: when it exceeds
 performer                   off renders the empty room (for background models)
 seed, noise, flicker        sensor noise seed and sigma (DN), global flicker amplitude
 fps, rate, t0_ns            frame rate, pacing (realtime | max) and start instant (camera only)
+phase                       when in the frame period this camera captures (camera only): 0 for
+                            triggered cameras, a fraction or "random" for free-running ones
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,7 +64,10 @@ SIM_SCHEME = Scheme(
         "fps": Opt(float, 30.0, "frames per second", min=1.0, max=240.0),
         "rate": Opt(str, "realtime", "realtime paces like a camera; max renders as fast as it can",
                     choices=("realtime", "max")),
-        "t0_ns": Opt(int, None, "start instant, CLOCK_MONOTONIC ns; default: when opened", min=0),
+        "t0_ns": Opt(int, None, "start instant, CLOCK_MONOTONIC ns (the host's, when the edge syncs with one); "
+                                "default: when opened", min=0),
+        "phase": Opt(str, "0", "capture phase, a fraction of the frame period in [0, 1) (free-running cameras), "
+                               "or random (from seed and camera)"),
         "in_place": Opt(str, "auto", "BVH: remove horizontal travel", choices=("auto", "on", "off")),
         "bvh_up": Opt(str, "auto", "BVH file's up axis", choices=("auto", "x", "y", "z")),
         "bvh_unit": Opt(float, 0.0, "BVH metres per file unit; 0 = from the naming scheme", min=0.0, max=10.0),
@@ -230,3 +236,19 @@ def first_seq_at_or_after(t0_ns: int, now_ns: int, fps: float) -> int:
     while frame_instant_ns(t0_ns, seq, fps) < now_ns:
         seq += 1
     return seq
+
+
+def capture_phase(text: str, seed: int, camera: int, url: str = "") -> float:
+    """The ``phase`` option as a fraction of the frame period in [0, 1): a number, or "random",
+    which is drawn from `seed` and `camera` (the same in every process, different per camera)."""
+    if text.strip().lower() == "random":
+        digest = hashlib.blake2b(f"phase:{seed}:{camera}".encode(), digest_size=8).digest()
+        return int.from_bytes(digest, "little") / 2.0**64
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value < 1.0:
+        raise bad_url(url or f"sim://?phase={text}", f"phase={text!r} is not a fraction of the frame period in "
+                                                     f"[0, 1) or random")
+    return value
