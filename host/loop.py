@@ -3,7 +3,7 @@
 
     pipeline = Pipeline(rig, HostConfig())
     with Receiver.open("udp://0.0.0.0:5005", camera_ids_of(rig), clock=clock) as receiver:
-        stats = run(receiver, pipeline, clock=clock, frames=None, stop=stop, sinks=[on_pose])
+        stats = run(receiver, pipeline, clock=clock, stop=stop, sinks=[on_pose])
 
 `Pipeline.process` is the step: one `host.receiver.Group` in, one `PoseFrame` out (fusion by the
 configured estimator, the other estimators beside it on the same rays when asked, then the IK).
@@ -11,9 +11,10 @@ configured estimator, the other estimators beside it on the same rays when asked
 and hands each pose to the sinks. Sinks must not block (the renderer, console and robot relay
 take the latest pose through their own slots): fusion never waits on them.
 
-Every pose carries the stage timestamps of DESIGN.md §5, host CLOCK_MONOTONIC ns (on one machine
-the edges' clock too): capture (the group's instant), processed and sent (the latest among its
-packets: the slowest edge decides), received (its last packet's arrival), fused, solved.
+Every pose carries the stage timestamps of DESIGN.md §5, host CLOCK_MONOTONIC ns (the edges'
+stamps converted with their clock models): capture (the group's instant), processed and sent
+(the latest among its packets: the slowest edge decides), received (its last packet's arrival),
+fused, solved.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 from hal.calibration import Rig
 from hal.clock import Clock
 from hal.wire import BlobPacket
+from host.align import AlignConfig, align_group
 from host.body import BodyDims
 from host.fusion import METHODS, Fused3D, FusionConfig, FusionState, RigCache, fuse_methods, observations
 from host.ik import IKConfig, IKResult, solve
@@ -43,7 +45,8 @@ class HostConfig:
     compare: also run every other estimator on the same rays, for side-by-side figures.
     subsets: extra camera subsets to fuse beside the full rig (e.g. ((1, 2),) reproduces the
     paper's 5.2 comparison live). height_m: the subject's height, for the body's segment
-    lengths. ik: the IK's free parameters. receiver: grouping. stats_interval_s: the status line."""
+    lengths. ik: the IK's free parameters. receiver: grouping. align: moving each view to its
+    group's instant (free-running cameras, `host.align`). stats_interval_s: the status line."""
 
     fusion: FusionConfig = field(default_factory=lambda: FusionConfig(method="lsq"))
     compare: bool = True
@@ -51,6 +54,7 @@ class HostConfig:
     height_m: float = 1.75
     ik: IKConfig = field(default_factory=IKConfig)
     receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
     stats_interval_s: float = 5.0
 
     def __post_init__(self) -> None:
@@ -124,9 +128,12 @@ class Pipeline:
         self._methods = METHODS if config.compare else (config.fusion.method,)
         self._states: dict[str, FusionState] = {}
         self._subset_states: dict[tuple[int, ...], FusionState] = {}
+        self._history: dict[int, tuple[BlobPacket, int]] = {}
         self._index = 0
 
     def process(self, group: Group, now_ns: Callable[[], int]) -> PoseFrame:
+        captured = group
+        group, self._history = align_group(group, self._history, self.config.receiver.period_ns, self.config.align)
         obs = observations(self.cache, group)
         results = fuse_methods(self.cache, obs, self._states, self.config.fusion, self._methods)
         self._states = {m: st for m, (_, st) in results.items()}
@@ -149,10 +156,11 @@ class Pipeline:
         first = group.packets[group.cameras[0]]
         pose = PoseFrame(index=self._index, seq=first.seq, cameras=group.cameras, complete=group.complete,
                          fused=fused, alternatives=alternatives, ik=ik, t_capture_ns=group.t_ref_ns,
-                         t_processed_ns=max(p.t_processed_ns for p in packets),
-                         t_sent_ns=max(p.t_sent_ns for p in packets),
+                         t_processed_ns=max(group.t_processed_ns.values()) if group.t_processed_ns
+                         else max(p.t_processed_ns for p in packets),
+                         t_sent_ns=max(group.t_sent_ns.values()) if group.t_sent_ns else max(p.t_sent_ns for p in packets),
                          t_received_ns=max(group.t_received_ns.values()), t_fused_ns=t_fused, t_solved_ns=t_solved,
-                         packets=group.packets)
+                         packets=captured.packets)
         self._index += 1
         return pose
 
@@ -164,21 +172,32 @@ class LoopStats:
     sink_errors: int = 0
 
 
-def run(receiver, pipeline: Pipeline, *, clock: Clock, frames: int | None = None,
-        stop: threading.Event | None = None, until_ns: int | None = None,
+def run(receiver, pipeline: Pipeline, *, clock: Clock, poses: int | None = None, frames: int | None = None,
+        until_end: bool = False, stop: threading.Event | None = None, until_ns: int | None = None,
         sinks: Sequence[Callable[[PoseFrame], None]] = (), status: Callable[[], str] | None = None) -> LoopStats:
-    """Receive, group, fuse, solve; hand each pose to `sinks`. Ends after `frames` poses, at
-    `until_ns`, or when `stop` is set. A stats line is logged every `stats_interval_s`."""
+    """Receive, group, fuse, solve; hand each pose to `sinks`. Ends after `poses` poses; after
+    the first `frames` frames (the poses whose capture instant lies within `frames` frame periods
+    of the first pose's: a lost or split instant does not change where that is); once every
+    camera has sent its end of stream (`until_end`, its last groups processed first); at
+    `until_ns`; or when `stop` is set. A stats line is logged every `stats_interval_s`."""
     stats = LoopStats()
     stop = stop or threading.Event()
     interval_ns = round(pipeline.config.stats_interval_s * 1e9)
+    period_ns = pipeline.config.receiver.period_ns
     next_stats = clock.now_ns() + interval_ns
     latencies: list[int] = []
+    frames_end_ns: int | None = None
     while not stop.is_set():
         now = clock.now_ns()
         if until_ns is not None and now >= until_ns:
             break
         for group in receiver.next_groups(0.05):
+            if frames is not None:
+                if frames_end_ns is None:
+                    frames_end_ns = group.t_ref_ns + frames * period_ns - period_ns // 2
+                if group.t_ref_ns >= frames_end_ns:
+                    stop.set()
+                    break
             pose = pipeline.process(group, clock.now_ns)
             stats.poses += 1
             stats.groups_incomplete += not group.complete
@@ -189,9 +208,12 @@ def run(receiver, pipeline: Pipeline, *, clock: Clock, frames: int | None = None
                 except Exception:  # noqa: BLE001 - a broken display must not stop the capture
                     stats.sink_errors += 1
                     logger.exception("pose sink %r failed", sink)
-            if frames is not None and stats.poses >= frames:
+            if poses is not None and stats.poses >= poses:
                 stop.set()
                 break
+        if until_end and not stop.is_set() and receiver.all_ended():
+            logger.info("every camera's stream has ended")
+            break
         now = clock.now_ns()
         if now >= next_stats:
             next_stats = now + interval_ns
@@ -210,4 +232,17 @@ def run_summary(stats: LoopStats, latencies_ns: Sequence[int], rstats: ReceiverS
     return {"poses": stats.poses, "latency_ms": {"p50": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                                                  "p99": float(np.percentile(lat, 99))},
             "packets": {"received": sum(c.received for c in cams), "lost": sum(c.lost for c in cams),
-                        "malformed": rstats.malformed, "late": sum(c.late for c in cams)}}
+                        "malformed": rstats.malformed, "late": sum(c.late for c in cams),
+                        "bad_time": sum(c.bad_time for c in cams)},
+            "clock": clock_report(rstats)}
+
+
+def clock_report(rstats: ReceiverStats) -> dict[str, dict]:
+    """Per camera (by id, as a string for JSON): its clock sync as the host last heard it."""
+    out = {}
+    for c in rstats.cameras:
+        m = c.clock
+        out[str(c.camera_id)] = {"synced": m.synced, "offset_ns": int(c.offset_ns), "uncertainty_ns": int(m.uncertainty_ns),
+                                 "rtt_ns": int(m.rtt_ns), "drift_ppm": float(m.drift_ppm), "samples": int(m.samples),
+                                 "sync_requests": int(c.sync_requests), "ended": bool(c.ended)}
+    return out

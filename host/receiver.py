@@ -20,14 +20,24 @@ Grouping rule (DESIGN.md section 5, hal.md section 3.3):
   (`hal.clock.ClockModel`, from the edge's clock-sync requests, `hal.clocksync`) applied to
   ``t_capture_ns``. Until an edge has reported a model its clock is taken to be the host's (one
   machine); `Assembler.set_offset` fixes a constant offset instead (tests, old recordings).
-* A packet joins the open group whose reference time (the instant of the packet that opened it) is
-  nearest, if that is within half a frame period; otherwise it opens a new group. At most one
+* A packet joins the open group whose reference time is nearest, if that is within half a frame
+  period; otherwise it opens a new group. A group's reference time, the instant it is fused at,
+  lies on the frame grid of the *reference camera* (the lowest id alive): its newest frame's
+  capture time plus whole periods; the reference's own frames (and every frame before any
+  reference has reported) are their own instant. For triggered cameras that is every member's
+  capture time; free-running cameras, up to a period apart, are grouped one frame each around
+  the reference's instants, and fusion moves each view to that instant (`host.align`). At most one
   packet per camera per group: a second one keeps whichever is nearer the reference time and the
   other is counted as ``superseded``.
 * A group is emitted when every live camera has reported ("complete"); or, with
   ``emit_overtaken``, when every live camera missing from it has already sent a later frame, beyond
   the group's window, so nothing more can come for it ("overtaken"); or when its deadline passes
-  (default half a frame period after its first packet *arrived*, "deadline"). Groups are emitted
+  ("deadline"): each missing camera's frame for the group's instant is expected at that camera's
+  own frame grid (its newest frame plus whole periods, nearest the instant) plus its usual
+  latency (median of its recent packets), and the group waits for the latest of those plus
+  ``deadline_ns`` (default half a frame period). For triggered cameras that is half a period
+  after the first packet arrived; a free-running camera that captures later in the period is
+  waited for as much later as it captures, no longer. Groups are emitted
   in capture-time order: emitting a group first emits every older open group ("flushed"), and more
   than ``max_open`` open groups emit the oldest ("overflow").
 * A camera silent for more than ``dead_after_ns`` (1 s) is dead and not waited for: a dead camera
@@ -66,6 +76,7 @@ has sent that camera's packets before, else per source address.
 from __future__ import annotations
 
 import collections
+import itertools
 import logging
 import statistics
 import threading
@@ -97,7 +108,8 @@ class Group:
 
     index: emission number (0, 1, ...). t_ref_ns: the instant, host clock: the capture time of
     the packet that opened the group. packets, t_received_ns, t_capture_ns: by camera id, the
-    packet, its arrival time and its host-clock capture time. expected: the cameras alive when it
+    packet, its arrival time and its host-clock capture time. t_processed_ns, t_sent_ns: by
+    camera id, the packet's edge stage times on the host clock (its clock model applied). expected: the cameras alive when it
     was emitted. complete: every one of them is in it. reason: one of REASONS.
     t_first_received_ns: arrival of its first packet. t_emitted_ns: when it was emitted.
     """
@@ -112,6 +124,8 @@ class Group:
     reason: str
     t_first_received_ns: int
     t_emitted_ns: int
+    t_processed_ns: Mapping[int, int] = field(default_factory=lambda: MappingProxyType({}))
+    t_sent_ns: Mapping[int, int] = field(default_factory=lambda: MappingProxyType({}))
 
     @property
     def cameras(self) -> tuple[int, ...]:
@@ -260,6 +274,7 @@ class _Camera:
         self.window = window
         self.arrivals: collections.deque[int] = collections.deque(maxlen=1024)
         self.latencies: collections.deque[int] = collections.deque(maxlen=64)
+        self.latency_ns: int | None = None   # median of the last few: when its next frame is due
         self.warned_time = False
         self.counts = dict.fromkeys(("received", "lost", "reordered", "duplicates", "late", "superseded",
                                      "bad_time", "malformed", "restarts", "deaths", "edge_lost_frames",
@@ -312,7 +327,9 @@ class _Camera:
 class _Open:
     t_ref_ns: int
     t_first_received_ns: int
-    entries: dict[int, tuple[BlobPacket, int, int]] = field(default_factory=dict)  # cid -> (pkt, t_rx, t_cap)
+    t_first_capture_ns: int
+    entries: dict[int, tuple[BlobPacket, int, int, int, int]] = field(default_factory=dict)
+    # cid -> (packet, t_rx, t_cap, t_processed, t_sent), times on the host clock
 
 
 class Assembler:
@@ -474,6 +491,8 @@ class Assembler:
             logger.info("camera %d is back" if cam.last_seen_ns is not None else "camera %d is up", cam.id)
         cam.last_seen_ns = now
         cam.latencies.append(now - t_cap)
+        recent = sorted(itertools.islice(reversed(cam.latencies), 15))
+        cam.latency_ns = recent[len(recent) // 2]
         if cam.newest_capture_ns is None or packet.t_capture_ns > cam.newest_capture_ns:
             cam.newest_capture_ns = packet.t_capture_ns
         self._place(cam, packet, now, t_cap, out)
@@ -492,20 +511,45 @@ class Assembler:
                 cam.counts["superseded"] += 1
                 if abs(t_cap - best.t_ref_ns) >= abs(old[2] - best.t_ref_ns):
                     return
-            best.entries[cam.id] = (packet, now, t_cap)
+            best.entries[cam.id] = (packet, now, t_cap, *self._stages(cam, packet))
             return
         if len(self._open) >= self.max_open:
             out.extend(self._emit(1, now, "overflow"))
+        t_ref = self._grid_ns(cam, t_cap)
         # Late (checked after an overflow, which may have just emitted a later instant): its
         # instant, or an earlier one, was already emitted, so a group for it would run time back.
-        if self._last_emitted_ref is not None and 2 * (t_cap - self._last_emitted_ref) < self.period_ns:
+        if self._last_emitted_ref is not None and 2 * (t_ref - self._last_emitted_ref) < self.period_ns:
             cam.counts["late"] += 1
             return
-        g = _Open(t_cap, now, {cam.id: (packet, now, t_cap)})
+        g = _Open(t_ref, now, t_cap, {cam.id: (packet, now, t_cap, *self._stages(cam, packet))})
         k = 0
-        while k < len(self._open) and self._open[k].t_ref_ns < t_cap:
+        while k < len(self._open) and self._open[k].t_ref_ns < t_ref:
             k += 1
         self._open.insert(k, g)
+
+    def _grid_ns(self, cam: _Camera, t_cap: int) -> int:
+        """The instant a new group for a frame captured at `t_cap` is fused at: the nearest point of
+        the reference camera's frame grid (its newest frame ± whole periods), so that free-running
+        cameras, whose frames fall anywhere in the period, are grouped one frame each around the
+        same instants whatever order they arrive in; the reference's own frames, and any frame
+        before a reference has reported, are their own instant."""
+        ref = self.reference_camera()
+        if ref is None or ref == cam.id:
+            return t_cap
+        t_grid = self._cams[ref].newest_host_ns()
+        return t_grid + round((t_cap - t_grid) / self.period_ns) * self.period_ns
+
+    def reference_camera(self) -> int | None:
+        """The camera whose frames set the fusion instants: the lowest id alive and reporting."""
+        for c in self.camera_ids:
+            cam = self._cams[c]
+            if cam.alive and not cam.ended and cam.newest_capture_ns is not None:
+                return c
+        return None
+
+    @staticmethod
+    def _stages(cam: _Camera, packet: BlobPacket) -> tuple[int, int]:
+        return cam.clock.to_host(packet.t_processed_ns), cam.clock.to_host(packet.t_sent_ns)
 
     def note_malformed(self, source: str) -> None:
         """Count a datagram from `source` that did not decode: against the camera known to send
@@ -532,8 +576,21 @@ class Assembler:
 
     def next_deadline_ns(self) -> int | None:
         """The earliest time a poll could emit something without new packets (None: nothing open)."""
-        times = [g.t_first_received_ns + self.deadline_ns for g in self._open]
+        alive = self.alive()
+        times = [self._deadline_ns(g, [c for c in alive if c not in g.entries]) for g in self._open]
         return min(times) if times else None
+
+    def _deadline_ns(self, g: _Open, missing: Sequence[int]) -> int:
+        """When `g` stops waiting for its `missing` cameras (module docstring): the latest expected
+        arrival of their frames for its instant, plus `deadline_ns`."""
+        first_latency = g.t_first_received_ns - g.t_first_capture_ns
+        latest = g.t_first_received_ns
+        for c in missing:
+            cam = self._cams[c]
+            newest = cam.newest_host_ns()
+            due = g.t_ref_ns if newest is None else newest + round((g.t_ref_ns - newest) / self.period_ns) * self.period_ns
+            latest = max(latest, due + (cam.latency_ns if cam.latency_ns is not None else first_latency))
+        return latest + self.deadline_ns
 
     def alive(self) -> tuple[int, ...]:
         return tuple(c for c in self.camera_ids if self._cams[c].alive)
@@ -563,7 +620,7 @@ class Assembler:
         missing = [c for c in alive if c not in g.entries]
         if not missing:
             return "complete"
-        if now >= g.t_first_received_ns + self.deadline_ns:
+        if now >= self._deadline_ns(g, missing):
             return "deadline"
         if self.emit_overtaken:
             # Every missing camera's newest frame lies beyond the window: t >= t_ref + T/2.
@@ -593,7 +650,9 @@ class Assembler:
                              t_received_ns=MappingProxyType({c: e[1] for c, e in entries.items()}),
                              t_capture_ns=MappingProxyType({c: e[2] for c, e in entries.items()}),
                              expected=alive, complete=reason == "complete", reason=reason,
-                             t_first_received_ns=g.t_first_received_ns, t_emitted_ns=now))
+                             t_first_received_ns=g.t_first_received_ns, t_emitted_ns=now,
+                             t_processed_ns=MappingProxyType({c: e[3] for c, e in entries.items()}),
+                             t_sent_ns=MappingProxyType({c: e[4] for c, e in entries.items()})))
             self._emitted += 1
             self._views += len(entries)
             self._reasons[reason] += 1
@@ -946,6 +1005,11 @@ class Receiver:
     def set_offset(self, camera_id: int, offset_ns: int) -> None:
         with self._lock:
             self.assembler.set_offset(camera_id, offset_ns)
+
+    def all_ended(self) -> bool:
+        """Every camera's edge has sent its end of stream."""
+        with self._lock:
+            return self.assembler.all_ended()
 
     def stats(self) -> ReceiverStats:
         """A frozen snapshot (safe from any thread)."""

@@ -82,3 +82,40 @@ def packet_take(cameras: int, motion: str, frames: int) -> PacketTake:
                             expected=tuple(range(cameras)), complete=True, reason="complete",
                             t_first_received_ns=k * period_ns, t_emitted_ns=k * period_ns))
     return PacketTake(rig, groups, truth3d[0], truth3d[1])
+
+
+@functools.lru_cache(maxsize=None)
+def camera_packets(cameras: int, motion: str, frames: int, phase: str = "0", seed: int = 0
+                   ) -> tuple[tuple[tuple[BlobPacket, ...], ...], object]:
+    """Each camera's packets of a take whose cameras capture at their own ``phase`` (sim://'s
+    option: "0" triggered, "random" free-running), stamped with their capture instants (t0 = 0),
+    and the simulated world (for the truth at any instant)."""
+    per_camera, world = [], None
+    for c in range(cameras):
+        cam = SimCamera.from_url(_url(cameras, c, motion=motion, phase=phase, seed=seed))
+        perception, state, packets = _perception(cameras, c), None, []
+        for k in range(frames):
+            frame = cam.read()
+            blobs, state = extract_blobs(resize_to(frame.image, PROCESSING), perception, state)
+            t = frame.t_capture_ns
+            packets.append(BlobPacket(camera_id=c, seq=k, counter=k, t_capture_ns=t, t_processed_ns=t, t_sent_ns=t,
+                                      width=640, height=480, blobs=blobs))
+        per_camera.append(tuple(packets))
+        world = cam.world
+    return tuple(per_camera), world
+
+
+def grouped(per_camera, latency_ns: int = 4_000_000) -> list[Group]:
+    """The packets through a real Assembler, arriving `latency_ns` (+0.2 ms per camera id) after
+    their capture, in arrival order, with the deadlines polled as a live receiver would."""
+    from host.receiver import Assembler
+
+    asm = Assembler(range(len(per_camera)), round(1e9 / 30))
+    arrivals = sorted((p.t_capture_ns + latency_ns + 200_000 * p.camera_id, p.camera_id, p)
+                      for packets in per_camera for p in packets)
+    groups: list[Group] = []
+    for t, _, p in arrivals:
+        while (nd := asm.next_deadline_ns()) is not None and nd <= t:
+            groups += asm.poll(nd)
+        groups += asm.push(p, t)
+    return groups + asm.flush(arrivals[-1][0] + 1_000_000_000)

@@ -61,3 +61,36 @@ def test_five_views_halve_the_hand_spikes_of_cameras_1_and_2():
     for i in (1, 2):
         for stat in (lambda x: np.nanpercentile(x, 99), np.nanmax):
             assert stat(five[:, i]) <= 0.5 * stat(two[:, i]), (BLOB_NAMES[i], stat(five[:, i]), stat(two[:, i]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("motion", ["exercise", "kick"])
+def test_free_running_cameras_fused_at_one_instant_are_nearly_as_accurate_as_triggered_ones(motion):
+    """Random phases over the whole frame period: grouped around the reference camera's instants
+    and each view moved to the instant along its own track, the hands' median error stays within
+    1.3x of genlocked cameras (without the move it is up to 1.7x: test_align's figures)."""
+    from host.align import AlignConfig
+    from pipeline_scenes import camera_packets, grouped
+
+    def hand_medians(phase: str, align: bool = True) -> tuple[np.ndarray, list]:
+        per_camera, world = camera_packets(4, motion, 150, phase, seed=1)
+        groups = grouped(per_camera)
+        pipeline = Pipeline(take_rig(4), HostConfig(compare=False, align=AlignConfig(enabled=align)))
+        poses = [pipeline.process(g, lambda: 0) for g in groups]
+        truth, _ = world.truth_3d_at(np.array([p.t_capture_ns / 1e9 for p in poses]))
+        err = np.linalg.norm(np.array([p.blobs_m for p in poses]) - truth, axis=2) * 1000.0
+        return np.nanmedian(err[:, 1:3], axis=0), groups
+
+    triggered, _ = hand_medians("0")
+    free, groups = hand_medians("random")
+    unaligned, _ = hand_medians("random", align=False)
+    print(f"\n{motion}: hands median mm triggered {triggered}, free-running {free} (unaligned {unaligned})")
+    assert np.mean([len(g.packets) for g in groups]) > 3.9          # one frame of every camera per group
+    assert (free <= 1.3 * triggered).all(), (free, triggered)
+    assert free.mean() < unaligned.mean()
+
+
+def take_rig(cameras: int):
+    from hal.calibration import arc_rig
+
+    return arc_rig(cameras)

@@ -527,3 +527,143 @@ def test_receiver_lock_allows_stats_from_another_thread():
         rx.handle(encode(pkt(0, k)), T0 + k * P + LATENCY)
     th.join()
     assert not errors
+
+
+# -- clock sync, end of stream, replay timelines -------------------------------------------------------
+
+from hal import wire  # noqa: E402
+from hal.clock import ClockModel, SyncState  # noqa: E402
+
+HOUR = 3_600_000_000_000
+
+
+def sync_request(cam: int, model: ClockModel, *, epoch: int = 1, exchange: int = 0, t0: int = 0,
+                 domain: int = 0, first_ns: int = 0) -> wire.SyncRequest:
+    return wire.SyncRequest(cam, epoch, exchange, t0, model, domain, first_ns)
+
+
+def test_a_cameras_reported_clock_model_converts_its_capture_times_drift_included():
+    asm = Assembler(CAMS, P)
+    d = Driver(asm)
+    # Camera 1's PC: its clock is 3 h ahead of the host's and runs 80 ppm fast.
+    model = ClockModel(offset_ns=-3 * HOUR, t_ref_ns=T0 + 3 * HOUR, drift=-80e-6, uncertainty_ns=50_000,
+                       rtt_ns=90_000, samples=9, state=SyncState.DRIFT)
+    asm.sync_request(sync_request(1, model), T0 - P)
+    for k in range(60):
+        for c in CAMS:
+            host_t = pkt(c, k).t_capture_ns
+            p = pkt(c, k)
+            if c == 1:
+                p = dataclasses.replace(p, t_capture_ns=model.to_edge(host_t))
+            d.push(p, arrival(pkt(c, k)))
+    assert all(g.complete for g in d.groups) and len(d.groups) == 60
+    assert max(abs(g.t_capture_ns[1] - (T0 + k * P + PHASE[1])) for k, g in enumerate(d.groups)) <= 1
+    stats = asm.stats().camera(1)
+    assert stats.clock == model and stats.sync_requests == 1
+    assert stats.offset_ns == model.offset_at(model.to_edge(T0 + 59 * P + PHASE[1]))
+
+
+def test_a_request_without_a_model_changes_nothing_and_an_unknown_camera_is_still_answered():
+    asm = Assembler(CAMS, P)
+    asm.set_offset(2, 5)
+    assert asm.sync_request(sync_request(2, ClockModel()), T0) == (wire.TimelineState.NONE, None)
+    assert asm.clock(2).offset_ns == 5            # state NONE: the edge knows nothing yet
+    assert asm.sync_request(sync_request(99, ClockModel(offset_ns=1, state=1)), T0)[0] == wire.TimelineState.NONE
+
+
+def test_the_receiver_answers_sync_requests_on_its_link_at_once():
+    sent = []
+
+    class Link:
+        url = "test"
+
+        def send_to(self, data, source):
+            sent.append((data, source))
+            return True
+
+        def close(self):
+            pass
+
+    clock = FakeClock(T0)
+    receiver = Receiver(Link(), CAMS, clock=clock)
+    request = sync_request(0, ClockModel(), epoch=77, exchange=5, t0=123)
+    receiver.handle(wire.encode_message(request), T0 - 1_000, "10.0.0.2:4000")
+    (data, source), = sent
+    reply = wire.decode_message(data)
+    assert source == "10.0.0.2:4000"
+    assert isinstance(reply, wire.SyncReply)
+    assert (reply.epoch, reply.exchange, reply.t0_ns, reply.t1_ns, reply.t2_ns) == (77, 5, 123, T0 - 1_000, T0)
+    assert reply.host_clock_id == receiver.host_clock_id != 0
+    assert receiver.replies == 1 and receiver.stats().camera(0).sync_requests == 1
+
+
+def test_bad_time_names_the_likely_cause(caplog):
+    import logging
+
+    asm = Assembler(CAMS, P)
+    synced = ClockModel(state=SyncState.OFFSET, uncertainty_ns=10_000)
+    asm.sync_request(sync_request(1, synced), T0 - P)
+    with caplog.at_level(logging.WARNING):
+        p0 = pkt(0, 0, dt_ns=-5 * HOUR)                  # no clock sync from camera 0's edge
+        asm.push(p0, arrival(pkt(0, 0)))
+        p1 = pkt(1, 0, dt_ns=-3_000_000_000)             # synced, but 3 s behind: slower than real time
+        asm.push(p1, arrival(pkt(1, 0)))
+        asm.sync_request(sync_request(2, synced), T0)
+        p2 = pkt(2, 0, dt_ns=+4_000_000_000)             # synced, 4 s ahead: a replay at rate=max
+        asm.push(p2, arrival(pkt(2, 0)))
+    text = caplog.text
+    assert "no clock sync from its edge" in text
+    assert "fallen behind real time" in text and "slower than real time" in text
+    assert "ahead of the host clock although the clock is synced" in text and "rate=max" in text
+    assert [asm.stats().camera(c).bad_time for c in CAMS] == [1, 1, 1]
+
+
+def test_end_of_stream_stops_the_waiting_and_a_restarted_edge_is_used_again():
+    asm = Assembler(CAMS, P)
+    d = Driver(asm)
+    d.frames(range(3))
+    end = wire.EndOfStream(2, 1, 3, 2, 3, pkt(2, 2).t_capture_ns, wire.EndReason.SOURCE_ENDED)
+    d.until(arrival(pkt(2, 2)) + 1_000)
+    d.groups += asm.end_of_stream(end, d.clock.now_ns())
+    d.frames(range(3, 6), cams=(0, 1))
+    # Camera 2 ended: later groups are complete without it, at once, not after a deadline.
+    assert [g.reason for g in d.groups[3:]] == ["complete"] * 3 and d.groups[-1].expected == (0, 1)
+    assert asm.stats().camera(2).ended and not asm.all_ended() and asm.stats().camera(2).deaths == 0
+    d.push(pkt(2, 6, counter=0))                                  # a new edge process on camera 2
+    assert not asm.stats().camera(2).ended
+    for cam in (0, 1, 2):
+        asm.end_of_stream(dataclasses.replace(end, camera_id=cam), d.clock.now_ns())
+    assert asm.all_ended()
+
+
+def _ask(asm, cam, first_ns, now, domain=11, epoch=None):
+    return asm.sync_request(sync_request(cam, ClockModel(), epoch=epoch or cam + 1, domain=domain, first_ns=first_ns),
+                            now)
+
+
+def test_a_replay_timeline_starts_once_every_camera_asked_at_the_earliest_first_frame():
+    asm = Assembler(CAMS, P, timeline_gather_ns=3_000_000_000, timeline_lead_ns=500_000_000)
+    assert _ask(asm, 1, 5_300_000_000, T0) == (wire.TimelineState.PENDING, None)
+    assert _ask(asm, 0, 5_000_000_000, T0 + 400_000_000)[0] == wire.TimelineState.PENDING
+    state, anchor = _ask(asm, 2, 5_100_000_000, T0 + 900_000_000)      # the last camera asks: it starts
+    assert state == wire.TimelineState.SET
+    assert anchor.rec_ns == 5_000_000_000 and anchor.host_ns == T0 + 900_000_000 + 500_000_000
+    assert _ask(asm, 1, 5_300_000_000, T0 + 1_000_000_000) == (state, anchor)   # the same for everyone
+
+
+def test_a_replay_timeline_starts_after_the_gather_time_without_the_missing_camera_who_joins_later():
+    asm = Assembler(CAMS, P, timeline_gather_ns=2_000_000_000, timeline_lead_ns=0)
+    assert _ask(asm, 0, 0, T0)[0] == wire.TimelineState.PENDING
+    state, anchor = _ask(asm, 0, 0, T0 + 2_000_000_000)
+    assert state == wire.TimelineState.SET and anchor.host_ns == T0 + 2_000_000_000
+    asm.push(pkt(0, 0, dt_ns=2_000_000_000), T0 + 2_010_000_000)       # camera 0 plays
+    assert _ask(asm, 2, 0, T0 + 2_500_000_000) == (state, anchor)       # camera 2 joins the running timeline
+
+
+def test_a_new_replay_session_gets_a_new_timeline_once_the_old_one_has_ended():
+    asm = Assembler(CAMS, P, timeline_gather_ns=0, timeline_lead_ns=0)
+    _, first = _ask(asm, 0, 0, T0)
+    asm.push(pkt(0, 0), arrival(pkt(0, 0)))
+    asm.end_of_stream(wire.EndOfStream(0, 1, 1, 0, 1, 0, wire.EndReason.SOURCE_ENDED), T0 + 10 * P)
+    _, second = _ask(asm, 0, 0, T0 + 60 * P, epoch=9)                   # the take replayed again
+    assert second.host_ns == T0 + 60 * P != first.host_ns
