@@ -253,6 +253,9 @@ class SyncClient:
         self._timeline_request: tuple[int, int] | None = None   # (domain id, first_ns) asked for
         self._anchor: dict[tuple[int, int], Anchor] = {}
         self._warned_silent = False
+        self._carried_model: set[int] = set()   # exchanges whose request carried an estimate
+        self._host_has_model = False            # the host answered one of those: it converts with it
+        self._send_now = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -306,6 +309,10 @@ class SyncClient:
                 continue
             if got is not None:
                 self.handle(*got)
+                if self._send_now:   # the first estimate: tell the host now, not an interval later
+                    self._send_now = False
+                    self._send()
+                    next_send = self.clock.now_ns() + self._interval_ns(self.clock.now_ns())
 
     def _send(self) -> None:
         with self._lock:
@@ -317,8 +324,11 @@ class SyncClient:
             model = self._model
             t0 = self.clock.now_ns()
             self._pending[k] = t0
+            if model.synced:
+                self._carried_model.add(k)
             for old in [e for e in self._pending if (k - e) & 0xFFFFFFFF > 64]:
                 del self._pending[old]
+                self._carried_model.discard(old)
             self._requests += 1
         request = wire.SyncRequest(self.camera_id, self.epoch, k, t0, model, domain, first)
         self.link.send(wire.encode_message(request))
@@ -342,14 +352,21 @@ class SyncClient:
                                "estimating the offset again", self.camera_id)
                 self.estimator.reset()
                 self._anchor.clear()
+                self._host_has_model = False
             self._host_clock = reply.host_clock_id
             self._replies += 1
+            if reply.exchange in self._carried_model:
+                self._carried_model.discard(reply.exchange)
+                self._host_has_model = True
+            was_synced = self._model.synced
             self._last_reply_ns = t3_ns
             if self._warned_silent:
                 logger.info("camera %d: the host answers clock sync again", self.camera_id)
                 self._warned_silent = False
             self.estimator.add(Exchange(t0, reply.t1_ns, reply.t2_ns, t3_ns))
             self._model = self.estimator.model()
+            if self._model.synced and not was_synced:
+                self._send_now = True
             if reply.timeline == wire.TimelineState.SET and self._timeline_request is not None \
                     and reply.timeline_domain == self._timeline_request[0]:
                 self._anchor[self._timeline_request] = Anchor(reply.anchor_rec_ns, reply.anchor_host_ns)
@@ -387,15 +404,16 @@ class SyncClient:
             return "" if self._host_clock is None else f"host:{self._host_clock:016x}"
 
     def wait_synced(self, timeout_s: float) -> bool:
-        """Block until the first estimate exists (or `timeout_s`); True if it does."""
+        """Block until the host converts with this edge's estimate (it answered a request that
+        carried one), or `timeout_s`; True if it does. Two exchanges: ~1 ms on a LAN."""
         end = self.clock.now_ns() + round(timeout_s * 1e9)
         with self._lock:
-            while not self._model.synced and not self._stop.is_set():
+            while not self._host_has_model and not self._stop.is_set():
                 left = (end - self.clock.now_ns()) / 1e9
                 if left <= 0:
                     break
                 self._lock.wait(min(left, 0.1))
-            return self._model.synced
+            return self._host_has_model
 
     # -- the Timeline protocol -----------------------------------------------------------------
 

@@ -56,6 +56,9 @@ CsvOpt = Annotated[Path | None, typer.Option("--csv", metavar="OUT.csv", help="W
                                                                               "pose as CSV.")]
 VideoOpt = Annotated[Path | None, typer.Option("--video", metavar="OUT.mp4", help="Write the rendered view as MP4.")]
 RecordingArg = Annotated[Path, typer.Argument(metavar="DIR", help="A recording: the folder written by --record.")]
+FramesOpt = Annotated[int | None, typer.Option(
+    "--frames", "-n", min=1, metavar="N", help="Stop after the first N frames: the poses of N frame periods of "
+                                                "capture time from the first.")]
 RenderOpt = Annotated[bool, typer.Option("--render/--no-render", help="Draw the live view (the avatar kicking the "
                                                                       "ball) in a render process, for the console.")]
 
@@ -107,6 +110,14 @@ def demo(
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
     dry_run: DryRunOpt = False,
+    isolate: Annotated[bool, typer.Option(
+        "--isolate", help="Rehearse a rig of several PCs: each edge in its own network namespace (a veth pair to "
+                          "this host) and time namespace (a CLOCK_MONOTONIC hours away), synced in band. Needs "
+                          "root.")] = False,
+    phases: Annotated[str, typer.Option(
+        "--phases", metavar="0|random|F", help="The simulated cameras' capture phase: 0 triggered together, "
+                                               "random free-running (a phase per camera), or a fraction of the "
+                                               "frame period.")] = "0",
 ) -> None:
     """Run the whole system simulated: edge processes per camera, UDP, fusion, IK, scored.
 
@@ -116,7 +127,9 @@ def demo(
     against the simulator's ground truth, the latency and the packet counts. Ctrl-C stops
     everything cleanly. The live console is served meanwhile (--console, --no-console).
     --robot sim drives a simulated robot (the profile's, on a pseudo-terminal) from the captured
-    motion and adds the robot link's figures to the summary.
+    motion and adds the robot link's figures to the summary. --isolate puts each edge on its own
+    simulated PC (network and time namespaces) and reports the clock offsets the host estimated
+    against the true ones.
     """
     from host.console import StatusBoard, console_session
     from host.demo import DemoConfig, format_report, run_demo, write_report
@@ -128,7 +141,7 @@ def demo(
     config = DemoConfig(cameras=cameras, motion=motion, seconds=seconds, rig=rig, workdir=workdir,
                         host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras)), record=record,
                         export=ExportPaths(bvh=bvh, csv=csv, video=video), render=WorkerConfig() if render else None,
-                        robot=relay_config(robot, robot_profile, dry_run))
+                        robot=relay_config(robot, robot_profile, dry_run), isolate=isolate, phases=phases)
     stop = threading.Event()
     board = StatusBoard()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
@@ -146,7 +159,10 @@ def run(
     rig: Annotated[Path, typer.Option("--rig", metavar="FILE", help="The rig calibration TOML (anipose/Pose2Sim).")],
     listen: Annotated[str, typer.Option("--listen", metavar="URL", help="Where the edges send: udp://HOST:PORT.")]
     = "udp://0.0.0.0:5005",
-    frames: Annotated[int | None, typer.Option("--frames", min=1, metavar="N", help="Stop after N poses.")] = None,
+    frames: FramesOpt = None,
+    until_end: Annotated[bool, typer.Option(
+        "--until-end", help="Stop once every camera's edge has said its stream ended (replayed takes, "
+                            "blobcap-edge run --frames).")] = False,
     report: ReportOpt = None,
     fusion: FusionOpt = "lsq",
     height: Annotated[float, typer.Option("--height", metavar="M", help="The subject's height, metres.")] = 1.75,
@@ -166,8 +182,11 @@ def run(
 ) -> None:
     """Receive blob packets, group the views of each instant, fuse them, solve the body.
 
-    A stats line every few seconds (poses, latency, cameras alive, loss). Ctrl-C or SIGTERM stops;
-    --report writes the latency, pose rate and packet counts as JSON. The live console is served
+    A stats line every few seconds (poses, latency, cameras alive, loss, clock sync). Edges on
+    other PCs are synced in band: each edge measures its clock against this host's over the same
+    UDP link, and its capture times are converted before grouping. Ctrl-C or SIGTERM stops;
+    --until-end stops when every camera's stream has ended; --report writes the latency, pose
+    rate, packet counts and clock offsets as JSON. The live console is served
     meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
     is served); on a terminal a status table refreshes below the log. --record DIR logs every
     datagram for `replay`; --bvh / --csv / --video write the poses as they come. --robot URL
@@ -203,7 +222,7 @@ def run(
         board.attach(stats=receiver.stats)
         logger.info("listening on %s for %d cameras (%s)", listen, len(rig_model), ", ".join(rig_model.names))
         view_sinks = [view.submit] if view is not None else []
-        stats = run_loop(receiver, pipeline, clock=clock, frames=frames, stop=stop,
+        stats = run_loop(receiver, pipeline, clock=clock, frames=frames, until_end=until_end, stop=stop,
                          sinks=[lambda pose: latencies.append(pose.latency_ns), board.on_pose, *view_sinks,
                                 *export_sinks, *([relay.submit] if relay is not None else [])])
         rstats = receiver.stats()
@@ -237,7 +256,7 @@ def replay(
     recording: RecordingArg,
     rate: Annotated[str, typer.Option("--rate", metavar="realtime|max", help="realtime: paced by the recorded "
                                       "arrival times; max: as fast as the host can.")] = "realtime",
-    frames: Annotated[int | None, typer.Option("--frames", min=1, metavar="N", help="Stop after N poses.")] = None,
+    frames: FramesOpt = None,
     report: ReportOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,

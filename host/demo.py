@@ -9,13 +9,19 @@ What it does, in the order an operator would (DESIGN.md: the demo orchestrates l
    (``motion=idle``, with the simulator's label images) and a colour model learned from it
    (``colours learn --take``): the same fitting code an operator's clicked regions go through;
 3. one ``blobcap-edge run`` process per camera on ``sim://`` in real time, all sharing the start
-   instant ``t0_ns`` (so their frames are synchronous, like genlocked cameras), sending real UDP
-   datagrams to this process on loopback;
+   instant ``t0_ns`` on this host's clock (so their frames are synchronous, like genlocked
+   cameras, unless `phases` makes them free-running), sending real UDP datagrams to this process
+   on loopback and syncing their clocks with it (`hal.clocksync`); with `isolate` each edge runs
+   on its own simulated PC (`hal.netns`: its own network stack behind a veth pair, its own
+   CLOCK_MONOTONIC hours away), so the edges map the shared start through the clock sync and the
+   host converts their capture times, as on a rig of several PCs;
 4. the host loop in real time: receive, group, fuse, solve; every pose is scored against the
    simulator's ground truth at its capture instant; with `record` every datagram is logged for
    `blobcap-host replay` (`host.record`), with `export` the poses go to BVH / CSV / MP4 files
    (`host.export`) as they come, with `robot` they drive a (simulated) robot (`host.robot_link`);
-5. a summary table, and with `report` a JSON file.
+5. a summary table, and with `report` a JSON file; it includes each camera's clock offset as
+   the host estimated it against the true one (0 on one machine; the namespace's with `isolate`),
+   2 s after the camera's first sync exchange and at the end.
 
 Ctrl-C (or SIGTERM) stops everything cleanly: the edges are stopped and reaped (and die with
 this process in any case, see `host.edges`).
@@ -23,6 +29,7 @@ this process in any case, see `host.edges`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -69,7 +76,10 @@ class DemoConfig:
     record: a folder to record the live run's datagrams in (None: no recording). export: pose
     files to write while live. render: the live view (`host.render_worker`: the avatar kicking
     the ball, drawn in its own process, on the board's video); None: no view. robot: relay the
-    poses to a robot (`host.robot_link.relaying`; port "sim" starts the profile's simulated robot)."""
+    poses to a robot (`host.robot_link.relaying`; port "sim" starts the profile's simulated robot).
+    isolate: run each edge in its own network and time namespace (`hal.netns`; needs root).
+    phases: per-camera capture phase for the sim cameras (``sim://?phase=``): "0" triggered,
+    "random" free-running, or a fraction of the period."""
 
     cameras: int = 4
     motion: str = "exercise"
@@ -87,6 +97,8 @@ class DemoConfig:
     export: ExportPaths = field(default_factory=ExportPaths)
     render: WorkerConfig | None = field(default_factory=WorkerConfig)
     robot: RelayConfig | None = None
+    isolate: bool = False
+    phases: str = "0"
 
     def __post_init__(self) -> None:
         if self.rig is None and not 1 <= self.cameras <= 16:
@@ -138,11 +150,16 @@ def edge_configs(rig: Rig, work: Path) -> list[Path]:
     return paths
 
 
-def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int, t0_ns: int) -> list[EdgeStep]:
+def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int, t0_ns: int,
+                  hosts: Sequence[str] | None = None) -> list[EdgeStep]:
+    """The edges' run commands; `hosts`: the address each edge sends to (default loopback)."""
     w, h = config.processing_size
     configs = edge_configs(Rig.load(rig_path), work)
-    return [EdgeStep(("run", "--config", str(configs[i]), "--camera", sim_url(config, rig_path, i, t0_ns=t0_ns),
-                      "--camera-id", str(i), "--host", f"udp://127.0.0.1:{port}",
+    hosts = list(hosts) if hosts is not None else ["127.0.0.1"] * n
+    phase = {} if config.phases in ("", "0") else {"phase": config.phases}
+    return [EdgeStep(("run", "--config", str(configs[i]), "--camera",
+                      sim_url(config, rig_path, i, t0_ns=t0_ns, **phase),
+                      "--camera-id", str(i), "--host", f"udp://{hosts[i]}:{port}",
                       "--background", str(work / f"background_{i}.npz"), "--colours", str(work / f"colours_{i}.toml"),
                       "--processing-size", f"{w}x{h}", "--stats-interval", "5"),
                      work / f"edge_{i}.log", f"camera {i}: blobcap-edge run")
@@ -170,11 +187,18 @@ def blob_errors(points_m: np.ndarray, truth_m: np.ndarray) -> dict[str, dict[str
 
 
 def score(poses: Sequence[PoseFrame], truth_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-          fps: float, joint_names: Sequence[str], sim_joint_names: Sequence[str]) -> dict[str, Any]:
-    """Accuracy and latency of a pose stream against the simulator's truth (`World.truth_3d_at`)."""
+          fps: float, joint_names: Sequence[str], sim_joint_names: Sequence[str], t0_ns: int | None = None
+          ) -> dict[str, Any]:
+    """Accuracy and latency of a pose stream against the simulator's truth (`World.truth_3d_at`).
+
+    Each pose is scored against the truth at its capture instant: ``(t_capture_ns − t0_ns)``
+    when the scene's start `t0_ns` (host clock) is given, else its frame's ``seq / fps``."""
     if not poses:
         return {"frames": 0}
-    t_s = np.array([p.seq / fps for p in poses])
+    if t0_ns is None:
+        t_s = np.array([p.seq / fps for p in poses])
+    else:
+        t_s = np.array([(p.t_capture_ns - t0_ns) / 1e9 for p in poses])
     truth_blobs, truth_joints = truth_at(t_s)
     report: dict[str, Any] = {}
     report["error_mm"] = blob_errors(np.array([p.blobs_m for p in poses]), truth_blobs)
@@ -290,21 +314,32 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         world = World.from_url(sim_url(config, rig_path, 0))
         host_config = config.host
         poses: list[PoseFrame] = []
+        if config.isolate:
+            from hal.netns import Namespaces, check_available
+
+            check_available("blobcap-host demo --isolate")
         with relaying(config.robot, clock=clock, board=board, say=say) as relay, \
                 rendering(config.render, BodyDims.from_height(host_config.height_m), rig, board=board) as view, \
-                Receiver.open("udp://127.0.0.1:0", camera_ids_of(rig), host_config.receiver, clock) as receiver, \
+                Receiver.open("udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", camera_ids_of(rig),
+                              host_config.receiver, clock) as receiver, \
                 recording(config.record, receiver, rig, host_config, clock=clock), \
                 exporting(config.export, host_config, rig) as export_sinks, \
+                (Namespaces(n) if config.isolate else contextlib.nullcontext(None)) as pcs, \
                 EdgeProcesses() as edges:
             port = receiver.address[1]
             startup_s = config.startup_s if config.startup_s is not None else 2.0 + 0.75 * n
             t0_ns = clock.now_ns() + round(startup_s * 1e9)
-            steps = run_steps_for(config, rig_path, n, work, port, t0_ns)
-            for step in steps:
-                edges.start(step)
+            hosts = [pc.host_ip for pc in pcs] if pcs else None
+            true_offsets = [-pc.monotonic_offset_ns for pc in pcs] if pcs else [0] * n
+            steps = run_steps_for(config, rig_path, n, work, port, t0_ns, hosts)
+            for i, step in enumerate(steps):
+                edges.start(step, pcs[i] if pcs else None)
+            sampler = _ClockSampler(receiver, clock, true_offsets).start()
             _wait_ready(steps, edges, clock, t0_ns, stop)
-            say(f"live: {n} edge processes on sim:// → udp://127.0.0.1:{port}, {config.motion}, "
-                f"{config.seconds:g} s from t0")
+            where = (f"each on its own simulated PC (network and time namespaces; clocks "
+                     f"{', '.join(f'{o / 3.6e12:+.2f} h' for o in true_offsets)} from this one)" if pcs
+                     else f"→ udp://127.0.0.1:{port}")
+            say(f"live: {n} edge processes on sim:// {where}, {config.motion}, {config.seconds:g} s from t0")
             # Live, only the driving estimator runs, as in `blobcap-host run`: the side-by-side
             # estimators and camera subsets are fused afterwards from the same groups (the same
             # numbers, `side_by_side`), so they do not add to the latency being measured.
@@ -328,6 +363,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                 sinks=live_sinks, status=watch)
             edges.check() if not stop.is_set() else None
             rstats = receiver.stats()
+            clock_figures = sampler.stop()
             codes = edges.close()
             render_state = view.state() if view is not None else None
             robot_live = relay.summary() if relay is not None else None   # while it still follows
@@ -335,12 +371,14 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             robot_live.update(states=relay.summary()["states"], parked=relay.link.parked.is_set())
         if host_config.compare or host_config.subsets:
             poses = side_by_side(rig, host_config, pipeline.groups, poses)
-        report = score(poses, world.truth_3d_at, config.fps, BODY_JOINTS, SIM_JOINTS)
+        report = score(poses, world.truth_3d_at, config.fps, BODY_JOINTS, SIM_JOINTS, t0_ns=t0_ns)
         cams = rstats.cameras
         report.update({
             "cameras": n, "motion": config.motion, "seconds": config.seconds, "fusion": host_config.fusion.method,
+            "isolate": config.isolate, "phases": config.phases, "clock": clock_figures,
             "packets": {"received": sum(c.received for c in cams), "lost": sum(c.lost for c in cams),
-                        "malformed": rstats.malformed, "late": sum(c.late for c in cams)},
+                        "malformed": rstats.malformed, "late": sum(c.late for c in cams),
+                        "bad_time": sum(c.bad_time for c in cams)},
             "edge_exit_codes": codes, "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
         })
         return DemoResult(report, poses)
@@ -370,6 +408,12 @@ def format_report(report: dict[str, Any]) -> str:
         f"{k} {v['median']:.0f}/{v['p95']:.0f}" for k, v in report["joint_error_mm"].items()))
     p = report["packets"]
     lines.append(f"packets: {p['received']} received, {p['lost']} lost, {p['malformed']} malformed, {p['late']} late")
+    clock = report.get("clock") or {}
+    if clock:
+        lines.append("clock sync, host − edge offset estimated vs true (error at 2 s after the first exchange / "
+                     "at the end, ± the stated bound): " + "; ".join(
+                         f"camera {c}: {v['true_offset_ns'] / 1e9:+.6f} s, error {_us(v.get('error_at_2s_ns'))} / "
+                         f"{_us(v.get('error_ns'))} ± {_us(v.get('uncertainty_ns'))}" for c, v in clock.items()))
     r = report.get("render")
     if r:
         lines.append(f"virtual space: {r.get('kicks', 0)} kicks of the ball; {r.get('frames', 0)} frames drawn (at the "
@@ -378,6 +422,52 @@ def format_report(report: dict[str, Any]) -> str:
     if report.get("robot"):
         lines.append(format_relay(report["robot"]))
     return "\n".join(lines)
+
+
+def _us(value_ns: float | None) -> str:
+    return "–" if value_ns is None else f"{value_ns / 1e3:.0f} µs"
+
+
+class _ClockSampler:
+    """Watches the host's view of each camera's clock during the run (a thread reading the
+    receiver's statistics every 50 ms): the estimate 2 s after the camera's first sync exchange,
+    and the last one, each against the true offset (host − edge) the demo knows."""
+
+    def __init__(self, receiver: Receiver, clock: Clock, true_offsets_ns: Sequence[int]) -> None:
+        self.receiver, self.clock, self.true = receiver, clock, list(true_offsets_ns)
+        self.first_ns: dict[int, int] = {}
+        self.at_2s: dict[int, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="clock sampler", daemon=True)
+
+    def start(self) -> "_ClockSampler":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.05):
+            now = self.clock.now_ns()
+            for c in self.receiver.stats().cameras:
+                if c.sync_requests and c.camera_id not in self.first_ns:
+                    self.first_ns[c.camera_id] = now
+                t = self.first_ns.get(c.camera_id)
+                if t is not None and c.camera_id not in self.at_2s and now - t >= 2_000_000_000 and c.clock.synced:
+                    self.at_2s[c.camera_id] = c.offset_ns
+
+    def stop(self) -> dict[str, dict[str, Any]]:
+        self._stop.set()
+        self._thread.join(2.0)
+        out = {}
+        for c in self.receiver.stats().cameras:
+            true = self.true[c.camera_id] if c.camera_id < len(self.true) else 0
+            at_2s = self.at_2s.get(c.camera_id)
+            out[str(c.camera_id)] = {
+                "true_offset_ns": int(true), "offset_ns": int(c.offset_ns), "synced": c.clock.synced,
+                "error_ns": int(c.offset_ns - true) if c.clock.synced else None,
+                "error_at_2s_ns": None if at_2s is None else int(at_2s - true),
+                "uncertainty_ns": int(c.clock.uncertainty_ns), "rtt_ns": int(c.clock.rtt_ns),
+                "drift_ppm": float(c.clock.drift_ppm), "sync_requests": int(c.sync_requests)}
+        return out
 
 
 def write_report(report: dict[str, Any], path: Path) -> None:

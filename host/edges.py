@@ -25,6 +25,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from hal.errors import DeviceError
 
@@ -90,11 +91,14 @@ class EdgeProcesses:
     def __init__(self) -> None:
         self.procs: list[tuple[subprocess.Popen, EdgeStep]] = []
 
-    def start(self, step: EdgeStep) -> subprocess.Popen:
+    def start(self, step: EdgeStep, isolated: Any = None) -> subprocess.Popen:
+        """Start `step`; with `isolated` (a `hal.netns.Isolated`), inside that simulated PC's
+        network and time namespaces."""
         log = open(step.log, "w")
+        kwargs = isolated.popen_kwargs(_die_with_parent) if isolated is not None else {"preexec_fn": _die_with_parent}
         try:
             proc = subprocess.Popen([*edge_command(), *step.args], stdout=log, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+                                    stdin=subprocess.DEVNULL, **kwargs)
         finally:
             log.close()  # the child holds its own copy
         self.procs.append((proc, step))

@@ -31,7 +31,8 @@ the records by their logged times.
     blobcap = "0.1.0"
     created = "2025-01-01T12:00:00Z"
     camera_ids = [0, 1, 2, 3]
-    clock_offsets_ns = [0, 0, 0, 0]
+    clock_offsets_ns = [0, 0, 0, 0]   # constant offsets the receiver started with (clock sync
+                                      # models travel in the log's sync requests)
     [host]                # HostConfig's fields; `none` lists the ones that were None
     height_m = 1.75
     ...
@@ -40,6 +41,9 @@ the records by their logged times.
     ...
     [host.ik]             # IKConfig
     [host.receiver]       # ReceiverConfig: fps, deadline_ms, ...
+    [clock.0]             # written when the recording ends: each camera's clock sync as last
+    synced = true         # heard (offset_ns host − edge, uncertainty_ns, rtt_ns, drift_ppm,
+    offset_ns = -3600000012345   # samples, sync_requests), for people; a replay recomputes it
 
 Floats are written with ``repr`` (`hal.tomlw`), so they read back bit-identical.
 """
@@ -249,6 +253,22 @@ def recording(directory: str | Path | None, receiver: Receiver, rig: Rig, config
     finally:
         receiver.tap = None
         recorder.close()
+        _write_clock(Path(directory), receiver)
+
+
+def _write_clock(directory: Path, receiver: Receiver) -> None:
+    """Add each camera's final clock-sync figures to host.toml (atomically; best effort)."""
+    from host.loop import clock_report
+
+    path = directory / SETTINGS_NAME
+    try:
+        settings = tomllib.loads(path.read_text(encoding="utf-8"))
+        settings["clock"] = clock_report(receiver.stats())
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(tomlw.dumps(settings), encoding="utf-8")
+        tmp.replace(path)
+    except (OSError, tomllib.TOMLDecodeError, ValueError) as exc:
+        logger.warning("recording %s: could not add the clock figures to %s (%s)", directory, SETTINGS_NAME, exc)
 
 
 # -- reading a recording --------------------------------------------------------------------------
@@ -364,6 +384,9 @@ class LogReplay:
     def stats(self) -> ReceiverStats:
         return self.receiver.stats()
 
+    def all_ended(self) -> bool:
+        return self.receiver.all_ended()
+
 
 @dataclass(frozen=True)
 class ReplayResult:
@@ -378,17 +401,17 @@ class ReplayResult:
 
 
 def replay(rec: Recording, *, rate: str = "max", sinks: Sequence[Callable[[PoseFrame], None]] = (),
-           stop: threading.Event | None = None, frames: int | None = None,
+           stop: threading.Event | None = None, frames: int | None = None, poses: int | None = None,
            pace_clock: Clock | None = None) -> ReplayResult:
     """Run `rec` through the host pipeline (`host.loop.run` with a `LogReplay` for receiver and
-    its FakeClock), handing every pose to `sinks`. Ends at the end of the log, after `frames`
-    poses, or when `stop` is set."""
+    its FakeClock), handing every pose to `sinks`. Ends at the end of the log, after the first
+    `frames` frames or `poses` poses, or when `stop` is set."""
     stop = stop or threading.Event()
     source = LogReplay(rec, rate=rate, stop=stop, pace_clock=pace_clock)
     pipeline = Pipeline(rec.rig, rec.config)
     latencies: list[int] = []
     t0 = time.perf_counter()
-    stats = run(source, pipeline, clock=source.clock, frames=frames, stop=stop,
+    stats = run(source, pipeline, clock=source.clock, frames=frames, poses=poses, stop=stop,
                 sinks=[lambda pose: latencies.append(pose.latency_ns), *sinks])
     wall_s = time.perf_counter() - t0
     return ReplayResult(loop=stats, receiver=source.stats(), records_played=source.records_played,

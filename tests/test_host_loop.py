@@ -53,7 +53,7 @@ def test_pipeline_fuses_solves_and_stamps_every_stage(scene):
             for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
                 tx.send(encode(p))
         poses = []
-        stats = run(receiver, Pipeline(rig, HostConfig()), clock=clock, frames=20, sinks=[poses.append])
+        stats = run(receiver, Pipeline(rig, HostConfig()), clock=clock, poses=20, sinks=[poses.append])
     assert stats.poses == 20 and [p.seq for p in poses] == list(range(20))
     for p in poses:
         truth = world.truth_3d(p.seq / 30).blob_centres_m
@@ -79,7 +79,7 @@ def test_a_failing_sink_is_counted_and_the_loop_goes_on(scene):
         for k in range(5):
             for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
                 tx.send(encode(p))
-        stats = run(receiver, Pipeline(rig, HostConfig()), clock=clock, frames=5, sinks=[broken, good.append])
+        stats = run(receiver, Pipeline(rig, HostConfig()), clock=clock, poses=5, sinks=[broken, good.append])
     assert stats.poses == 5 and stats.sink_errors == 5 and len(good) == 5
 
 
@@ -92,7 +92,7 @@ def test_camera_subsets_are_fused_beside_the_rig(scene):
         for p in synthetic_packets(rig, 0, t0, world):
             tx.send(encode(p))
         poses = []
-        run(receiver, Pipeline(rig, HostConfig(subsets=((1, 2),))), clock=clock, frames=1, sinks=[poses.append])
+        run(receiver, Pipeline(rig, HostConfig(subsets=((1, 2),))), clock=clock, poses=1, sinks=[poses.append])
     sub = poses[0].alternatives["cams 1,2"]
     assert sub.used[:, [0, 3]].sum() == 0 and sub.used[:, [1, 2]].all()
     with pytest.raises(ValueError, match="at least 2"):
@@ -143,7 +143,9 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     data = json.loads(report.read_text())
-    assert data["poses"] == 30
+    # --frames 30: the poses of the first 30 frame periods (a sender paced by a busy machine's
+    # sleeps leaves some periods without a frame, never two poses in one).
+    assert 15 <= data["poses"] <= 30
     assert data["packets"]["malformed"] >= 1 and data["packets"]["received"] >= 100
     assert data["latency_ms"]["p50"] < 100
     assert "listening on" in err and "Traceback" not in err

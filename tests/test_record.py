@@ -368,9 +368,9 @@ def test_recording_a_mem_link_and_frames_limit(tmp_path, scene):
         for k in range(20):
             for p in synthetic_packets(rig, k, t0 + k * PERIOD_NS, world):
                 tx.send(encode(p))
-        run(receiver, Pipeline(rig, HostConfig()), clock=clock, frames=20, sinks=[live.append])
+        run(receiver, Pipeline(rig, HostConfig()), clock=clock, poses=20, sinks=[live.append])
     replayed = []
-    result = replay(Recording.load(tmp_path / "r"), frames=12, sinks=[replayed.append])
+    result = replay(Recording.load(tmp_path / "r"), poses=12, sinks=[replayed.append])
     assert result.loop.poses == 12
     assert len(replayed) == 12
     for a, b in zip(live, replayed):

@@ -42,6 +42,10 @@ Providers, each optional and replaceable at any time with `attach`:
      "cameras": [{"id": int, "name": str, "alive": bool | null, "packets_per_s": float | null,
                   "loss_ratio": float | null, "lost": int | null, "received": int | null,
                   "latency_ms": float | null, "silent_s": float | null, "seq": int | null,
+                  "ended": bool | null, "bad_time": int | null,
+                  "clock": null | {"synced": bool, "offset_ms": float, "uncertainty_us": float | null,
+                                   "rtt_us": float | null, "drift_ppm": float, "samples": int,
+                                   "state": "none" | "offset" | "drift", "requests": int},
                   "blobs": [6 × {"name": str, "status": "lost" | "tracked" | "reinitialised" | "missing",
                                  "reliability": int, "x_px": float | null, "y_px": float | null}]}],
      "receiver": null | {"groups": int, "malformed": int, "late": int, "handoff_dropped": int,
@@ -321,8 +325,20 @@ class StatusBoard:
                 "latency_ms": None if c is None else _num(c.latency_ms),
                 "silent_s": None if c is None else _num(c.silent_s),
                 "seq": None if packet is None else int(packet.seq),
+                "ended": None if c is None else bool(c.ended), "bad_time": None if c is None else int(c.bad_time),
+                "clock": None if c is None else _clock(c),
                 "blobs": _camera_blobs(packet)})
         return out
+
+
+def _clock(c: Any) -> dict[str, Any]:
+    """A camera's clock sync for the page: offset host − edge, its bound, round trip and drift."""
+    m = c.clock
+    return {"synced": bool(m.synced), "offset_ms": _num(c.offset_ns, 1e-6),
+            "uncertainty_us": _num(m.uncertainty_ns, 1e-3) if m.uncertainty_ns >= 0 else None,
+            "rtt_us": _num(m.rtt_ns, 1e-3) if m.rtt_ns >= 0 else None, "drift_ppm": _num(m.drift_ppm),
+            "samples": int(m.samples), "state": ("none", "offset", "drift")[int(m.state)],
+            "requests": int(c.sync_requests)}
 
 
 def _camera_blobs(packet: Any) -> list[dict[str, Any]]:

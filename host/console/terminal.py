@@ -77,7 +77,7 @@ def format_table(snapshot: Mapping[str, Any]) -> str:
     lines.append(f"{'camera':<12}{'state':<6}{'pkt/s':>6}{'loss':>7}{'lat ms':>7}  "
                  + " ".join(f"{n:>{_CELL}}" for n in names))
     for c in cams:
-        state = "?" if c.get("alive") is None else ("alive" if c["alive"] else "DEAD")
+        state = "?" if c.get("alive") is None else ("ended" if c.get("ended") else "alive" if c["alive"] else "DEAD")
         loss = "-" if c.get("loss_ratio") is None else f"{100 * c['loss_ratio']:.1f}%"
         rel = " ".join(f"{_r(b['reliability']):>{_CELL - 1}}{_STATUS.get(b['status'], '?')}" for b in c["blobs"])
         label = f"{c['id']} {c['name']}"[:11]
@@ -85,6 +85,14 @@ def format_table(snapshot: Mapping[str, Any]) -> str:
                      f"{_f(c.get('latency_ms'), '.1f'):>7}  {rel}")
     if cams:
         lines.append(f"{'':33}R per blob: T tracked, I re-found, - lost")
+        clocks = [(c, c.get("clock")) for c in cams if (c.get("clock") or {}).get("synced")]
+        if clocks:
+            lines.append("")
+            lines.append(f"{'clock sync':<12}{'offset ms':>16}{'± µs':>7}{'rtt µs':>8}{'drift ppm':>10}")
+            for c, k in clocks:
+                label = f"{c['id']} {c['name']}"[:11]
+                lines.append(f"{label:<12}{_f(k.get('offset_ms'), '+.3f'):>16}{_f(k.get('uncertainty_us'), '.0f'):>7}"
+                             f"{_f(k.get('rtt_us'), '.0f'):>8}{_f(k.get('drift_ppm'), '+.1f'):>10}")
     lines.append("")
     lines.append(f"{'blob':<12}{'x m':>8}{'y m':>8}{'z m':>8}  {'fused':<6}{'rays':>4}")
     for b in s.get("blobs") or []:
