@@ -320,10 +320,27 @@ def bench(
     render: Annotated[bool, typer.Option(
         "--render", help="Instead: time the renderer at 1280×720 (draw + JPEG, one core), then the fusion loop at "
                          "30 Hz with no renderer, a render thread and a render process (about 40 s).")] = False,
+    isolate: Annotated[bool, typer.Option(
+        "--isolate", help="Instead: the demo on one machine, then with every edge on its own simulated PC (needs "
+                          "root): 3-D error of both and the clock offsets estimated against the true ones.")] = False,
+    phases: Annotated[bool, typer.Option(
+        "--phases", help="Instead: triggered against free-running cameras (a random phase per camera) on exercise "
+                         "and kick: the hands' error ratio and the latency it costs.")] = False,
+    seconds: Annotated[float, typer.Option("--seconds", min=2.0, help="Length of each demo run (--isolate, "
+                                                                      "--phases).")] = 20.0,
 ) -> None:
     """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs).
 
-    With --render: the live view's cost, frame time and what it adds to each pose's latency."""
+    With --render: the live view's cost, frame time and what it adds to each pose's latency.
+    With --isolate or --phases: whole demo runs compared (a few minutes)."""
+    if isolate or phases:
+        from host import demo_bench
+
+        say = lambda text: typer.echo(text, err=True)  # noqa: E731
+        result = {**(demo_bench.isolate(seconds, say=say) if isolate else {}),
+                  **(demo_bench.phases(seconds, say=say) if phases else {})}
+        typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else demo_bench.format_table(result))
+        return
     if render:
         from host import render as render_mod
         from host import render_worker

@@ -50,6 +50,7 @@ from hal.errors import ConfigError
 from hal.url import build
 from hal.wire import BLOB_NAMES
 from host.body import BodyDims
+from hal.netns import Namespaces, check_available
 from host.edges import EdgeProcesses, EdgeStep, run_steps
 from host.export import ExportPaths, exporting
 from host.loop import HostConfig, Pipeline, PoseFrame, run
@@ -295,6 +296,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
     clock = clock or SystemClock()
     stop = stop or threading.Event()
     say = progress or (lambda text: logger.info("%s", text))
+    if config.isolate:   # before anything is made: a missing privilege is one line, not a half-run demo
+        check_available("--isolate")
     own_work = config.workdir is None
     work = Path(tempfile.mkdtemp(prefix="blobcap-demo-")) if own_work else Path(config.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -314,10 +317,6 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         world = World.from_url(sim_url(config, rig_path, 0))
         host_config = config.host
         poses: list[PoseFrame] = []
-        if config.isolate:
-            from hal.netns import Namespaces, check_available
-
-            check_available("blobcap-host demo --isolate")
         with relaying(config.robot, clock=clock, board=board, say=say) as relay, \
                 rendering(config.render, BodyDims.from_height(host_config.height_m), rig, board=board) as view, \
                 Receiver.open("udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", camera_ids_of(rig),

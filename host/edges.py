@@ -104,11 +104,12 @@ class EdgeProcesses:
         self.procs.append((proc, step))
         return proc
 
-    def check(self) -> None:
-        """Raise DeviceError if a child has exited on its own."""
+    def check(self, ending: bool = False) -> None:
+        """Raise DeviceError if a child has exited on its own; with `ending` (children that end
+        when their stream does: replays), only if one failed (a non-zero exit)."""
         for proc, step in self.procs:
             rc = proc.poll()
-            if rc is not None:
+            if rc is not None and not (ending and rc == 0):
                 raise DeviceError(f"{step.what} exited early (exit {rc}): {_tail(step.log)} (log: {step.log})")
 
     def close(self, grace_s: float = 5.0) -> list[int | None]:

@@ -43,7 +43,12 @@ Grouping rule (DESIGN.md section 5, hal.md section 3.3):
 * A camera silent for more than ``dead_after_ns`` (1 s) is dead and not waited for: a dead camera
   costs each group at most one deadline, for one second, and then nothing. It is alive again as
   soon as it reports. Cameras never heard from count as alive from the assembler's first call, so
-  a camera that never starts is given the same second.
+  a camera that never starts is given the same second. An edge that syncs its clock but has not
+  sent a frame yet is starting (its camera opening, a replay waiting for its timeline, a shared
+  start instant still ahead): its camera counts as alive while it syncs, for up to
+  ``start_grace_ns`` (10 s) after its first sync request, so that the first instants of a run
+  wait for every starting camera instead of being emitted with whichever camera's frame came
+  first.
 * A packet whose instant was already emitted (no open group matches it and it is not later than
   half a period after the last emitted reference time) is ``late``: counted, dropped, never used.
 * A packet whose host-clock capture time is more than ``max_clock_error_ns`` from its arrival
@@ -263,6 +268,8 @@ class _Camera:
         self.clock = ClockModel(offset_ns=offset_ns) if offset_ns else IDENTITY
         self.sync_epoch: int | None = None
         self.sync_requests = 0
+        self.first_sync_ns: int | None = None
+        self.last_sync_ns: int | None = None
         self.ended = False
         self.alive = True
         self.last_seen_ns: int | None = None
@@ -345,14 +352,16 @@ class Assembler:
     time is farther than this from their arrival are dropped (None: never). t_start_ns: when the
     cameras that have not reported yet started being waited for (None: the first push or poll).
     timeline_gather_ns, timeline_lead_ns: how long the host waits for the rig's cameras to ask
-    for a replay timeline, and how far ahead it starts it (module docstring).
+    for a replay timeline, and how far ahead it starts it (module docstring). start_grace_ns: how
+    long an edge that syncs but sends no frames yet counts as starting (alive).
     """
 
     def __init__(self, camera_ids: Iterable[int], period_ns: int, *, deadline_ns: int | None = None,
                  dead_after_ns: int = 1_000_000_000, offsets_ns: Mapping[int, int] | None = None,
                  emit_overtaken: bool = True, max_open: int = 16, counter_window: int = 1024,
                  max_clock_error_ns: int | None = 1_000_000_000, t_start_ns: int | None = None,
-                 timeline_gather_ns: int = 3_000_000_000, timeline_lead_ns: int = 500_000_000) -> None:
+                 timeline_gather_ns: int = 3_000_000_000, timeline_lead_ns: int = 500_000_000,
+                 start_grace_ns: int = 10_000_000_000) -> None:
         ids = [int(c) for c in camera_ids]
         if not ids:
             raise ValueError("an assembler needs at least one camera id")
@@ -379,6 +388,7 @@ class Assembler:
         self.dead_after_ns = int(dead_after_ns)
         self.emit_overtaken = bool(emit_overtaken)
         self.max_open = int(max_open)
+        self.start_grace_ns = int(start_grace_ns)
         self.max_clock_error_ns = None if max_clock_error_ns is None else int(max_clock_error_ns)
         self._cams = {c: _Camera(c, int(offsets.get(c, 0)), int(counter_window)) for c in ids}
         self._open: list[_Open] = []
@@ -420,6 +430,13 @@ class Assembler:
         cam = self._cams.get(request.camera_id)
         if cam is not None:
             cam.sync_requests += 1
+            now = self._now_ns
+            if cam.first_sync_ns is None or (cam.sync_epoch is not None and cam.sync_epoch != request.epoch):
+                cam.first_sync_ns = now
+            cam.last_sync_ns = now
+            if not cam.alive and cam.last_seen_ns is None and not cam.ended:
+                cam.alive = True
+                logger.info("camera %d: its edge is up (clock sync); waiting for its frames", cam.id)
             if request.model.synced:
                 if cam.sync_epoch is not None and cam.sync_epoch != request.epoch:
                     logger.info("camera %d: a new edge process (sync epoch %08x)", cam.id, request.epoch)
@@ -604,12 +621,20 @@ class Assembler:
         self._now_ns = now
         for cam in self._cams.values():
             ref = cam.last_seen_ns if cam.last_seen_ns is not None else self._t_start_ns
+            starting = (cam.last_seen_ns is None and cam.first_sync_ns is not None
+                        and now - cam.first_sync_ns <= self.start_grace_ns)
+            if starting:
+                ref = cam.last_sync_ns
             if cam.alive and cam.ended:
                 cam.alive = False   # said goodbye: neither waited for nor a death
             elif cam.alive and now - ref > self.dead_after_ns:
                 cam.alive = False
                 cam.counts["deaths"] += 1
-                if cam.last_seen_ns is None:  # never heard yet (still starting): not worth a warning
+                if cam.last_seen_ns is None and cam.first_sync_ns is not None:
+                    logger.warning("camera %d: its edge syncs its clock but has sent no frames in %.0f s: not "
+                                   "waited for (is its camera failing? see that edge's log)", cam.id,
+                                   (now - cam.first_sync_ns) / 1e9)
+                elif cam.last_seen_ns is None:  # never heard yet (still starting): not worth a warning
                     logger.info("camera %d not heard from in %.1f s: not waited for until it reports", cam.id,
                                 (now - ref) / 1e9)
                 else:

@@ -667,3 +667,27 @@ def test_a_new_replay_session_gets_a_new_timeline_once_the_old_one_has_ended():
     asm.end_of_stream(wire.EndOfStream(0, 1, 1, 0, 1, 0, wire.EndReason.SOURCE_ENDED), T0 + 10 * P)
     _, second = _ask(asm, 0, 0, T0 + 60 * P, epoch=9)                   # the take replayed again
     assert second.host_ns == T0 + 60 * P != first.host_ns
+
+
+def test_an_edge_that_syncs_before_its_first_frame_is_waited_for_so_the_first_instant_is_whole(caplog):
+    import logging
+
+    asm = Assembler(CAMS, P, start_grace_ns=10_000_000_000)
+    d = Driver(asm, start_ns=T0 - 5_000_000_000)            # the host started 5 s before the frames
+    for c in CAMS:                                          # the edges are up and syncing meanwhile
+        for k in range(20):
+            t = T0 - 4_000_000_000 + k * 200_000_000
+            d.until(t)
+            asm.sync_request(sync_request(c, ClockModel(state=SyncState.OFFSET), exchange=k), t + c)
+    d.frames(range(3))
+    assert [g.cameras for g in d.groups] == [CAMS] * 3 and all(g.complete for g in d.groups)
+    # One edge syncs but never sends a frame: waited for only until its grace ends, and said.
+    asm = Assembler(CAMS, P, start_grace_ns=2_000_000_000)
+    d = Driver(asm)
+    with caplog.at_level(logging.WARNING):
+        for k in range(90):
+            t = T0 + k * P
+            asm.sync_request(sync_request(2, ClockModel(state=SyncState.OFFSET), exchange=k), t)
+            d.frames([k], cams=(0, 1))
+    assert "syncs its clock but has sent no frames" in caplog.text
+    assert not asm.stats().camera(2).alive and d.groups[-1].reason == "complete"
