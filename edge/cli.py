@@ -48,6 +48,10 @@ def record(
     lossless: Annotated[bool, typer.Option("--lossless/--lossy",
                                            help="PNG per frame (exact), or a Motion-JPEG AVI (smaller).")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace the take already in DIR.")] = False,
+    png_level: Annotated[int, typer.Option(
+        "--png-level", min=0, max=9, metavar="L", help="PNG compression of the frames: 0 stores them (fastest to "
+                                                       "record and replay, ~0.9 MB a 640×480 frame), 9 is smallest "
+                                                       "(slowest: level 1 already takes ~30 ms a frame).")] = 0,
     sync: Annotated[str | None, typer.Option(
         "--sync", metavar="URL", help="Also stamp every frame on this host's clock (udp://HOST:PORT of a running "
                                       "blobcap-host), so takes recorded on several PCs replay on one timeline.")] = None,
@@ -73,7 +77,7 @@ def record(
             host_time, host_timeline = clock_sync.to_host, clock_sync.host_timeline()
         try:
             info = record_take(cam, out, frames, lossless=lossless, force=force, stop=stop, progress=progress,
-                               host_time=host_time, host_timeline=host_timeline or "")
+                               host_time=host_time, host_timeline=host_timeline or "", png_level=png_level)
         finally:
             progress.end()
     if info.ended == "stopped":

@@ -72,7 +72,7 @@ from typing import BinaryIO
 from hal.errors import ConfigError, WireError
 
 __all__ = ["MAGIC", "VERSION", "HEADER_SIZE", "TYPE_DATAGRAM", "TYPE_TICK", "Header", "Datagram", "Tick",
-           "PacketLog", "encode_header", "decode_header", "encode_datagram", "encode_tick", "decode_log",
+           "PacketLog", "encode_header", "decode_header", "encode_datagram", "encode_tick", "decode_log", "record_size",
            "iter_records", "read_log", "PacketLogWriter"]
 
 logger = logging.getLogger(__name__)
@@ -153,6 +153,13 @@ def _record(kind: int, t_ns: int, source: bytes, data: bytes) -> bytes:
         raise WireError(f"packet log record: time {t_ns!r} does not fit in int64 ({exc})") from exc
     body = head + source + data
     return body + _CRC.pack(zlib.crc32(body))
+
+
+def record_size(record: "Record") -> int:
+    """The bytes `record` takes in a log (length field, fixed part, source, data, CRC)."""
+    if isinstance(record, Tick):
+        return 8 + _REC_FIXED
+    return 8 + _REC_FIXED + len(record.source.encode("utf-8", "replace")) + len(record.data)
 
 
 def encode_datagram(t_ns: int, source: str, data: bytes) -> bytes:

@@ -90,8 +90,14 @@ FORMATS = ("png", "mjpg")
 _TAKE_ENTRIES = (MANIFEST, TIMESTAMPS, FRAMES_DIR, FRAMES_AVI, RIG, TRUTH, LABELS_DIR)
 _TRUTH_KEYS = ("t_s", "camera", "blob_centres_m", "joints_m", "visible_px", "own_px", "centroid_px")
 _MJPG_QUALITY = 95
-# PNG level 1: a 640×480 frame encodes in a few ms, fast enough to record at camera rate.
-_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+# Frames are stored PNGs by default (level 0, no filter): a 640×480 frame encodes in ~1.6 ms and
+# decodes in ~1.3 ms, against ~30 and ~10 ms at level 1 (a camera's sensor noise leaves little to
+# compress: 520 kB instead of 920), so recording keeps up with the camera and a take replays, or
+# is processed offline, faster than real time. --png-level trades that for disk.
+_FRAME_FILTER = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+# Label images are flat areas of a few values: level 1 shrinks them ~50x for little time.
+_LABEL_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+DEFAULT_PNG_LEVEL = 0
 
 
 def frame_name(index: int) -> str:
@@ -173,8 +179,12 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _encode_png(image: np.ndarray, what: str) -> bytes:
-    ok, buf = cv2.imencode(".png", image, _PNG_PARAMS)
+def _frame_params(level: int) -> list[int]:
+    return [cv2.IMWRITE_PNG_COMPRESSION, int(level), *(_FRAME_FILTER if level == 0 else [])]
+
+
+def _encode_png(image: np.ndarray, what: str, params: list[int] = _LABEL_PARAMS) -> bytes:
+    ok, buf = cv2.imencode(".png", image, params)
     if not ok:
         raise DeviceError(f"{what}: OpenCV could not encode the image as PNG")
     return buf.tobytes()
@@ -210,9 +220,12 @@ class TakeWriter:
     def __init__(self, out: str | Path, *, camera_url: str, fps: float, size: tuple[int, int] = (0, 0),
                  lossless: bool = True, rig: Rig | None = None, camera_index: int | None = None,
                  force: bool = False, flush_every: int = 30, host_time: Callable[[int], int] | None = None,
-                 host_timeline: str = "") -> None:
+                 host_timeline: str = "", png_level: int = DEFAULT_PNG_LEVEL) -> None:
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, not {flush_every}")
+        if not 0 <= png_level <= 9:
+            raise ValueError(f"png_level must be 0 (stored, fastest) to 9 (smallest), not {png_level}")
+        self._png_params = _frame_params(png_level)
         self.path = Path(out)
         self.camera_url = camera_url
         self.fps = float(fps)
@@ -279,7 +292,8 @@ class TakeWriter:
                               f"{self.size[0]}×{self.size[1]}; a camera must not change size while recording")
         index = self.frames
         if self.format == "png":
-            _atomic_write(self.path / FRAMES_DIR / frame_name(index), _encode_png(image, f"take {self.path}"))
+            _atomic_write(self.path / FRAMES_DIR / frame_name(index),
+                          _encode_png(image, f"take {self.path}", self._png_params))
         else:
             self._write_video(image)
         if self._truth is not None:
@@ -365,20 +379,23 @@ class TakeWriter:
 def record(camera: Any, out: str | Path, frames: int | None = None, *, lossless: bool = True,
            force: bool = False, stop: threading.Event | None = None,
            progress: Callable[[int, int | None], None] | None = None, flush_every: int = 30,
-           host_time: Callable[[int], int] | None = None, host_timeline: str = "") -> TakeInfo:
+           host_time: Callable[[int], int] | None = None, host_timeline: str = "",
+           png_level: int = DEFAULT_PNG_LEVEL) -> TakeInfo:
     """Record `frames` frames (None: until the source ends or `stop` is set) from an open camera.
 
     The camera stays open (the caller owns it). `progress(done, total)` is called after each
     frame. A sim:// camera's ``rig``, ``camera_index`` and per-frame ground truth are kept. Ctrl-C
     (KeyboardInterrupt) closes the take before propagating, so it stays valid. Returns the
     manifest; its ``ended`` says why recording stopped ("frames", "stopped", "end of stream").
-    host_time, host_timeline: see `TakeWriter` (a recorder synced to a host).
+    host_time, host_timeline: see `TakeWriter` (a recorder synced to a host). png_level: the
+    frames' PNG compression (0 stored: fastest to write and read; 9 smallest).
     """
     if frames is not None and frames < 0:
         raise ValueError(f"frames must be >= 0, not {frames}")
     writer = TakeWriter(out, camera_url=camera.url, fps=camera.fps, size=camera.size, lossless=lossless,
                         rig=getattr(camera, "rig", None), camera_index=getattr(camera, "camera_index", None),
-                        force=force, flush_every=flush_every, host_time=host_time, host_timeline=host_timeline)
+                        force=force, flush_every=flush_every, host_time=host_time, host_timeline=host_timeline,
+                        png_level=png_level)
     ended = "frames"
     with writer:
         while frames is None or writer.frames < frames:
@@ -506,12 +523,13 @@ class Take:
         finally:
             video.release()
 
-    def truth(self, index: int) -> Truth | None:
-        """Ground truth of frame `index` (with its label image when kept), None if not recorded."""
+    def truth(self, index: int, labels: bool = True) -> Truth | None:
+        """Ground truth of frame `index` (with its label image when kept and `labels`), None if
+        not recorded."""
         if self._truth is None or index >= len(self._truth["t_s"]):
             return None
         record_i = {k: v[index] for k, v in self._truth.items()}
-        return Truth.from_record(record_i, labels=self.labels(index))
+        return Truth.from_record(record_i, labels=self.labels(index) if labels else None)
 
     def labels(self, index: int) -> np.ndarray | None:
         """Frame `index`'s H×W uint8 part-label image, None if not recorded."""

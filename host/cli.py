@@ -2,16 +2,18 @@
 """blobcap-host: the fusion host's command.
 
     blobcap-host demo [--cameras 4] [--motion exercise] [--seconds 20] [--report FILE]
-    blobcap-host run --rig RIG.toml --listen udp://0.0.0.0:5005 [--frames N] [--report FILE]
+    blobcap-host demo ... [--isolate] [--phases 0|random|F]
+    blobcap-host run --rig RIG.toml --listen udp://0.0.0.0:5005 [--frames N] [--until-end] [--report FILE]
+    blobcap-host process TAKE_DIR... --edge-config FILE... [--rig RIG] [--csv ...] [--bvh ...] [--record DIR]
     blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
     blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--video ...]
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE [--dry-run]]
     blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot_cli)
-    blobcap-host bench [--json] [--render] | swivel [--json] | devices list
+    blobcap-host bench [--json] [--render | --process | --isolate | --phases] | swivel [--json] | devices list
 
 Each command is an adapter over one library call (`host.demo.run_demo`, `host.loop.run`,
-`host.record.replay`, `host.bench.run`, `host.swivel.run_study`); known errors become one line
+`host.record.replay`, `host.process.process`, `host.bench.run`, `host.swivel.run_study`); known errors become one line
 and exit code 1 in `hal.cli.run_app`. Recording is `host.record.recording` around the receiver,
 exports are `host.export.exporting`'s pose sinks.
 """
@@ -286,6 +288,77 @@ def replay(
         raise typer.Exit(130)
 
 
+@app.command("process")
+def process_command(
+    takes: Annotated[list[Path], typer.Argument(metavar="TAKE_DIR...", help="One take per camera (blobcap-edge "
+                                                                         "record), recorded together.")],
+    edge_config: Annotated[list[Path] | None, typer.Option(
+        "--edge-config", metavar="FILE", help="The edge config of the take at the same position (background, colours, "
+                                              "[tracker] view_deg, camera_id); repeat per take [default: each take's "
+                                              "edge.toml].")] = None,
+    rig: Annotated[Path | None, typer.Option("--rig", metavar="FILE", help="The rig calibration TOML [default: the "
+                                                                           "takes' rig.toml, sim takes only].")] = None,
+    jobs: Annotated[int | None, typer.Option("--jobs", "-j", min=1, metavar="N",
+                                             help="Edge workers at a time [default: one per core].")] = None,
+    fps: Annotated[float | None, typer.Option("--fps", min=0.001, help="The rate views are grouped at [default: the "
+                                                                       "takes' frame rate].")] = None,
+    fusion: FusionOpt = "lsq",
+    height: Annotated[float, typer.Option("--height", metavar="M", help="The subject's height, metres.")] = 1.75,
+    workdir: Annotated[Path | None, typer.Option(
+        "--workdir", metavar="DIR", help="Keep the workers' logs and packet logs here [default: a temporary folder, "
+                                         "removed].")] = None,
+    record: RecordOpt = None,
+    bvh: BvhOpt = None,
+    csv: CsvOpt = None,
+    video: VideoOpt = None,
+    report: ReportOpt = None,
+) -> None:
+    """Process every frame of every camera's take into poses, offline, deterministically.
+
+    One blobcap-edge worker per camera (one per core at a time) runs the edge's 2-D perception on
+    every frame of its take (replay://TAKE?rate=max); the host groups the views by their recorded
+    capture instants and fuses and solves them as live. The same takes give the same poses on any
+    machine and core count. Writes --csv / --bvh / --video and --record (a recording that
+    `blobcap-host replay` turns into the same poses); progress is shown; Ctrl-C stops cleanly.
+    """
+    from hal.calibration import Rig
+    from hal.cli import Progress
+    from hal.errors import ConfigError
+    from host.demo import write_report
+    from host.export import ExportPaths, require_video
+    from host.process import CameraTake, ProcessConfig, format_report, rig_from_takes
+    from host.process import process as process_takes
+
+    configs = list(edge_config or [])
+    if configs and len(configs) != len(takes):
+        raise typer.BadParameter(f"{len(takes)} takes but {len(configs)} --edge-config: give each take its edge "
+                                 f"config, in the same order", param_hint="'--edge-config'")
+    if not configs:
+        configs = [Path(t) / "edge.toml" for t in takes]
+        missing = [str(c) for c in configs if not c.is_file()]
+        if missing:
+            raise ConfigError(f"no edge config for {', '.join(missing)}: give --edge-config FILE per take (the "
+                              f"camera's blobcap-edge config with its background and colours), or put one there")
+    if video is not None:
+        require_video()
+    rig_model = Rig.load(rig) if rig is not None else rig_from_takes(takes)
+    config = ProcessConfig(host=_host_config(fusion, height, fps or 30.0, compare=False), fps=fps, jobs=jobs,
+                           workdir=workdir, record=record, export=ExportPaths(bvh=bvh, csv=csv, video=video))
+    stop = threading.Event()
+    progress = Progress(Path(takes[0]).parent, "processing the takes in")
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
+        try:
+            result = process_takes([CameraTake(t, e) for t, e in zip(takes, configs)], rig_model, config,
+                                   stop=stop, progress=progress)
+        finally:
+            progress.end()
+    typer.echo(format_report(result.report))
+    if report is not None:
+        write_report(result.report, report)
+    if signal.SIGINT in caught:
+        raise typer.Exit(130)
+
+
 @app.command("export")
 def export_command(
     recording: RecordingArg,
@@ -315,8 +388,10 @@ def export_command(
 @app.command()
 def bench(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
-    cameras: Annotated[int, typer.Option("--cameras", min=2, max=16, help="Cameras per group.")] = 8,
-    frames: Annotated[int, typer.Option("--frames", min=10, help="Frames to time.")] = 600,
+    cameras: Annotated[int | None, typer.Option("--cameras", min=2, max=16, help="Cameras per group [default: 8; "
+                                                                                "--process: 4].")] = None,
+    frames: Annotated[int | None, typer.Option("--frames", min=10, help="Frames to time [default: 600; --process: "
+                                                                        "900 per camera].")] = None,
     render: Annotated[bool, typer.Option(
         "--render", help="Instead: time the renderer at 1280×720 (draw + JPEG, one core), then the fusion loop at "
                          "30 Hz with no renderer, a render thread and a render process (about 40 s).")] = False,
@@ -328,11 +403,23 @@ def bench(
                          "and kick: the hands' error ratio and the latency it costs.")] = False,
     seconds: Annotated[float, typer.Option("--seconds", min=2.0, help="Length of each demo run (--isolate, "
                                                                       "--phases).")] = 20.0,
+    process: Annotated[bool, typer.Option(
+        "--process", help="Instead: make 4 simulated 640×480 takes with blobcap-edge record and time blobcap-host "
+                          "process on them: frames/s, real-time factor, per stage, accuracy (a few minutes).")] = False,
+    lossy: Annotated[bool, typer.Option("--lossy", help="With --process: Motion-JPEG takes instead of PNG.")] = False,
 ) -> None:
     """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs).
 
     With --render: the live view's cost, frame time and what it adds to each pose's latency.
     With --isolate or --phases: whole demo runs compared (a few minutes)."""
+    if process:
+        from host import process_bench
+
+        r = process_bench.bench(frames=frames or 900, cameras=cameras or 4, lossless=not lossy,
+                                say=lambda text: typer.echo(text, err=True))
+        typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else process_bench.format_bench(r))
+        return
+    cameras, frames = cameras or 8, frames or 600
     if isolate or phases:
         from host import demo_bench
 

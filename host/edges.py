@@ -47,12 +47,13 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         pass
 
 
-def _tail(path: Path, lines: int = 6) -> str:
+def tail(path: Path, lines: int = 6) -> str:
+    """The last `lines` non-empty lines of a log, on one line (for a one-line error)."""
     try:
-        text = path.read_text(errors="replace").strip().splitlines()
+        text = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
     except OSError:
-        return ""
-    return " | ".join(text[-lines:])
+        return "(no log)"
+    return " | ".join(text[-lines:]) or "(nothing logged)"
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,7 @@ def run_steps(steps: Sequence[EdgeStep], *, parallel: int = 2, timeout_s: float 
                 proc.wait()
                 raise
         if rc != 0:
-            raise DeviceError(f"{step.what} failed (exit {rc}): {_tail(step.log)} (log: {step.log})")
+            raise DeviceError(f"{step.what} failed (exit {rc}): {tail(step.log)} (log: {step.log})")
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
         for future in [pool.submit(one, s) for s in steps]:
@@ -110,7 +111,7 @@ class EdgeProcesses:
         for proc, step in self.procs:
             rc = proc.poll()
             if rc is not None and not (ending and rc == 0):
-                raise DeviceError(f"{step.what} exited early (exit {rc}): {_tail(step.log)} (log: {step.log})")
+                raise DeviceError(f"{step.what} exited early (exit {rc}): {tail(step.log)} (log: {step.log})")
 
     def close(self, grace_s: float = 5.0) -> list[int | None]:
         """SIGTERM every child, wait up to `grace_s`, SIGKILL the rest. Returns the exit codes."""

@@ -63,14 +63,14 @@ from hal import wire
 from hal.calibration import Rig
 from hal.clock import FakeClock
 from hal.errors import ConfigError, DeviceError, WireError
-from hal.packetlog import HEADER_SIZE, Datagram, Tick, iter_records, read_log
+from hal.packetlog import HEADER_SIZE, Datagram, iter_records, read_log, record_size
 from hal.take import TRUTH, Take
 from hal.url import build
-from host.edges import EdgeProcesses, EdgeStep
+from host.edges import EdgeProcesses, EdgeStep, tail
 from host.export import ExportPaths, exporting
 from host.loop import HostConfig, Pipeline, PoseFrame
 from host.receiver import Group, Receiver
-from host.record import LOG_NAME, recording
+from host.record import LOG_NAME, NoLink, recording
 
 __all__ = ["CameraTake", "ProcessConfig", "ProcessResult", "process", "rig_from_takes", "format_report"]
 
@@ -79,7 +79,6 @@ logger = logging.getLogger(__name__)
 _POLL_S = 0.05          # how often the worker loop looks at the children, their logs and `stop`
 _END_POLL_NS = 1_000_000_000  # the last poll, this long after the last capture: every group is out
 _TAIL_LINES = 3         # lines of a failed worker's log in its error
-_RECORD_FIXED = 20      # bytes of a packet-log record besides its source and data (hal.packetlog)
 _RATE_TOLERANCE = 1e-3  # takes whose nominal rates differ by more than this (relative) disagree
 # The agent's final summary line (edge.agent.AgentStats.summary): per-stage medians, ms.
 _SUMMARY = re.compile(r"median ms: wait ([-+\w.]+), resize ([-+\w.]+), 2dpm ([-+\w.]+), send ([-+\w.]+)")
@@ -287,11 +286,9 @@ class _LogCounter:
         used = 0
         try:
             for record in iter_records(io.BytesIO(data)):
+                used += record_size(record)
                 if isinstance(record, Datagram):
-                    used += _RECORD_FIXED + len(record.source.encode("utf-8")) + len(record.data)
                     self.packets += wire.peek_type(record.data) == wire.MSG_BLOBS
-                elif isinstance(record, Tick):
-                    used += _RECORD_FIXED
         except WireError:
             pass                    # a damaged log: read_log names it at the end
         self.offset += used
@@ -311,19 +308,12 @@ class _Worker:
 
 
 def _worker_step(cam: _Camera) -> EdgeStep:
-    take_url = build("replay", urllib.parse.quote(str(cam.source.take.resolve())), rate="max")
+    # rate=max: every frame, at its recorded instant; labels=0: 2DPM never looks at them.
+    take_url = build("replay", urllib.parse.quote(str(cam.source.take.resolve())), rate="max", labels=False)
     link_url = build("file", urllib.parse.quote(str(cam.packets.resolve())))
     return EdgeStep(("run", "--config", str(cam.source.edge_config), "--camera", take_url,
                      "--camera-id", str(cam.camera_id), "--host", link_url), cam.log,
                     f"camera {cam.camera_id} (take {cam.source.take}): blobcap-edge run")
-
-
-def _tail(path: Path) -> str:
-    try:
-        lines = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
-    except OSError:
-        return "(no log)"
-    return " | ".join(lines[-_TAIL_LINES:]) or "(nothing logged)"
 
 
 def _run_workers(workers: Sequence[_Worker], jobs: int, stop: threading.Event, total: int,
@@ -358,7 +348,7 @@ def _run_workers(workers: Sequence[_Worker], jobs: int, stop: threading.Event, t
                     if stop.is_set():   # Ctrl-C reaches the children too: they stopped, not failed
                         return False
                     where = f" (log: {w.step.log})" if keep_logs else ""
-                    raise DeviceError(f"{w.step.what} failed (exit {rc}): {_tail(w.step.log)}{where}")
+                    raise DeviceError(f"{w.step.what} failed (exit {rc}): {tail(w.step.log, _TAIL_LINES)}{where}")
             done = sum(w.counter.packets for w in workers)
             if progress is not None and done != reported:
                 progress(done, total)
@@ -386,15 +376,6 @@ def _agent_stages_ms(log: Path) -> dict[str, float]:
 
 
 # -- stage 2: the host ---------------------------------------------------------------------------
-
-
-class _NoLink:
-    """The receiver's link: never read (the datagrams are handed in), closes quietly."""
-
-    url = "process"
-
-    def close(self) -> None:
-        pass
 
 
 @dataclass(frozen=True)
@@ -499,7 +480,7 @@ def _fuse(streams: Sequence[_Stream], rig: Rig, host: HostConfig, offsets: dict[
     merged = _merged(streams)
     clock = FakeClock(merged[0][0] if merged else 0)
     ids = [s.camera_id for s in streams]
-    receiver = Receiver(_NoLink(), ids, host.receiver, clock, offsets_ns={c: offsets[c] for c in ids})
+    receiver = Receiver(NoLink(), ids, host.receiver, clock, offsets_ns={c: offsets[c] for c in ids})
     pipeline = Pipeline(rig, host)
     with recording(config.record, receiver, rig, host, clock=clock), \
             exporting(config.export, host, rig, block=True) as export_sinks:

@@ -73,7 +73,7 @@ from hal.packetlog import Datagram, PacketLog, PacketLogWriter, read_log
 from host.receiver import Group, Receiver, ReceiverStats
 
 __all__ = ["LOG_NAME", "RIG_NAME", "SETTINGS_NAME", "RATES", "Recorder", "recording", "Recording", "LogReplay",
-           "ReplayResult", "replay", "settings_dict", "host_config_from"]
+           "ReplayResult", "replay", "settings_dict", "host_config_from", "NoLink"]
 
 logger = logging.getLogger(__name__)
 
@@ -329,8 +329,9 @@ class Recording:
 # -- replay ---------------------------------------------------------------------------------------
 
 
-class _NoLink:
-    """The link of a replayed Receiver: never read (records are handed in), closes quietly."""
+class NoLink:
+    """The link of a Receiver fed by hand (a replay, offline processing): never read (the
+    datagrams are handed in), answers nothing, closes quietly."""
 
     url = "replay"
 
@@ -351,7 +352,7 @@ class LogReplay:
         records = rec.log.records
         self.t_first_ns = records[0].t_ns if records else rec.log.header.t_start_ns
         self.clock = FakeClock(self.t_first_ns)
-        self.receiver = Receiver(_NoLink(), rec.camera_ids, rec.config.receiver, self.clock, rec.offsets_ns)
+        self.receiver = Receiver(NoLink(), rec.camera_ids, rec.config.receiver, self.clock, rec.offsets_ns)
         self.rate = rate
         self.stop = stop or threading.Event()
         self.pace_clock = pace_clock or SystemClock()

@@ -254,3 +254,25 @@ def test_the_benchmark_table_says_where_the_time_goes(recorded):
     text = format_bench(report)
     assert "real time" in text and "edge workers" in text and "start-up" in text
     assert "PNG decode 11.50 ms" in text and "uncompressed PNG: 1.50 ms" in text
+
+
+def test_the_process_command_writes_what_the_library_call_does(studio, recorded, tmp_path):
+    """`blobcap-host process TAKE... --edge-config FILE...` is a thin adapter: the same CSV."""
+    from typer.testing import CliRunner
+
+    from host.cli import app
+
+    rig, cameras = studio
+    rig_path = tmp_path / "rig.toml"
+    rig.dump(rig_path)
+    out = tmp_path / "cli.csv"
+    args = ["process", *[str(c.take) for c in cameras], "--rig", str(rig_path), "--csv", str(out), "-j", "2"]
+    for c in cameras:
+        args += ["--edge-config", str(c.edge_config)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    _, csv_path, _ = recorded
+    assert out.read_bytes() == csv_path.read_bytes()
+    # Without --edge-config, each take's edge.toml; none there is one line naming them.
+    bad = CliRunner().invoke(app, ["process", str(cameras[0].take), "--rig", str(rig_path)])
+    assert bad.exit_code != 0 and "no edge config for" in str(bad.exception or bad.output)

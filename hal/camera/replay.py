@@ -22,6 +22,8 @@ Options:
 * ``loop=1`` starts again at the end, seq and timestamps continuing upward; with ``loop=0``
   ``read()`` raises `EndOfStream` at the end.
 * ``fps`` is used only when neither the take nor the file gives a frame rate (default 30).
+* ``labels=0``: a sim take's ground truth without its label images (decoding them costs about
+  a millisecond a frame that 2-D perception never uses; offline processing turns them off).
 
 The shared timeline (``rate=realtime``). Frame instants are recorded instants moved onto the
 live clock by an *anchor*: recorded instant ``rec`` plays at host instant ``host``, and every
@@ -127,8 +129,9 @@ class _Source:
 
 
 class _TakeSource(_Source):
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, labels: bool = True) -> None:
         self.take = Take(path)
+        self.labels = labels
         info = self.take.info
         self.size = info.size
         self.fps = info.fps
@@ -160,7 +163,7 @@ class _TakeSource(_Source):
                 if image is None:
                     raise EndOfStream(f"take {take.path}: its video ends before frame {i}")
                 meta: dict[str, Any] = {}
-                truth = take.truth(i)
+                truth = take.truth(i, labels=self.labels)
                 if truth is not None:  # as the sim backend gives it
                     meta["truth"] = truth
                     meta["t_s"] = truth.t_s
@@ -254,6 +257,7 @@ class ReplayCamera(CameraBase):
                         choices=("realtime", "max")),
             "loop": Opt(bool, False, "start again at the end"),
             "fps": Opt(float, 30.0, "frame rate when neither the take nor the file gives one", min=0.001),
+            "labels": Opt(bool, True, "a sim take's ground truth with its label images"),
         },
     )
 
@@ -294,7 +298,7 @@ class ReplayCamera(CameraBase):
         try:
             if path.is_dir():
                 if is_take(path):
-                    return _TakeSource(path)
+                    return _TakeSource(path, url["labels"])
                 return _FolderSource(path, url["fps"])
             return _VideoSource(path, url["fps"])
         except ConfigError as exc:
