@@ -169,7 +169,9 @@ class AgentStats:
     frames overwritten before processing. lost: frames the camera lost (seq gaps). sent /
     send_errors: packets the sender took / refused. camera_failures: failed reads or reopen
     attempts; reopens: successful reopens. late: frames that reached the agent more than two
-    frame periods after their capture instant. ended: "frames", "stopped" or "camera ended".
+    frame periods after their capture instant. behind: frames the source skipped because their
+    instant had passed (a replay decoding slower than real time; part of `lost`). ended:
+    "frames", "stopped" or "camera ended".
     sync: the clock sync's one-line state ("" without it).
     """
 
@@ -187,6 +189,7 @@ class AgentStats:
     ended: str = ""
     late: int = 0
     sync: str = ""
+    behind: int = 0
 
     @property
     def fps(self) -> float:
@@ -200,6 +203,9 @@ class AgentStats:
     def counts(self) -> str:
         text = (f"drops {self.drops}, camera lost {self.lost}, send errors {self.send_errors}, "
                 f"camera failures {self.camera_failures}, reopens {self.reopens}")
+        if self.behind:
+            text += (f"; the source is slower than real time: {self.behind} frames skipped (decode a take "
+                     f"offline with blobcap-host process to use every frame)")
         if self.late:
             text += (f"; {self.late} frames late (over {_LATE_PERIODS} frame periods after capture: this PC or "
                      f"the source is slower than real time)")
@@ -261,6 +267,7 @@ class _Capture(threading.Thread):
         self.failures = 0
         self.reopens = 0
         self.late = 0
+        self.behind = 0
         self.ended = False
         self.error: BaseException | None = None
         self.paced = bool(getattr(camera, "paced", True))
@@ -317,6 +324,7 @@ class _Capture(threading.Thread):
             self.captured += 1
             if self.paced and self._late_ns is not None and self.clock.now_ns() - frame.t_capture_ns > self._late_ns:
                 self.late += 1
+            self.behind = int(getattr(self.camera, "skipped", 0) or 0)
             self.slot.put(frame, lost + pending_lost, self.halt)
             pending_lost = 0
 
@@ -390,7 +398,7 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
         return AgentStats(frames=processed, captured=capture.captured, drops=slot.overwritten, lost=capture.lost,
                           sent=sent, send_errors=send_errors, camera_failures=capture.failures,
                           reopens=capture.reopens, elapsed_s=(clock.now_ns() - t_start_ns) / 1e9,
-                          stage_ms=stage_ms, latency_ms=latency_ms, ended=ended, late=capture.late,
+                          stage_ms=stage_ms, latency_ms=latency_ms, ended=ended, late=capture.late, behind=capture.behind,
                           sync=sync.stats().summary() if sync is not None else "")
 
     def report_if_due(now_ns: int) -> None:

@@ -230,8 +230,10 @@ def score(poses: Sequence[PoseFrame], truth_at: Callable[[np.ndarray], tuple[np.
 
 
 def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, t0_ns: int,
-                stop: threading.Event) -> None:
-    """Wait until every edge has logged its start line (camera open, models loaded), or t0.
+                stop: threading.Event, receiver: Receiver) -> None:
+    """Wait until every edge has logged its start line (camera open, models loaded, clock
+    synced), or t0, answering the edges' clock-sync requests meanwhile (an edge waits for its
+    first estimate before it starts).
 
     An edge that is not ready by t0 joins late: its first frames are missing and the host fuses
     without it meanwhile, which the report shows; say so rather than let it pass unnoticed.
@@ -241,7 +243,8 @@ def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, t
         edges.check()
         waiting = [s for s in waiting if "-> 2DPM" not in _read(s.log)]
         if waiting:
-            stop.wait(0.1)
+            # No frame is captured before t0, so no group can come out of this; it only answers.
+            receiver.next_groups(0.1)
     for step in waiting:
         logger.warning("%s was not ready at the start instant; it joins late", step.what)
 
@@ -334,7 +337,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             for i, step in enumerate(steps):
                 edges.start(step, pcs[i] if pcs else None)
             sampler = _ClockSampler(receiver, clock, true_offsets).start()
-            _wait_ready(steps, edges, clock, t0_ns, stop)
+            _wait_ready(steps, edges, clock, t0_ns, stop, receiver)
             where = (f"each on its own simulated PC (network and time namespaces; clocks "
                      f"{', '.join(f'{o / 3.6e12:+.2f} h' for o in true_offsets)} from this one)" if pcs
                      else f"→ udp://127.0.0.1:{port}")

@@ -356,3 +356,31 @@ def test_a_source_that_is_not_real_time_is_processed_frame_by_frame(models, tmp_
     recorded = takes.Take(tmp_path / "take").t_capture_ns.tolist()
     assert [p.t_capture_ns for p in packets] == recorded          # the recorded instants
     assert ends and ends[0].reason == wire.EndReason.SOURCE_ENDED and ends[0].frames == 15
+
+
+def test_a_replay_slower_than_real_time_says_so_in_the_stats(models, tmp_path, monkeypatch):
+    """A take whose frames take 80 ms each to decode, replayed at its 30 fps: the replay skips the
+    frames whose instant passed (it stays on time), and the agent's summary says the source is
+    slower than real time."""
+    from hal import take as takes
+
+    with open_camera(f"{CAMERA}&rate=max") as cam:
+        takes.record(cam, tmp_path / "take", 30)
+    decode = takes.Take.image
+
+    def slow_decode(self, index):
+        time.sleep(0.08)       # the stand-in for a slow disk or a big PNG, not a wait for readiness
+        return decode(self, index)
+
+    monkeypatch.setattr(takes.Take, "image", slow_decode)
+    clock = SystemClock()
+    cfg = config(host="mem://agent-behind")
+    with open_sender(cfg.host) as sender, open_receiver(cfg.host) as receiver:
+        stats = agent.run(lambda: open_camera(f"replay://{tmp_path / 'take'}", clock=clock), sender,
+                          perception(models, cfg), cfg, clock=clock)
+        packets = drain(receiver)
+    assert stats.ended == "camera ended" and stats.behind > 0 and stats.lost >= stats.behind
+    assert "the source is slower than real time" in stats.summary()
+    assert len(packets) < 30
+    seqs = [p.seq for p in packets]
+    assert all(p.flags & wire.FLAG_FRAMES_LOST for p, prev in zip(packets[1:], seqs) if p.seq != prev + 1)

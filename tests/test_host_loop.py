@@ -212,3 +212,31 @@ def test_demo_end_to_end_report_and_ctrl_c_leaves_no_edge_behind(tmp_path):
     assert "Traceback" not in err
     time.sleep(0.5)
     assert not _edge_processes(str(work2))
+
+
+def test_the_loop_ends_when_every_stream_has_ended_and_frames_count_frame_periods(scene):
+    from hal import wire
+
+    rig, world = scene
+    clock = SystemClock()
+    with Receiver.open("mem://loop-end", camera_ids_of(rig), ReceiverConfig(), clock) as receiver, \
+            open_sender("mem://loop-end") as tx:
+        t0 = clock.now_ns()
+        for k in range(10):
+            for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
+                tx.send(encode(p))
+        for c in range(len(rig)):
+            tx.send(wire.encode_message(wire.EndOfStream(c, 1, 10, 9, 10, t0, wire.EndReason.SOURCE_ENDED)))
+        poses: list = []
+        stats = run(receiver, Pipeline(rig, HostConfig(compare=False)), clock=clock, until_end=True,
+                    sinks=[poses.append])
+    assert stats.poses == 10 and [p.seq for p in poses] == list(range(10))
+    with Receiver.open("mem://loop-frames", camera_ids_of(rig), ReceiverConfig(), clock) as receiver, \
+            open_sender("mem://loop-frames") as tx:
+        t0 = clock.now_ns()
+        for k in list(range(3)) + list(range(5, 12)):          # frames 3 and 4 were lost
+            for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
+                tx.send(encode(p))
+        poses = []
+        run(receiver, Pipeline(rig, HostConfig(compare=False)), clock=clock, frames=8, sinks=[poses.append])
+    assert [p.seq for p in poses] == [0, 1, 2, 5, 6, 7]          # the first 8 frame periods, not 8 poses

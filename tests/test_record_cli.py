@@ -167,3 +167,28 @@ def test_sim_record_replays_bit_exact(tmp_path):
     # A fresh sim camera with the same URL renders the same frames (the simulator is deterministic).
     assert all(np.array_equal(a.image, b.image) for a, b in zip(got, sent))
     assert [f.seq for f in got] == [f.seq for f in sent]
+
+
+def test_record_synced_to_a_host_stamps_every_frame_on_the_hosts_clock(tmp_path):
+    from host.receiver import Receiver
+
+    with Receiver.open("udp://127.0.0.1:0", (0,)) as host:
+        host.start()
+        out = tmp_path / "take"
+        result = runner.invoke(app, ["record", "-c", "sim://?camera=0&rate=max", "-n", "4", "-o", str(out),
+                                     "--sync", f"udp://127.0.0.1:{host.address[1]}", "--camera-id", "0"])
+        assert result.exit_code == 0, result.output
+        assert host.stats().camera(0).sync_requests >= 2
+    take = takes.Take(out)
+    assert take.timeline == f"host:{host.host_clock_id:016x}"
+    # One machine: the host's clock is this one, to the estimate's bound.
+    assert take.t_host_ns is not None and np.abs(take.t_host_ns - take.t_capture_ns).max() < 1_000_000
+
+
+def test_record_synced_to_no_host_is_one_line_saying_what_to_start(tmp_path):
+    from conftest import free_udp_port
+
+    result = runner.invoke(app, ["record", "-c", "sim://?camera=0&rate=max", "-n", "2", "-o", str(tmp_path / "t"),
+                                 "--sync", f"udp://127.0.0.1:{free_udp_port()}"])
+    assert result.exit_code == 1   # the app's error boundary (run_app) prints it as one line
+    assert "no clock-sync reply in 5 s; start blobcap-host there first" in str(result.exception)
