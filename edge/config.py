@@ -29,14 +29,13 @@ types and bad values raise `ConfigError` naming the key and the file, on one lin
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from edge.blobs import TrackerConfig
-from hal import link
+from hal import link, tomlw
 from hal.errors import ConfigError, HalError
 from hal.url import parse, split
 
@@ -170,15 +169,7 @@ def load_config(path: str | Path) -> EdgeConfig:
     """Read an edge config TOML (see the module docstring). Raises ConfigError naming the file."""
     p = Path(path)
     source = str(p)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"edge config {source}: not found; give the path of an edge TOML "
-                          f"(example: deploy/edge/edge-cam0.toml)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"edge config {source}: cannot read it ({getattr(exc, 'strerror', None) or exc})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"edge config {source}: not valid TOML ({exc})") from exc
+    data = tomlw.load_file(p, "edge config", "give the path of an edge TOML (example: deploy/edge/edge-cam0.toml)")
     for key in data:
         if key not in _KEYS:
             raise ConfigError(f"edge config {source}: unknown key {key!r}; known: {', '.join(_KEYS)}")

@@ -5,6 +5,8 @@ The standard library reads TOML (`tomllib`) but does not write it, and no TOML w
 dependencies. This covers what our files hold: tables, nested tables, strings, booleans, integers,
 floats (written with ``repr`` so they read back bit-identical), dates and times, and (nested)
 arrays of those. ``tomllib.loads(dumps(d)) == d`` for any such `d`, which the tests check.
+`load_file` is the reading side every loader shares: a file's TOML or one `ConfigError` line
+naming the file and what is wrong with it.
 """
 
 from __future__ import annotations
@@ -13,8 +15,12 @@ import datetime as _dt
 import json
 import math
 import re
+import tomllib
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
+
+from hal.errors import ConfigError
 
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
@@ -69,3 +75,17 @@ def _emit(table: Mapping[str, Any], path: list[str], lines: list[str]) -> None:
         lines.append(f"{_key(k)} = {_value(v)}")
     for k, v in tables:
         _emit(v, path + [k], lines)
+
+
+def load_file(path: str | Path, what: str, missing: str = "") -> dict[str, Any]:
+    """The TOML table in `path`. Raises ConfigError "`what` PATH: ..." naming what is wrong:
+    not found (followed by `missing`, the hint for that case), unreadable, not TOML."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {p}: not found" + (f"; {missing}" if missing else "")) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} {p}: cannot read it ({getattr(exc, 'strerror', None) or exc})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {p}: not valid TOML ({exc})") from exc

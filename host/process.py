@@ -50,7 +50,6 @@ import shutil
 import tempfile
 import threading
 import time
-import tomllib
 import urllib.parse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -59,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from hal import wire
+from hal import tomlw, wire
 from hal.calibration import Rig
 from hal.clock import FakeClock
 from hal.errors import ConfigError, DeviceError, WireError
@@ -169,15 +168,8 @@ def _edge_config_keys(path: Path) -> dict[str, Any]:
     The host never imports `edge` (DESIGN.md §2): the worker parses the file in full and names
     anything else wrong with it; this only reads the camera id and checks the models are there.
     """
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"edge config {path}: not found; give each take's edge TOML (background, colours, "
-                          f"[tracker] view_deg; example: deploy/edge/edge-sim0.toml)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"edge config {path}: cannot read it ({getattr(exc, 'strerror', None) or exc})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"edge config {path}: not valid TOML ({exc})") from exc
+    data = tomlw.load_file(path, "edge config", "give each take's edge TOML (background, colours, [tracker] "
+                                                "view_deg; example: deploy/edge/edge-sim0.toml)")
     commands = {"background": "blobcap-edge background capture --camera URL --out FILE",
                 "colours": "blobcap-edge colours learn ... --out FILE"}
     for key, command in commands.items():
