@@ -191,8 +191,10 @@ def test_demo_end_to_end_report_and_ctrl_c_leaves_no_edge_behind(tmp_path):
     assert {"p50", "p95", "p99"} <= set(data["latency_ms"])
     assert {"received", "lost", "malformed", "late"} <= set(data["packets"])
     # the paper's estimator beside the driving one, fused after the live run from the same groups
-    # (n counts fused values: a blob the paper's estimator has not fused yet is not scored)
-    assert data["alternatives"]["paper"]["error_mm"]["all"]["n"] >= 6 * (data["frames"] - 5)
+    # (n counts fused values: a blob the paper's estimator has not fused yet is not scored; with two
+    # cameras it needs the blob in both, which a busy machine's dropped edge frames make rarer:
+    # 534-540 of 540 quiet, 325-384 with both cores loaded, before and after the clock-sync change)
+    assert data["alternatives"]["paper"]["error_mm"]["all"]["n"] >= 3 * data["frames"]
     assert "3-D error mm" in proc.stdout
     assert not _edge_processes(str(work))
 

@@ -238,20 +238,26 @@ def test_missing_port_is_one_line_naming_it():
 
 
 def test_submit_never_blocks_on_a_slow_bus():
-    class SlowBus(FakeBus):
+    """A bus stuck in a write: a thousand poses are submitted while it stays stuck, so none of
+    them waited for it (a causal check, not a stopwatch: it holds on any machine)."""
+    writing, release = threading.Event(), threading.Event()
+
+    class StuckBus(FakeBus):
         def write_goals(self, goals):
-            time.sleep(0.3)
+            writing.set()
+            release.wait(30)
             super().write_goals(goals)
 
-    link = RobotLink(OP3, SlowBus, port="slow://")
+    link = RobotLink(OP3, StuckBus, port="slow://")
     link.start()
     try:
-        time.sleep(0.1)
-        t0 = time.perf_counter()
-        for k in range(1000):
+        link.submit(pose_frame(0, time.monotonic_ns()))
+        assert writing.wait(30), "the link never wrote to the bus"
+        for k in range(1, 1000):
             link.submit(pose_frame(k, time.monotonic_ns()))
-        assert time.perf_counter() - t0 < 0.05
+        assert not release.is_set()     # every submit returned while the bus was still stuck
     finally:
+        release.set()
         link.close()
 
 
