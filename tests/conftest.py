@@ -36,3 +36,24 @@ def shared_data() -> Path:
     if path is None:
         pytest.skip("real data folder ../shared/data is absent (set BLOBCAP_SHARED_DATA to point at it)")
     return path
+
+
+UNPRIVILEGED = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all"]
+
+
+def unprivileged_argv() -> list[str]:
+    """The prefix that runs a command as nobody without capabilities, or skip the test: no
+    setpriv, or this checkout (and its interpreter) cannot be read by nobody (a CI clone in a
+    private temporary folder)."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("setpriv") is None:
+        pytest.skip("no setpriv (util-linux) to drop to an unprivileged user")
+    probe = subprocess.run([*UNPRIVILEGED, sys.executable, "-c", "import hal"], capture_output=True, text=True,
+                           cwd="/", env={"PATH": os.environ.get("PATH", ""), "PYTHONPATH": str(REPO)})
+    if probe.returncode != 0:
+        pytest.skip(f"an unprivileged user cannot run this checkout's Python here ({REPO} is not readable to it: "
+                    f"{probe.stderr.strip().splitlines()[-1][:120] if probe.stderr.strip() else probe.returncode})")
+    return list(UNPRIVILEGED)

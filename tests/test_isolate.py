@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from conftest import REPO
+from conftest import REPO, unprivileged_argv
 from hal.errors import HalError
 from hal.netns import check_available
 
@@ -57,13 +57,10 @@ def test_edges_on_other_clocks_and_network_stacks_are_synced_and_fused(tmp_path)
 
 
 def test_an_unprivileged_isolate_is_one_line_saying_so(tmp_path):
-    proc = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all",
-                           sys.executable, "-m", "host.cli", "demo", "--isolate", "--seconds", "1", "--no-console",
-                           "--workdir", str(tmp_path / "w")],
+    proc = subprocess.run([*unprivileged_argv(), sys.executable, "-m", "host.cli", "demo", "--isolate", "--seconds",
+                           "1", "--no-console", "--workdir", str(tmp_path / "w")],
                           capture_output=True, text=True, cwd="/", timeout=300,
                           env={"PATH": "/usr/sbin:/usr/bin:/sbin:/bin", "PYTHONPATH": str(REPO)})
-    if "setpriv" in proc.stderr and proc.returncode != 1:
-        pytest.skip(f"setpriv cannot drop privileges here: {proc.stderr.strip()[:200]}")
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert lines[-1].startswith("blobcap-host: error:") and "--isolate needs root" in lines[-1]

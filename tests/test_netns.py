@@ -19,6 +19,8 @@ import time
 
 import pytest
 
+from conftest import REPO, unprivileged_argv
+
 from hal import netns
 from hal.errors import BackendUnavailable, ConfigError, DeviceError, HalError
 from hal.netns import Namespaces, check_available, default_offsets_ns, remove_stale
@@ -288,11 +290,9 @@ def test_kernel_without_time_namespaces_is_one_line(monkeypatch, tmp_path):
 
 
 def test_a_real_unprivileged_process_gets_the_one_line(privileged):
-    if shutil.which("setpriv") is None:
-        pytest.skip("no setpriv (util-linux) to drop to an unprivileged user")
     code = "from hal.netns import check_available as c; c()"
-    done = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", code],
-                          capture_output=True, text=True)
+    done = subprocess.run([*unprivileged_argv(), sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd="/", env={"PATH": os.environ.get("PATH", ""), "PYTHONPATH": str(REPO)})
     assert done.returncode == 1
     assert done.stderr.strip().splitlines()[-1] == ("hal.errors.BackendUnavailable: --isolate needs root (network "
                                                     "and time namespaces); run as root, or without --isolate")
