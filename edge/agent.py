@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from edge.background import BackgroundModel
-from edge.blobs import Perception, TrackState, extract_blobs, resize_to
+from edge.blobs import Perception, TrackState, extract_blobs, resize_to, swap_names
 from edge.colour import ColourModel
 from edge.config import EdgeConfig
 from hal import wire
@@ -172,7 +172,9 @@ class AgentStats:
     frame periods after their capture instant. behind: frames the source skipped because their
     instant had passed (a replay decoding slower than real time; part of `lost`). ended:
     "frames", "stopped" or "camera ended".
-    sync: the clock sync's one-line state ("" without it).
+    sync: the clock sync's one-line state ("" without it). renamed: the host's corrections
+    applied (hands or feet renamed); view_deg: the view of the subject the host last gave (None:
+    the config's).
     """
 
     frames: int = 0
@@ -190,6 +192,8 @@ class AgentStats:
     late: int = 0
     sync: str = ""
     behind: int = 0
+    renamed: int = 0
+    view_deg: float | None = None
 
     @property
     def fps(self) -> float:
@@ -209,6 +213,10 @@ class AgentStats:
         if self.late:
             text += (f"; {self.late} frames late (over {_LATE_PERIODS} frame periods after capture: this PC or "
                      f"the source is slower than real time)")
+        if self.renamed:
+            text += f"; {self.renamed} renamed by the host"
+        if self.view_deg is not None:
+            text += f"; view {self.view_deg:+.0f}° (from the host)"
         if self.sync:
             text += f"; {self.sync}"
         return text
@@ -373,7 +381,10 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     stays open (the caller's). perception: `prepare_perception` for the camera's frame size.
     Errors opening the first camera propagate; later camera failures are logged and retried.
     sync: the `hal.clocksync.SyncClient` running on the sender's link (the caller starts and
-    closes it), for the stats line and the end-of-stream's epoch; None without clock sync.
+    closes it), for the stats line and the end-of-stream's epoch, and the host's corrections:
+    before each frame the newest one is applied (the tracker's hands or feet renamed, its view of
+    the subject updated), so the 2-D tracking continues under the names every view agrees on;
+    None without clock sync.
     Returns the run's statistics (also logged as the final summary line).
     """
     if frames is not None and frames < 0:
@@ -387,7 +398,8 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     capture = _Capture(camera, open_camera, slot, config, clock, url)
     timings = _Timings()
     interval_ns = round(config.stats_interval_s * 1e9)
-    processed = sent = send_errors = 0
+    processed = sent = send_errors = corrected = 0
+    host_view: float | None = None
     last_seq, last_capture_ns = 0, 0
     state: TrackState | None = None
     ended = "frames"
@@ -399,6 +411,7 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
                           sent=sent, send_errors=send_errors, camera_failures=capture.failures,
                           reopens=capture.reopens, elapsed_s=(clock.now_ns() - t_start_ns) / 1e9,
                           stage_ms=stage_ms, latency_ms=latency_ms, ended=ended, late=capture.late, behind=capture.behind,
+                          renamed=corrected, view_deg=host_view,
                           sync=sync.stats().summary() if sync is not None else "")
 
     def report_if_due(now_ns: int) -> None:
@@ -429,6 +442,14 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
                 ended = "stopped" if stop.is_set() else "camera ended"
                 break
             frame, lost = got
+            correction = sync.take_correction() if sync is not None else None
+            if correction is not None:
+                if state is not None and (correction.swap_hands or correction.swap_feet):
+                    state = swap_names(state, correction.swap_hands, correction.swap_feet)
+                    corrected += 1
+                if correction.view_deg is not None:
+                    perception = perception.with_view(correction.view_deg)
+                    host_view = correction.view_deg
             t_got_ns = clock.now_ns()
             image = resize_to(frame.image, config.processing_size)
             t_resized_ns = clock.now_ns()

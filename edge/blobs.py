@@ -126,6 +126,7 @@ rule below was measured on, and is needed by, some of its runs or held-out runs)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -138,7 +139,8 @@ from hal.wire import BLOB_NAMES, Blob, Status
 
 __all__ = ["TrackerConfig", "Perception", "TrackState", "BlobTrack", "ClassResult", "resize_to", "extract_blobs",
            "find_subject", "classify_subject", "class_mask", "torso_blob", "track_class", "track_blobs",
-           "colour_stage", "kmeans_stage", "ColourStage", "shade_pixels", "initial_state", "SKIN", "SOCK", "SHIRT"]
+           "colour_stage", "kmeans_stage", "ColourStage", "shade_pixels", "initial_state", "swap_names", "SKIN", "SOCK",
+           "SHIRT"]
 
 # Labels of the tracker's class map (Perception remaps the colour model's labels to these).
 SKIN, SOCK, SHIRT, OTHER = 1, 2, 3, 4     # OTHER: any other class of the model (trousers, ...)
@@ -302,6 +304,13 @@ class Perception:
         return cls(config=config, mean_u8=mean, threshold=thr, lut=ColourLUT(table, full.bits),
                    processing_size=(pw, ph), calibrated_size=(cw, ch), scale=(pw / cw, ph / ch))
 
+    def with_view(self, view_deg: float) -> "Perception":
+        """The same perception for a camera the subject now sees from `view_deg` (the host's
+        correction, from the rig and the tracked heading): only the tracker's view changes."""
+        if not -180.0 <= view_deg <= 180.0:
+            raise ValueError(f"view_deg {view_deg!r} is not in [-180, 180]")
+        return dataclasses.replace(self, config=dataclasses.replace(self.config, view_deg=float(view_deg)))
+
     def to_calibrated(self, x: float, y: float) -> tuple[float, float]:
         """Processing-pixel coordinates -> calibrated-pixel coordinates (pixel centres)."""
         sx, sy = self.scale
@@ -351,6 +360,18 @@ class TrackState:
 def initial_state() -> TrackState:
     """The state before the first frame: every blob unseen (extract_blobs accepts None too)."""
     return TrackState(tuple(BlobTrack() for _ in BLOB_NAMES), 0)
+
+
+def swap_names(state: TrackState, hands: bool = False, feet: bool = False) -> TrackState:
+    """The tracker's memory with the left and right hands' (feet's) names exchanged: the host
+    saw from every view that this camera had them crossed, and from the next frame on its
+    tracking continues under the right names."""
+    blobs = list(state.blobs)
+    if hands:
+        blobs[LEFT_HAND], blobs[RIGHT_HAND] = blobs[RIGHT_HAND], blobs[LEFT_HAND]
+    if feet:
+        blobs[LEFT_FOOT], blobs[RIGHT_FOOT] = blobs[RIGHT_FOOT], blobs[LEFT_FOOT]
+    return TrackState(tuple(blobs), state.frames)
 
 
 # -- stage 0: the ICM's resize ---------------------------------------------------------------

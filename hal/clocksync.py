@@ -256,6 +256,8 @@ class SyncClient:
         self._carried_model: set[int] = set()   # exchanges whose request carried an estimate
         self._host_has_model = False            # the host answered one of those: it converts with it
         self._send_now = False
+        self._correction: wire.Correction | None = None   # the host's newest, not yet taken
+        self.corrections = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -340,6 +342,13 @@ class SyncClient:
         except WireError as exc:
             logger.debug("clock sync camera %d: bad datagram from the host: %s", self.camera_id, exc)
             return
+        if isinstance(reply, wire.Correction):
+            with self._lock:
+                if reply.camera_id == self.camera_id and reply.epoch == self.epoch and (
+                        self._correction is None or reply.sequence != self._correction.sequence):
+                    self._correction = reply
+                    self.corrections += 1
+            return
         if not isinstance(reply, wire.SyncReply):
             return
         with self._lock:
@@ -397,6 +406,13 @@ class SyncClient:
             since = None if last is None else (now - last) / 1e9
             answers = since is not None and since <= self.config.no_host_s
             return SyncStats(self._requests, self._replies, self._stale, since, answers, self._model)
+
+    def take_correction(self) -> wire.Correction | None:
+        """The host's newest correction for this edge (`hal.wire.Correction`) since the last call,
+        or None: the agent applies it before its next frame."""
+        with self._lock:
+            c, self._correction = self._correction, None
+            return c
 
     def host_timeline(self) -> str:
         """The name of the host's clock as a take's timeline ("host:<clock id>"; "" before a reply)."""

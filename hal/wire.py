@@ -101,6 +101,18 @@ times with, and, for replayed takes, a request to place the take on the host's s
      41   3  reserved, 0
      44   4  CRC-32 of bytes 0..43
     The edge sends it three times (UDP may lose one); the host acts on the first.
+
+    CORRECTION (type 5, host -> edge), 44 bytes: what the host, from every view, knows better
+      0  10  magic, version, type, flags (0), camera id
+     10   2  reserved, 0
+     12   4  epoch: the edge process it is for (its sync epoch); another epoch ignores it
+     16   4  sequence: the host's correction number for this camera (newer wins)
+     20   1  what: bit 0 swap the hands' names, bit 1 swap the feet's, bit 2 view_deg is valid
+     21   3  reserved, 0
+     24   8  t_capture_ns, edge clock: the frame whose labels the host found crossed
+     32   4  view_deg, float32: where this camera stands as the subject now faces it
+     36   4  reserved, 0
+     40   4  CRC-32 of bytes 0..39
 """
 
 from __future__ import annotations
@@ -122,7 +134,8 @@ MSG_BLOBS = 1
 MSG_SYNC_REQUEST = 2
 MSG_SYNC_REPLY = 3
 MSG_END_OF_STREAM = 4
-MESSAGE_TYPES = (MSG_BLOBS, MSG_SYNC_REQUEST, MSG_SYNC_REPLY, MSG_END_OF_STREAM)
+MSG_CORRECTION = 5
+MESSAGE_TYPES = (MSG_BLOBS, MSG_SYNC_REQUEST, MSG_SYNC_REPLY, MSG_END_OF_STREAM, MSG_CORRECTION)
 MAX_DATAGRAM = 1200
 
 FLAG_DAMAGED_FRAME = 0x1
@@ -258,12 +271,16 @@ def decode(data: bytes) -> BlobPacket:
 _SYNC_REQUEST = struct.Struct("<4sBBHHHIIIqqqdIIHBBQq")
 _SYNC_REPLY = struct.Struct("<4sBBHHHIIQqqqQqqBBH")
 _END = struct.Struct("<4sBBHHHIQIIqBBH")
+_CORRECTION = struct.Struct("<4sBBHHHIIBBHqfI")
 SYNC_REQUEST_SIZE = _SYNC_REQUEST.size + _CRC.size
+CORRECTION_SIZE = _CORRECTION.size + _CRC.size
 SYNC_REPLY_SIZE = _SYNC_REPLY.size + _CRC.size
 END_OF_STREAM_SIZE = _END.size + _CRC.size
 UNKNOWN_NS = 0xFFFFFFFF
 
-assert (SYNC_REQUEST_SIZE, SYNC_REPLY_SIZE, END_OF_STREAM_SIZE) == (88, 84, 48)
+assert (SYNC_REQUEST_SIZE, SYNC_REPLY_SIZE, END_OF_STREAM_SIZE, CORRECTION_SIZE) == (88, 84, 48, 44)
+
+SWAP_HANDS, SWAP_FEET, VIEW_VALID = 0x1, 0x2, 0x4
 
 
 class TimelineState(enum.IntEnum):
@@ -328,7 +345,22 @@ class EndOfStream:
     reason: EndReason
 
 
-Message = BlobPacket | SyncRequest | SyncReply | EndOfStream
+@dataclass(frozen=True)
+class Correction:
+    """The host's correction for one edge: swap its hands' (feet's) names (`swap_hands`,
+    `swap_feet`, as found crossed in the frame captured at `t_capture_ns`), and where the camera
+    now stands as the subject faces (`view_deg`, None: not known)."""
+
+    camera_id: int
+    epoch: int
+    sequence: int
+    swap_hands: bool = False
+    swap_feet: bool = False
+    t_capture_ns: int = 0
+    view_deg: float | None = None
+
+
+Message = BlobPacket | SyncRequest | SyncReply | EndOfStream | Correction
 
 
 def _u32_ns(value: int) -> int:
@@ -355,6 +387,12 @@ def encode_message(message: Message) -> bytes:
                 MAGIC, VERSION, MSG_SYNC_REPLY, 0, message.camera_id, 0, message.epoch, message.exchange,
                 message.host_clock_id, message.t0_ns, message.t1_ns, message.t2_ns, message.timeline_domain,
                 message.anchor_rec_ns, message.anchor_host_ns, int(message.timeline), 0, 0))
+        if isinstance(message, Correction):
+            what = (SWAP_HANDS if message.swap_hands else 0) | (SWAP_FEET if message.swap_feet else 0) | (
+                VIEW_VALID if message.view_deg is not None else 0)
+            return _seal(_CORRECTION.pack(
+                MAGIC, VERSION, MSG_CORRECTION, 0, message.camera_id, 0, message.epoch, message.sequence, what, 0, 0,
+                message.t_capture_ns, 0.0 if message.view_deg is None else float(message.view_deg), 0))
         if isinstance(message, EndOfStream):
             return _seal(_END.pack(
                 MAGIC, VERSION, MSG_END_OF_STREAM, 0, message.camera_id, 0, message.epoch, message.counter,
@@ -421,4 +459,13 @@ def decode_message(data: bytes) -> Message:
         if reason not in EndReason._value2member_map_:
             raise WireError(f"end of stream from camera {cam}: bad reason {reason}")
         return EndOfStream(cam, epoch, counter, last_seq, frames, t_last, EndReason(reason))
+    if kind == MSG_CORRECTION:
+        (_m, _v, _t, _f, cam, _r, epoch, sequence, what, _r2, _r3, t_cap, view, _r4) = _checked(
+            data, _CORRECTION, "correction")
+        if what & ~(SWAP_HANDS | SWAP_FEET | VIEW_VALID):
+            raise WireError(f"correction for camera {cam}: unknown bits in {what:#x}")
+        if what & VIEW_VALID and not (math.isfinite(view) and -180.0 <= view <= 180.0):
+            raise WireError(f"correction for camera {cam}: view_deg {view!r} is not an angle in [-180, 180]")
+        return Correction(cam, epoch, sequence, bool(what & SWAP_HANDS), bool(what & SWAP_FEET), t_cap,
+                          float(view) if what & VIEW_VALID else None)
     raise WireError(f"blobcap message: unknown message type {kind}")

@@ -384,3 +384,44 @@ def test_a_replay_slower_than_real_time_says_so_in_the_stats(models, tmp_path, m
     assert len(packets) < 30
     seqs = [p.seq for p in packets]
     assert all(p.flags & wire.FLAG_FRAMES_LOST for p, prev in zip(packets[1:], seqs) if p.seq != prev + 1)
+
+
+def test_the_agent_applies_the_hosts_correction_before_its_next_frame(models):
+    """A correction from the host (through the agent's clock-sync client) renames the tracker's
+    hands for the frames after it, and gives it the view the host knows."""
+    from hal.clock import IDENTITY
+    from hal.clocksync import SyncStats
+
+    class Sync:
+        """Stands in for the SyncClient: the host's correction arrives before the 7th frame."""
+
+        epoch = 5
+
+        def __init__(self):
+            self.calls = 0
+
+        def take_correction(self):
+            self.calls += 1
+            return wire.Correction(7, 5, 1, swap_hands=True, view_deg=20.0) if self.calls == 7 else None
+
+        def stats(self):
+            return SyncStats(0, 0, 0, None, False, IDENTITY)
+
+    def run_12(sync, name):
+        clock = FakeClock(T0_NS)
+        cfg = config(host=f"mem://agent-correct-{name}")
+        with open_sender(cfg.host) as sender, open_receiver(cfg.host) as receiver:
+            stats = agent.run(lambda: open_camera(f"{CAMERA}&rate=realtime", clock=clock), sender,
+                              perception(models, cfg), cfg, clock=clock, frames=12, sync=sync)
+            return stats, drain(receiver)
+
+    plain_stats, plain = run_12(None, "plain")
+    stats, corrected = run_12(Sync(), "corrected")
+    assert plain_stats.renamed == 0 and stats.renamed == 1 and stats.view_deg == 20.0
+    assert "1 renamed by the host" in stats.summary() and "view +20°" in stats.summary()
+    hands = lambda p: ((p.blobs[1].x_px, p.blobs[1].y_px), (p.blobs[2].x_px, p.blobs[2].y_px))  # noqa: E731
+    for a, b in zip(plain[:6], corrected[:6]):
+        assert a.seq == b.seq and hands(a) == hands(b)            # the same frames, the same names
+    a, b = plain[6], corrected[6]
+    assert a.seq == b.seq
+    assert hands(b)[0] == pytest.approx(hands(a)[1], abs=3) and hands(b)[1] == pytest.approx(hands(a)[0], abs=3)

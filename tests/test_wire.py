@@ -141,8 +141,9 @@ def test_positions_travel_as_float32():
 # -- clock sync and end of stream ---------------------------------------------------------------------
 
 from hal.clock import ClockModel  # noqa: E402
-from hal.wire import (END_OF_STREAM_SIZE, SYNC_REPLY_SIZE, SYNC_REQUEST_SIZE, EndOfStream, EndReason,  # noqa: E402
-                      SyncReply, SyncRequest, TimelineState, decode_message, encode_message, peek_type)
+from hal.wire import (CORRECTION_SIZE, END_OF_STREAM_SIZE, SYNC_REPLY_SIZE, SYNC_REQUEST_SIZE,  # noqa: E402
+                      Correction, EndOfStream, EndReason, SyncReply, SyncRequest, TimelineState, decode_message,
+                      encode_message, peek_type)
 
 FIXTURES = Path(__file__).parent / "fixtures"
 
@@ -158,10 +159,12 @@ def golden_messages():
                       anchor_host_ns=4_601_500_000_000, timeline=TimelineState.SET)
     end = EndOfStream(camera_id=2, epoch=0xA1B2C3D4, counter=900, last_seq=905, frames=900,
                       t_last_capture_ns=1_030_000_000_000, reason=EndReason.SOURCE_ENDED)
-    return {"sync_request": request, "sync_reply": reply, "end_of_stream": end}
+    correction = Correction(camera_id=2, epoch=0xA1B2C3D4, sequence=7, swap_hands=True, swap_feet=False,
+                            t_capture_ns=1_030_000_000_000, view_deg=-72.5)
+    return {"sync_request": request, "sync_reply": reply, "end_of_stream": end, "correction": correction}
 
 
-@pytest.mark.parametrize("name", ["sync_request", "sync_reply", "end_of_stream"])
+@pytest.mark.parametrize("name", ["sync_request", "sync_reply", "end_of_stream", "correction"])
 def test_golden_bytes_of_the_other_messages(name):
     message = golden_messages()[name]
     expected = bytes.fromhex("".join((FIXTURES / f"{name}_v1.hex").read_text().split()))
@@ -183,7 +186,10 @@ def test_message_sizes_and_documented_offsets():
     assert struct.unpack_from("<qqq", rep, 28) == (1_000_000_123_456, 4_600_000_400_000, 4_600_000_420_000)
     assert struct.unpack_from("<qqB", rep, 60) == (5_000_000_000, 4_601_500_000_000, 2)
     assert struct.unpack_from("<QIIqB", end, 16) == (900, 905, 900, 1_030_000_000_000, 1)
-    for data in (req, rep, end):
+    corr = encode_message(m["correction"])
+    assert len(corr) == CORRECTION_SIZE == 44
+    assert struct.unpack_from("<IIBxxxqf", corr, 12) == (0xA1B2C3D4, 7, 0b101, 1_030_000_000_000, -72.5)
+    for data in (req, rep, end, corr):
         assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
 
 
@@ -199,6 +205,9 @@ messages = st.one_of(
               timeline=st.sampled_from(list(TimelineState))),
     st.builds(EndOfStream, camera_id=st.integers(0, 65535), epoch=u32, counter=st.integers(0, 2**64 - 1),
               last_seq=u32, frames=u32, t_last_capture_ns=i64, reason=st.sampled_from(list(EndReason))),
+    st.builds(Correction, camera_id=st.integers(0, 65535), epoch=u32, sequence=u32, swap_hands=st.booleans(),
+              swap_feet=st.booleans(), t_capture_ns=i64,
+              view_deg=st.one_of(st.none(), st.floats(-180, 180, width=32))),
     packets())
 
 
@@ -209,7 +218,7 @@ def test_every_message_round_trips(message):
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.binary(max_size=120), st.sampled_from([1, 2, 3, 4, 9]))
+@given(st.binary(max_size=120), st.sampled_from([1, 2, 3, 4, 5, 9]))
 def test_garbage_with_a_valid_prefix_never_half_parses(tail, kind):
     data = b"BLBC\x01" + bytes([kind]) + tail
     try:
@@ -228,6 +237,8 @@ def test_garbage_with_a_valid_prefix_never_half_parses(tail, kind):
     ("sync_reply", lambda d: _corrupt(d, 76, b"\x09"), "bad timeline state 9"),
     ("end_of_stream", lambda d: _corrupt(d, 40, b"\x00"), "bad reason 0"),
     ("end_of_stream", lambda d: _corrupt(d, 4, b"\x02"), "version 2"),
+    ("correction", lambda d: _corrupt(d, 20, b"\x09"), "unknown bits"),
+    ("correction", lambda d: _corrupt(d, 32, struct.pack("<f", 400.0)), "is not an angle"),
 ])
 def test_bad_messages_raise_wire_error_saying_why(name, make, why):
     with pytest.raises(WireError, match=why):
