@@ -118,6 +118,9 @@ class IKConfig:
     heading_rad: the torso pan Rz^b' (0 faces +y when upright; positive turns left, about +z).
     swivels_rad: 4, the constant swivel φ per limb (LIMB_NAMES order); see the module docstring
       for its zero. Positive turns the elbow / knee outward.
+    swivel: "constant" (swivels_rad: this module's default, so the IK alone is plain geometry) or
+      "learned" (`host.swivel_model`: from each hand's and foot's direction and reach, learned
+      from real motion capture: the host's default), or a model file's path.
     anchor_dirs, anchor_refs: 4 each, torso-frame 3-vectors: the direction d0 at which the swivel
       zero is exactly anchor_ref; the zero is singular at −d0. Stored normalised, anchor_ref made
       ⟂ d0.
@@ -125,6 +128,7 @@ class IKConfig:
 
     heading_rad: float = 0.0
     swivels_rad: tuple[float, float, float, float] = tuple(math.radians(a) for a in DEFAULT_SWIVELS_DEG)
+    swivel: str = "constant"
     anchor_dirs: tuple[_Vec3, ...] = DEFAULT_ANCHOR_DIRS
     anchor_refs: tuple[_Vec3, ...] = DEFAULT_ANCHOR_REFS
     _arrays: dict = field(init=False, repr=False, compare=False, default_factory=dict)
@@ -133,6 +137,8 @@ class IKConfig:
         if not isinstance(self.heading_rad, (int, float)) or not math.isfinite(self.heading_rad):
             raise ValueError(f"IKConfig.heading_rad must be a finite angle in radians, got {self.heading_rad!r}")
         sw = tuple(self.swivels_rad)
+        if not isinstance(self.swivel, str) or not self.swivel:
+            raise ValueError(f"IKConfig.swivel must be 'constant', 'learned' or a model file, got {self.swivel!r}")
         if len(sw) != 4 or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in sw):
             raise ValueError(f"IKConfig.swivels_rad must be 4 finite angles (one per limb: {', '.join(LIMB_NAMES)}), "
                              f"got {self.swivels_rad!r}")
@@ -176,6 +182,17 @@ class IKConfig:
     def swivels(self) -> np.ndarray:
         """4: swivels_rad as an array."""
         return self._arrays["swivels"]
+
+    @property
+    def model(self):
+        """The swivel model (`host.swivel_model.SwivelModel`), None for a constant swivel."""
+        if self.swivel == "constant":
+            return None
+        if "model" not in self._arrays:
+            from host import swivel_model
+
+            self._arrays["model"] = swivel_model.shipped() if self.swivel == "learned" else swivel_model.load(self.swivel)
+        return self._arrays["model"]
 
     @property
     def anchor_d(self) -> np.ndarray:
@@ -453,24 +470,28 @@ def torso_frame(head_m: np.ndarray, torso_m: np.ndarray, heading_rad: float) -> 
 
 
 def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
-          swivels_rad: np.ndarray | None = None) -> IKResult:
+          swivels_rad: np.ndarray | None = None, heading_rad: float | None = None) -> IKResult:
     """Fit the body to six blob centres (6×3 world m, BLOB_NAMES order).
 
     swivels_rad: optional 4 per-frame swivels (LIMB_NAMES order) overriding config.swivels_rad,
-    e.g. from a learned direction → swivel map. Never NaN for finite blobs.
+    e.g. from a learned direction → swivel map. heading_rad: the frame's pan (`host.heading`)
+    overriding config.heading_rad. Never NaN for finite blobs.
     """
+    heading = config.heading_rad if heading_rad is None else float(heading_rad)
     blobs_m = np.asarray(blobs_m, dtype=np.float64)
     if blobs_m.shape != (len(BLOB_NAMES), 3):
         raise ValueError(f"blobs_m must be {len(BLOB_NAMES)}×3 (BLOB_NAMES order), got shape {blobs_m.shape}")
     t = blobs_m[TORSO_BLOB]
-    rb, tilt_y, tilt_x = torso_frame(blobs_m[HEAD_BLOB], t, config.heading_rad)
+    rb, tilt_y, tilt_x = torso_frame(blobs_m[HEAD_BLOB], t, heading)
     roots = t + dims.root_offsets_m @ rb.T
-    foot_m = rot_z(config.heading_rad) @ dims.foot_offset_m   # ankle → flat foot centre, world
+    foot_m = rot_z(heading) @ dims.foot_offset_m   # ankle → flat foot centre, world
     goals = blobs_m[1:5].copy()
     goals[2:] -= foot_m                  # the legs reach for the ankles
     g = (goals - roots) @ rb             # root frame (rb columns are the torso axes)
     d, dist = _directions(g)
     u, w = swivel_zero(d, config)
+    if swivels_rad is None and config.model is not None:
+        swivels_rad = config.model.predict(d, dist / (dims.link1_m + dims.link2_m))
     sw = config.swivels if swivels_rad is None else np.asarray(swivels_rad, dtype=np.float64)
     if sw.shape != (4,):
         raise ValueError(f"swivels_rad must be 4 angles (LIMB_NAMES order), got shape {sw.shape}")
@@ -485,7 +506,7 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
     joints[J_WRISTS] = roots + wrist @ rb.T
     joints[J_ENDS] = roots + end @ rb.T
     joints[J_ENDS.start + 2:J_ENDS.stop] += foot_m
-    pose = Pose.trusted(t.copy(), np.array([tilt_y, tilt_x, config.heading_rad]), angles)
+    pose = Pose.trusted(t.copy(), np.array([tilt_y, tilt_x, heading]), angles)
     return IKResult(pose=pose, joints_m=joints, reached=reached, goal_distances_m=dist, swivels_rad=sw)
 
 
