@@ -285,7 +285,9 @@ class CsvWriter:
     def write(self, pose: PoseFrame) -> None:
         row: list[Any] = [pose.index, pose.seq, pose.t_capture_ns, pose.t_solved_ns, int(pose.complete),
                           len(pose.cameras)]
-        pts, valid = pose.fused.points_m, pose.fused.valid
+        # The tracked blobs (what the body is solved from: a prediction where fusion had none);
+        # the flag says whether fusion itself had the blob this frame.
+        pts, valid = pose.blobs_m, pose.fused.valid
         for b in range(len(BLOB_NAMES)):
             row += [_num(pts[b, 0]), _num(pts[b, 1]), _num(pts[b, 2]), int(bool(valid[b]))]
         if pose.ik is None:

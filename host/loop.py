@@ -30,10 +30,15 @@ import numpy as np
 from hal.calibration import Rig
 from hal.clock import Clock
 from hal.wire import BlobPacket
+from host import heading as heading_mod
+from host import identity, track3d
 from host.align import AlignConfig, align_group
 from host.body import BodyDims
-from host.fusion import METHODS, Fused3D, FusionConfig, FusionState, RigCache, fuse_methods, observations
+from host.fusion import METHODS, Fused3D, FusionConfig, FusionState, RigCache, fuse_methods, observations, rays
+from host.heading import HeadingConfig, HeadingState
+from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
+from host.track3d import TrackConfig, TrackResult, TrackState
 from host.receiver import Group, ReceiverConfig, ReceiverStats
 
 logger = logging.getLogger(__name__)
@@ -46,15 +51,21 @@ class HostConfig:
     subsets: extra camera subsets to fuse beside the full rig (e.g. ((1, 2),) reproduces the
     paper's 5.2 comparison live). height_m: the subject's height, for the body's segment
     lengths. ik: the IK's free parameters. receiver: grouping. align: moving each view to its
-    group's instant (free-running cameras, `host.align`). stats_interval_s: the status line."""
+    group's instant (free-running cameras, `host.align`). identity: the left/right labels of every
+    view decided jointly (`host.identity`). track: per-blob 3-D tracking after fusion
+    (`host.track3d`). heading: the body's facing from the blobs over time (`host.heading`), used
+    by the IK. stats_interval_s: the status line."""
 
     fusion: FusionConfig = field(default_factory=lambda: FusionConfig(method="lsq"))
     compare: bool = True
     subsets: tuple[tuple[int, ...], ...] = ()
     height_m: float = 1.75
-    ik: IKConfig = field(default_factory=IKConfig)
+    ik: IKConfig = field(default_factory=lambda: IKConfig(swivel="learned"))
     receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
+    identity: IdentityConfig = field(default_factory=IdentityConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    heading: HeadingConfig = field(default_factory=HeadingConfig)
     stats_interval_s: float = 5.0
 
     def __post_init__(self) -> None:
@@ -90,11 +101,16 @@ class PoseFrame:
     t_fused_ns: int
     t_solved_ns: int
     packets: Mapping[int, BlobPacket] = field(default_factory=lambda: MappingProxyType({}))
+    track: TrackResult | None = None
+    heading_rad: float = 0.0
+    heading_known: bool = False
+    relabel: Relabel | None = None
 
     @property
     def blobs_m(self) -> np.ndarray:
-        """6×3 world metres (BLOB_NAMES order)."""
-        return self.fused.points_m
+        """6×3 world metres (BLOB_NAMES order): the tracked blobs the body is solved from
+        (fusion's own where tracking is off)."""
+        return self.track.points_m if self.track is not None else self.fused.points_m
 
     @property
     def latency_ns(self) -> int:
@@ -129,13 +145,25 @@ class Pipeline:
         self._states: dict[str, FusionState] = {}
         self._subset_states: dict[tuple[int, ...], FusionState] = {}
         self._history: dict[int, tuple[BlobPacket, int]] = {}
+        self._track = TrackState.initial()
+        self._heading = HeadingState()
         self._index = 0
 
     def process(self, group: Group, now_ns: Callable[[], int]) -> PoseFrame:
         captured = group
         group, self._history = align_group(group, self._history, self.config.receiver.period_ns, self.config.align)
+        cfg = self.config
         obs = observations(self.cache, group)
-        results = fuse_methods(self.cache, obs, self._states, self.config.fusion, self._methods)
+        r = rays(self.cache, obs)
+        results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)
+        relabel = identity.Relabel.none(len(self.rig))
+        if cfg.identity.enabled:
+            predicted = self._track.predict(group.t_ref_ns, cfg.track.max_bridge_s) if cfg.track.enabled else None
+            if identity.suspect(results[cfg.fusion.method][0], predicted, cfg.identity):
+                obs, relabel = identity.resolve(self.cache, obs, predicted, cfg.identity, r)
+                if relabel.any:   # fuse again under the names every view agrees on
+                    r = rays(self.cache, obs)
+                    results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)
         self._states = {m: st for m, (_, st) in results.items()}
         fused = results[self.config.fusion.method][0]
         alternatives = {m: f for m, (f, _) in results.items() if m != self.config.fusion.method}
@@ -148,9 +176,12 @@ class Pipeline:
             f, st = fuse_methods(self.cache, sub, previous, self.config.fusion, (method,))[method]
             self._subset_states[subset] = st
             alternatives[subset_name(subset)] = f
+        tracked, self._track = track3d.update(self._track, fused, r, group.t_ref_ns, cfg.height_m, cfg.track)
         t_fused = now_ns()
-        points = fused.points_m
-        ik = solve(points, self.dims, self.config.ik) if np.isfinite(points).all() else None
+        points = tracked.points_m
+        good = tracked.status <= track3d.Status.PREDICTED
+        heading, self._heading = heading_mod.estimate(points, good, self._heading, group.t_ref_ns, cfg.heading)
+        ik = solve(points, self.dims, cfg.ik, heading_rad=heading) if np.isfinite(points).all() else None
         t_solved = now_ns()
         packets = group.packets.values()
         first = group.packets[group.cameras[0]]
@@ -160,7 +191,8 @@ class Pipeline:
                          else max(p.t_processed_ns for p in packets),
                          t_sent_ns=max(group.t_sent_ns.values()) if group.t_sent_ns else max(p.t_sent_ns for p in packets),
                          t_received_ns=max(group.t_received_ns.values()), t_fused_ns=t_fused, t_solved_ns=t_solved,
-                         packets=captured.packets)
+                         packets=captured.packets, track=tracked, heading_rad=heading,
+                         heading_known=self._heading.heading_rad is not None, relabel=relabel)
         self._index += 1
         return pose
 

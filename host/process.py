@@ -110,6 +110,8 @@ class ProcessConfig:
     workers' logs and packet logs go (kept); None: a temporary folder, removed at the end.
     record: also write a host recording there (for ``blobcap-host replay``). export: BVH / CSV /
     MP4 files of the poses. keep_poses: return every `PoseFrame` (memory: a few kB each).
+    variants: other host configurations to fuse the same packets with, for comparisons (their
+    poses in `ProcessResult.variant_poses`, in order; nothing is exported or recorded for them).
     """
 
     host: HostConfig = field(default_factory=lambda: HostConfig(compare=False))
@@ -119,6 +121,7 @@ class ProcessConfig:
     record: Path | None = None
     export: ExportPaths = field(default_factory=ExportPaths)
     keep_poses: bool = False
+    variants: tuple[HostConfig, ...] = ()
 
     def __post_init__(self) -> None:
         if self.jobs is not None and (isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1):
@@ -138,6 +141,7 @@ class ProcessResult:
 
     report: dict[str, Any]
     poses: tuple[PoseFrame, ...] = ()
+    variant_poses: tuple[tuple[PoseFrame, ...], ...] = ()
 
 
 # -- the cameras, resolved ------------------------------------------------------------------------
@@ -578,7 +582,14 @@ def process(cameras: Sequence[CameraTake], rig: Rig, config: ProcessConfig | Non
                              "ms_per_pose": 1e3 * host_s / tally.poses if tally.poses else math.nan}})
         if tally.points_m:
             report["error_mm"] = blob_errors(np.array(tally.points_m), np.array(tally.truth_m))
-        return ProcessResult(report, tuple(kept))
+        variant_poses = []
+        bare = dataclasses.replace(config, record=None, export=ExportPaths())
+        for variant in config.variants:
+            other = dataclasses.replace(variant, receiver=dataclasses.replace(variant.receiver, fps=fps))
+            got: list[PoseFrame] = []
+            _fuse(list(streams.values()), rig, other, offsets, bare, [got.append], stop)
+            variant_poses.append(tuple(got))
+        return ProcessResult(report, tuple(kept), tuple(variant_poses))
     finally:
         if own_work:
             shutil.rmtree(work, ignore_errors=True)

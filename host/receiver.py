@@ -270,6 +270,7 @@ class _Camera:
         self.sync_requests = 0
         self.first_sync_ns: int | None = None
         self.last_sync_ns: int | None = None
+        self.source: str | None = None   # where its accepted packets come from (host → edge replies)
         self.ended = False
         self.alive = True
         self.last_seen_ns: int | None = None
@@ -461,6 +462,16 @@ class Assembler:
         """Every camera's edge has sent its end of stream."""
         return all(c.ended for c in self._cams.values())
 
+    def source_of(self, camera_id: int) -> str | None:
+        """The address camera `camera_id`'s accepted packets come from (None: none yet)."""
+        cam = self._cams.get(camera_id)
+        return None if cam is None else cam.source
+
+    def sync_epoch(self, camera_id: int) -> int | None:
+        """The sync epoch (edge process) camera `camera_id` last reported (None: no clock sync)."""
+        cam = self._cams.get(camera_id)
+        return None if cam is None else cam.sync_epoch
+
     def ended(self, camera_id: int) -> bool:
         return self._cams[camera_id].ended
 
@@ -503,6 +514,8 @@ class Assembler:
         if cam.ended:
             cam.ended = False
             logger.info("camera %d: packets again after its end of stream (a restarted edge)", cam.id)
+        if source is not None:
+            cam.source = source
         if not cam.alive:
             cam.alive = True
             logger.info("camera %d is back" if cam.last_seen_ns is not None else "camera %d is up", cam.id)
@@ -1035,6 +1048,18 @@ class Receiver:
         """Every camera's edge has sent its end of stream."""
         with self._lock:
             return self.assembler.all_ended()
+
+    def send_to_camera(self, camera_id: int, data: bytes) -> bool:
+        """Send `data` to camera `camera_id`'s edge (where its packets come from); False when
+        unknown or the link cannot answer (a replay)."""
+        send_to = getattr(self.link, "send_to", None)
+        with self._lock:
+            source = self.assembler.source_of(camera_id)
+        return bool(send_to is not None and source is not None and send_to(data, source))
+
+    def sync_epoch(self, camera_id: int) -> int | None:
+        with self._lock:
+            return self.assembler.sync_epoch(camera_id)
 
     def stats(self) -> ReceiverStats:
         """A frozen snapshot (safe from any thread)."""

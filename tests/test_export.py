@@ -240,9 +240,9 @@ def test_csv_leaves_unknown_values_empty(tmp_path, poses):
     import dataclasses
 
     p = poses[0]
-    pts = p.fused.points_m.copy()
+    pts = p.blobs_m.copy()
     pts[2] = np.nan
-    odd = dataclasses.replace(p, ik=None, fused=dataclasses.replace(p.fused, points_m=pts))
+    odd = dataclasses.replace(p, ik=None, track=dataclasses.replace(p.track, points_m=pts))
     path = tmp_path / "odd.csv"
     with open(path, "w", newline="") as f:
         CsvWriter(f).write(odd)

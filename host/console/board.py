@@ -32,12 +32,14 @@ Providers, each optional and replaceable at any time with `attach`:
      "poses": int,                          # poses seen since start
      "pose_rate_hz": float | null,          # over the window
      "pose": null | {"index": int, "seq": int, "age_ms": float, "cameras": [int], "complete": bool,
+                     "heading_deg": float, "heading_known": bool,   # the body's facing (host.heading)
                      "fusion": str, "solved": bool},
      "latency_ms": {"window_s": float, "n": int,          # poses in the window (the last ~1 s)
                     "stages_p50": {"edge", "send", "network", "fuse", "ik": float | null},
                     "total_p50": float | null, "total_p99": float | null},   # capture -> solved
-     "blobs": [6 × {"name": str, "position_m": [x, y, z] | null, "fused": bool, "n_rays": int,
-                    "n_candidates": int, "residual_mm": float | null}],      # BLOB_NAMES order
+     "blobs": [6 × {"name": str, "position_m": [x, y, z] | null,   # tracked (host.track3d)
+                    "status": "fused" | "one_view" | "predicted" | "held" | "none", "fused": bool,
+                    "n_rays": int, "n_candidates": int, "residual_mm": float | null}],   # BLOB_NAMES order
      "joints": null | {"names": [str], "position_m": [[x, y, z]]},       # the IK's body
      "cameras": [{"id": int, "name": str, "alive": bool | null, "packets_per_s": float | null,
                   "loss_ratio": float | null, "lost": int | null, "received": int | null,
@@ -247,6 +249,8 @@ class StatusBoard:
         out["pose"] = None if pose is None else {
             "index": int(pose.index), "seq": int(pose.seq), "age_ms": (now_ns - pose.t_solved_ns) / 1e6,
             "cameras": [int(c) for c in pose.cameras], "complete": bool(pose.complete),
+            "heading_deg": float(np.degrees(getattr(pose, "heading_rad", 0.0))),
+            "heading_known": bool(getattr(pose, "heading_known", False)),
             "fusion": str(pose.fused.method), "solved": pose.ik is not None}
         out["blobs"] = self._blobs(pose)
         out["joints"] = self._joints(pose)
@@ -295,8 +299,10 @@ class StatusBoard:
                             "residual_mm": None})
                 continue
             f = pose.fused
-            p = f.points_m[b]
+            p = pose.blobs_m[b]
+            track = getattr(pose, "track", None)
             out.append({"name": name, "position_m": [float(v) for v in p] if np.isfinite(p).all() else None,
+                        "status": track.names[b] if track is not None else ("fused" if f.valid[b] else "held"),
                         "fused": bool(f.valid[b]), "n_rays": int(f.n_rays[b]), "n_candidates": int(f.n_candidates[b]),
                         "residual_mm": _num(f.residual_m[b], 1000.0)})
         return out

@@ -1,0 +1,260 @@
+# SPDX-License-Identifier: MIT
+"""Which hand (foot) is the left one, decided from all views at once, before fusion.
+
+Each edge names its hands and feet from its own view (`edge.blobs`: start-up heuristics from the
+camera's bearing, then tracking), and a side or rear camera, or one whose performer has turned,
+gets them crossed: measured on side cameras, 24–34 % of frames for hands and 18–41 % for feet.
+Fusion then either outvotes the crossed view or, where it cannot, fuses a hand between the two.
+
+Here the labels of every camera that sees both blobs of a pair are decided jointly. For each of
+the 2^n ways of crossing or not the n cameras' labels, both blobs are placed from the rays so
+assigned and the assignment is scored:
+
+    cost = Σ_rays min(d_ray², τ²) / σ_ray²                       (both points, truncated)
+         + (|X_left − P_left|² + |X_right − P_right|²) / σ_pred²     (when predicted)
+         + 1 for every camera whose labels are crossed
+
+The points X are placed so that one stray ray cannot drag them (`_robust_point`): triangulated
+from the rays that pass near the prediction (within 3 σ_pred, and under 0.4 of the two
+predictions' separation, so the partner's rays stay out), else from the rays near a first
+all-ray solution; each ray's cost is truncated at τ = 5 σ_ray. A view whose tracker sits on the
+wrong blob (it happens when hands merge in front of the body) then costs the same in every
+assignment and no longer decides which of the others is crossed: before this, on the `turn`
+motion seen from the arc, such a view made the host cross a good one and trade the hands for
+five seconds. The prediction term is not truncated: when the views are a mess, continuity is
+what keeps the two blobs from trading names.
+
+P are the blobs' predicted positions (`host.track3d`: the last 3-D positions moved on by their
+velocity), so the choice is consistent with the rays (a crossed view does not meet the others)
+and with the motion (which of the two consistent assignments keeps the left hand where it was);
+without a prediction the fewest crossings win, i.e. most edges' own labels. The search runs only
+on frames fusion finds `suspect` (a thrown-out view, a blob it could not fuse, a jump from the
+prediction, no prediction): the usual frame costs nothing more than fusion already did. With more than
+`max_exhaustive` such cameras the views are decided one at a time against the prediction instead.
+A camera that sees only one blob of the pair gives it the label of the point its ray passes
+nearer to (by a clear margin). Pure: rays and predictions in, relabelled observations out.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from host.fusion import Observations, Rays, RigCache, rays
+
+__all__ = ["IdentityConfig", "Relabel", "PAIRS", "resolve"]
+
+PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (3, 4))   # (left_hand, right_hand), (left_foot, right_foot)
+
+
+@dataclass(frozen=True)
+class IdentityConfig:
+    """sigma_ray_m: a good ray's distance from its point; sigma_pred_m: how far a blob may be
+    from its prediction; flip_cost: the cost of crossing one camera's labels, in σ²-units (breaks
+    ties towards the edges' own labels). single_margin_m, single_ratio: a lone blob takes the
+    other label only when its ray passes this much nearer, and at most this share of the distance,
+    to the other point. max_exhaustive: cameras seeing both blobs up to which every assignment is
+    scored. suspect_m: a fused hand or foot this far from its prediction makes the frame
+    suspect. inlier_sigmas: a ray farther than this many σ_ray from its point counts as a stray
+    (its cost is truncated there); seed_sigmas: rays within this many σ_pred of the prediction
+    place the point. enabled: False leaves the edges' labels as they are."""
+
+    sigma_ray_m: float = 0.01
+    sigma_pred_m: float = 0.06
+    flip_cost: float = 1.0
+    single_margin_m: float = 0.04
+    single_ratio: float = 0.5
+    max_exhaustive: int = 6
+    suspect_m: float = 0.12
+    inlier_sigmas: float = 5.0
+    seed_sigmas: float = 3.0
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.sigma_ray_m > 0 and self.sigma_pred_m > 0 and self.flip_cost >= 0):
+            raise ValueError("sigma_ray_m and sigma_pred_m must be > 0, flip_cost >= 0")
+        if not (self.single_margin_m >= 0 and 0 < self.single_ratio <= 1 and self.max_exhaustive >= 1):
+            raise ValueError("single_margin_m >= 0, 0 < single_ratio <= 1, max_exhaustive >= 1")
+
+
+@dataclass(frozen=True, eq=False)
+class Relabel:
+    """What `resolve` changed: crossed C×2 bool (per camera, per pair: its two labels swapped),
+    moved C×2 int8 (a lone blob given the other label: +1 left → right, −1 right → left, 0 none),
+    cost_margin 2 (per pair: how much worse the second-best assignment was, σ²-units; inf when
+    only one was possible)."""
+
+    crossed: np.ndarray
+    moved: np.ndarray
+    cost_margin: np.ndarray
+
+    @property
+    def any(self) -> bool:
+        return bool(self.crossed.any() or self.moved.any())
+
+    @classmethod
+    def none(cls, n_cameras: int) -> "Relabel":
+        """Nothing changed (a frame that was not suspect)."""
+        return cls(np.zeros((n_cameras, len(PAIRS)), dtype=bool), np.zeros((n_cameras, len(PAIRS)), dtype=np.int8),
+                   np.full(len(PAIRS), np.inf))
+
+
+def _triangulate(o: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Weighted least-squares points of ray sets. o: …×n×3 origins, d: …×n×3 unit directions,
+    w: …×n weights (None: all 1) -> …×3 points."""
+    P = np.eye(3) - d[..., :, None] * d[..., None, :]          # …×n×3×3 projectors across each ray
+    if w is not None:
+        P = P * w[..., None, None]
+    M = P.sum(axis=-3) + 1e-9 * np.eye(3)
+    v = np.einsum("...nij,...nj->...i", P, o)
+    return np.linalg.solve(M, v[..., None])[..., 0]
+
+
+def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m: float,
+                  inlier_m: float) -> np.ndarray:
+    """…×3 points of ray sets (o, d: …×n×3) that one stray ray cannot drag: the rays passing
+    within `seed_m` of the prediction `pred` (3, or None) are triangulated (one such ray: its
+    point nearest the prediction); with no prediction, or no ray near it, all rays are, then
+    again from those within `inlier_m` of that first point. A mislabelled or stray blob in one
+    view otherwise moves the point of every assignment it is in, and the comparison between
+    assignments is lost."""
+    x = _triangulate(o, d)
+    inl = _ray_dist(o, d, x[..., None, :]) < inlier_m
+    again = inl.sum(axis=-1) >= 2
+    x = np.where(again[..., None], _triangulate(o, d, inl.astype(np.float64)), x)
+    if pred is None:
+        return x
+    near = _ray_dist(o, d, pred) < seed_m
+    k = near.sum(axis=-1)
+    seeded = _triangulate(o, d, near.astype(np.float64))
+    first = np.argmax(near, axis=-1)
+    o1 = np.take_along_axis(o, first[..., None, None], axis=-2)[..., 0, :]
+    d1 = np.take_along_axis(d, first[..., None, None], axis=-2)[..., 0, :]
+    t = np.maximum(np.sum((pred - o1) * d1, axis=-1), 0.0)
+    single = o1 + t[..., None] * d1
+    x = np.where((k >= 2)[..., None], seeded, x)
+    return np.where((k == 1)[..., None], single, x)
+
+
+def _ray_dist(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distance of point p (3) from rays o + t·d (o, d: …×3, unit d), broadcasting."""
+    w = p - o
+    along = np.sum(w * d, axis=-1)
+    q = w - along[..., None] * d
+    return np.sqrt(np.sum(q * q, axis=-1))
+
+
+_IDX = [b for pair in PAIRS for b in pair]          # left hand, right hand, left foot, right foot
+
+
+def suspect(fused, predicted_m: np.ndarray | None, config: IdentityConfig = IdentityConfig()) -> bool:
+    """Whether a frame fused with the edges' own labels needs its labels decided (`resolve`):
+    no prediction yet, or, for a hand or foot, a view fusion threw out (a crossed view does not
+    meet the others), a blob two cameras saw that could not be fused, or a fused point farther
+    than `suspect_m` from its prediction (a swap moves a blob onto its partner). The usual frame
+    passes all of these from fusion's own figures, so it costs nothing more."""
+    if predicted_m is None:
+        return True
+    pts, pred = fused.points_m.tolist(), predicted_m.tolist()
+    n_rays, n_cand, valid = fused.n_rays.tolist(), fused.n_candidates.tolist(), fused.valid.tolist()
+    limit2 = config.suspect_m ** 2
+    for b in _IDX:
+        p = pred[b]
+        if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+            return True
+        if n_rays[b] < n_cand[b] or (not valid[b] and n_cand[b] >= 2):
+            return True
+        if valid[b]:
+            x = pts[b]
+            if (x[0] - p[0]) ** 2 + (x[1] - p[1]) ** 2 + (x[2] - p[2]) ** 2 > limit2:
+                return True
+    return False
+
+
+def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
+            config: IdentityConfig = IdentityConfig(), r: Rays | None = None) -> tuple[Observations, Relabel]:
+    """The observations with every camera's left/right labels decided (module docstring).
+
+    predicted_m: 6×3 predicted blob positions (NaN rows: none). r: the observations' rays if
+    already computed. Returns the relabelled observations (the same object when nothing changed)
+    and what changed."""
+    C = obs.px.shape[0]
+    crossed = np.zeros((C, len(PAIRS)), dtype=bool)
+    moved = np.zeros((C, len(PAIRS)), dtype=np.int8)
+    margins = np.full(len(PAIRS), np.inf)
+    if not config.enabled:
+        return obs, Relabel(crossed, moved, margins)
+    r = r if r is not None else rays(cache, obs)
+    d = np.moveaxis(r.d, 0, -1)                 # B×C×3
+    o = r.o.T                                   # C×3
+    rel = obs.reliability                       # C×B
+    pred = np.full((6, 3), np.nan) if predicted_m is None else np.asarray(predicted_m, dtype=np.float64)
+    s_ray2, s_pred2 = config.sigma_ray_m ** 2, config.sigma_pred_m ** 2
+    inlier, seed = config.inlier_sigmas * config.sigma_ray_m, config.seed_sigmas * config.sigma_pred_m
+    px, R = obs.px.copy(), obs.reliability.copy()
+    for k, (a, b) in enumerate(PAIRS):
+        seen_a, seen_b = rel[:, a] > 0, rel[:, b] > 0
+        both = np.flatnonzero(seen_a & seen_b)
+        pa, pb = pred[a], pred[b]
+        has_pred = bool(np.isfinite(pa).all() and np.isfinite(pb).all())
+        n = len(both)
+        flips = np.zeros(n, dtype=bool)
+        xa = xb = None
+        if n >= 2 and n <= config.max_exhaustive:
+            combos = np.array(list(itertools.product((False, True), repeat=n)))          # K×n
+            da = np.where(combos[..., None], d[b, both][None], d[a, both][None])         # K×n×3
+            db = np.where(combos[..., None], d[a, both][None], d[b, both][None])
+            oo = np.broadcast_to(o[both][None], da.shape)
+            # The seed must not take in the partner's rays: under half their separation.
+            seed_k = min(seed, 0.4 * float(np.linalg.norm(pa - pb))) if has_pred else seed
+            xa_k = _robust_point(oo, da, pa if has_pred else None, seed_k, inlier)
+            xb_k = _robust_point(oo, db, pb if has_pred else None, seed_k, inlier)
+            # Truncated: a ray that meets neither point costs the same in every assignment.
+            ra = np.minimum(_ray_dist(oo, da, xa_k[:, None, :]) ** 2, inlier ** 2).sum(axis=1)
+            rb = np.minimum(_ray_dist(oo, db, xb_k[:, None, :]) ** 2, inlier ** 2).sum(axis=1)
+            cost = (ra + rb) / s_ray2 + config.flip_cost * combos.sum(axis=1)
+            if has_pred:
+                # Not truncated: when the views are a mess (hands merged, a tracker on the wrong
+                # blob) continuity is what keeps the two hands from trading names.
+                cost = cost + (np.sum((xa_k - pa) ** 2, axis=1) + np.sum((xb_k - pb) ** 2, axis=1)) / s_pred2
+            order = np.argsort(cost, kind="stable")
+            best = order[0]
+            flips = combos[best]
+            margins[k] = float(cost[order[1]] - cost[best]) if len(order) > 1 else np.inf
+            xa, xb = xa_k[best], xb_k[best]
+        elif n >= 1 and has_pred:
+            # One camera (or too many for every assignment): each view against the prediction.
+            for i, c in enumerate(both):
+                straight = _ray_dist(o[c], d[a, c], pa) ** 2 + _ray_dist(o[c], d[b, c], pb) ** 2
+                cross = _ray_dist(o[c], d[b, c], pa) ** 2 + _ray_dist(o[c], d[a, c], pb) ** 2
+                flips[i] = cross + config.flip_cost * s_ray2 < straight
+            if n >= 2:
+                da = np.where(flips[:, None], d[b, both], d[a, both])
+                db = np.where(flips[:, None], d[a, both], d[b, both])
+                xa = _robust_point(o[both], da, pa, seed, inlier)
+                xb = _robust_point(o[both], db, pb, seed, inlier)
+        for i, c in enumerate(both):
+            if flips[i]:
+                crossed[c, k] = True
+                px[c, [a, b]] = px[c, [b, a]]
+                R[c, [a, b]] = R[c, [b, a]]
+        # Lone blobs: the label of the point their ray passes nearer to.
+        ref_a = xa if xa is not None else (pa if has_pred else None)
+        ref_b = xb if xb is not None else (pb if has_pred else None)
+        if ref_a is None or ref_b is None:
+            continue
+        for c in np.flatnonzero(seen_a ^ seen_b):
+            own, other, sign = (a, b, 1) if seen_a[c] else (b, a, -1)
+            ray_d = d[own, c]
+            to_own = _ray_dist(o[c], ray_d, ref_a if own == a else ref_b)
+            to_other = _ray_dist(o[c], ray_d, ref_b if own == a else ref_a)
+            if to_other < config.single_ratio * to_own and to_own - to_other > config.single_margin_m:
+                moved[c, k] = sign
+                px[c, other], R[c, other] = px[c, own], R[c, own]
+                R[c, own] = 0.0
+    if not (crossed.any() or moved.any()):
+        return obs, Relabel(crossed, moved, margins)
+    return replace(obs, px=px, reliability=R), Relabel(crossed, moved, margins)

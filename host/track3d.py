@@ -1,0 +1,188 @@
+# SPDX-License-Identifier: MIT
+"""Per-blob 3-D tracking after fusion: short gaps bridged, impossible jumps refused, every blob's
+status reported.
+
+Fusion needs two rays; a hand behind the body in all but one camera, or a foot hidden for a few
+frames, is otherwise held where it was last fused, and a wrong fusion (a mismatched view that got
+through) is taken as it is. Each blob keeps its last position and velocity (α–β: the velocity
+follows the measured displacement with gain `velocity_gain`); per frame, with its prediction
+p̂ = p + v·Δt:
+
+* fused (two rays or more): taken as it is (no smoothing: no latency, no lag), unless it is an
+  impossible jump: farther from p̂ than `gate_m` + the blob's speed limit × Δt, or a hand (foot)
+  farther from the torso than the body allows (`reach`, from the subject's height). A refused
+  point is replaced by the prediction; `reacquire_frames` refusals in a row and the blob is
+  taken where fusion puts it (it really went there: a tracking loss, not a jump);
+* one ray, or a fused point refused: the point nearest to p̂ of the ray that passes nearest to
+  it, when that is within the gate ("one view");
+* no ray: p̂ for up to `max_bridge_s` ("predicted"), then held in place ("held").
+
+Status per blob (`STATUS`): fused, one_view, predicted, held, none (never seen). The cost is a
+few vector operations per blob per frame (`blobcap-host bench`); nothing waits for a later frame.
+Pure: state in, state out; time is what the caller passes.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.wire import BLOB_NAMES
+from host.fusion import Fused3D, Rays
+
+__all__ = ["Status", "TrackConfig", "TrackState", "TrackResult", "update"]
+
+HEAD, LH, RH, LF, RF, TORSO = range(6)
+
+
+class Status(enum.IntEnum):
+    FUSED = 0
+    ONE_VIEW = 1
+    PREDICTED = 2
+    HELD = 3
+    NONE = 4
+
+
+STATUS = tuple(s.name.lower() for s in Status)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """gate_m: how far beyond its speed limit a blob may land from its prediction.
+    max_speed_m_s: 6, per blob (head, hands, feet, torso): a hand or foot in a punch or a kick
+    reaches 10–14 m/s. reach: the farthest a hand / foot centre may be from the torso blob, as a
+    share of the subject's height (arm span: 0.6 H covers an arm raised straight up or stretched
+    out; a leg: 0.72 H covers a high kick). max_bridge_s: longest a blob is predicted on.
+    velocity_gain: α–β gain of the velocity. reacquire_frames: refusals in a row after which the
+    fused point is believed. enabled: False passes fusion's points through."""
+
+    gate_m: float = 0.15
+    max_speed_m_s: tuple[float, ...] = (4.0, 14.0, 14.0, 14.0, 14.0, 4.0)
+    reach: tuple[float, float] = (0.6, 0.72)
+    max_bridge_s: float = 0.3
+    velocity_gain: float = 0.5
+    reacquire_frames: int = 4
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        if len(self.max_speed_m_s) != len(BLOB_NAMES) or min(self.max_speed_m_s) <= 0:
+            raise ValueError("max_speed_m_s must hold 6 positive speeds (head, hands, feet, torso)")
+        if not (self.gate_m > 0 and self.max_bridge_s >= 0 and 0 < self.velocity_gain <= 1 and self.reacquire_frames >= 1):
+            raise ValueError("gate_m > 0, max_bridge_s >= 0, 0 < velocity_gain <= 1, reacquire_frames >= 1")
+        object.__setattr__(self, "max_speed_m_s", tuple(float(v) for v in self.max_speed_m_s))
+
+
+@dataclass(frozen=True, eq=False)
+class TrackState:
+    """points_m 6×3 (last accepted, NaN: never), velocity_m_s 6×3, t_seen_ns 6 (when last
+    accepted), refused 6 (refusals in a row). Kept as Python lists: the per-pose update is
+    scalar code (numpy's per-call cost is most of the time for 18 numbers)."""
+
+    points_m: list
+    velocity_m_s: list
+    t_seen_ns: list
+    refused: list
+
+    @classmethod
+    def initial(cls) -> "TrackState":
+        n = len(BLOB_NAMES)
+        return cls([[math.nan] * 3 for _ in range(n)], [[0.0] * 3 for _ in range(n)], [0] * n, [0] * n)
+
+    def predict(self, t_ns: int, max_bridge_s: float = 0.3) -> np.ndarray:
+        """6×3 predicted positions at `t_ns` (NaN: never seen; the last position past the bridge)."""
+        out = []
+        for p, v, t in zip(self.points_m, self.velocity_m_s, self.t_seen_ns):
+            c = min(max((int(t_ns) - t) / 1e9, 0.0), max_bridge_s)
+            out.append([p[0] + v[0] * c, p[1] + v[1] * c, p[2] + v[2] * c])
+        return np.array(out)
+
+
+@dataclass(frozen=True, eq=False)
+class TrackResult:
+    """points_m 6×3 (what the body is solved from), status 6 (`Status`)."""
+
+    points_m: np.ndarray
+    status: np.ndarray
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(STATUS[s] for s in self.status)
+
+
+def _nearest_on_ray(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
+    t = max(0.0, float((p - o) @ d))
+    return o + t * d
+
+
+def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_m: float,
+           config: TrackConfig = TrackConfig()) -> tuple[TrackResult, TrackState]:
+    """One frame (module docstring). `r`: the rays fusion saw (for the one-view case).
+
+    Scalar Python over the six blobs: for 6×3 numbers that is several times faster than numpy's
+    per-call overhead, and this runs on every pose."""
+    if not config.enabled:
+        status = np.where(fused.valid, Status.FUSED, Status.HELD).astype(np.int64)
+        return TrackResult(fused.points_m, status), state
+    n = len(BLOB_NAMES)
+    pts = [list(p) for p in state.points_m]
+    vel = [list(v) for v in state.velocity_m_s]
+    t_seen = list(state.t_seen_ns)
+    refused = list(state.refused)
+    xs = fused.points_m.tolist()
+    valid = fused.valid.tolist()
+    bridge_s, gate, gain0 = config.max_bridge_s, config.gate_m, config.velocity_gain
+    t_ns = int(t_ns)
+    known, dt, pred = [], [], []
+    for b in range(n):
+        k = all(math.isfinite(v) for v in pts[b])
+        d = (t_ns - t_seen[b]) / 1e9
+        c = min(max(d, 0.0), bridge_s)
+        known.append(k)
+        dt.append(d)
+        pred.append([pts[b][i] + vel[b][i] * c for i in range(3)] if k else [math.nan] * 3)
+    ok_x = [valid[b] and all(math.isfinite(v) for v in xs[b]) for b in range(n)]
+    torso = xs[TORSO] if ok_x[TORSO] else pred[TORSO]
+    torso_ok = all(math.isfinite(v) for v in torso)
+    reach = (math.inf, config.reach[0], config.reach[0], config.reach[1], config.reach[1], math.inf)
+    out = [[math.nan] * 3 for _ in range(n)]
+    status = [int(Status.NONE)] * n
+    for b in range(n):
+        recent = known[b] and dt[b] <= bridge_s
+        new, gain = None, gain0
+        if ok_x[b]:
+            x = xs[b]
+            far = recent and math.dist(x, pred[b]) > gate + config.max_speed_m_s[b] * max(dt[b], 0.0)
+            if not far and torso_ok and reach[b] != math.inf:
+                far = math.dist(x, torso) > reach[b] * height_m
+            if not far or not known[b] or refused[b] + 1 >= config.reacquire_frames:
+                new, refused[b], status[b] = x, 0, int(Status.FUSED)
+            else:
+                refused[b] += 1
+        if new is None and recent and r is not None:
+            # Not fused, or refused: the view whose ray passes nearest the prediction, if one
+            # passes within the gate (a hand one camera still sees while the others lost it or
+            # put their blob elsewhere).
+            best, best_d = None, gate
+            p_b = np.array(pred[b])
+            for c in np.flatnonzero(r.reliability[b] > 0).tolist():
+                y = _nearest_on_ray(r.o[:, c], r.d[:, b, c], p_b)
+                dist = math.dist(y.tolist(), pred[b])
+                if dist <= best_d:
+                    best, best_d = y.tolist(), dist
+            if best is not None:
+                new, gain, status[b] = best, gain0 * 0.5, int(Status.ONE_VIEW)
+        if new is not None:
+            if known[b] and 0 < dt[b] <= bridge_s:
+                vel[b] = [gain * (new[i] - pts[b][i]) / dt[b] + (1.0 - gain) * vel[b][i] for i in range(3)]
+            else:
+                vel[b] = [0.0, 0.0, 0.0]
+            pts[b], t_seen[b], out[b] = list(new), t_ns, list(new)
+        elif recent:
+            out[b], status[b] = pred[b], int(Status.PREDICTED)
+        elif known[b]:
+            out[b], status[b] = list(pts[b]), int(Status.HELD)
+            vel[b] = [0.0, 0.0, 0.0]
+    return TrackResult(np.array(out), np.array(status, dtype=np.int64)), TrackState(pts, vel, t_seen, refused)

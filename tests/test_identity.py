@@ -1,0 +1,223 @@
+# SPDX-License-Identifier: MIT
+"""Left and right decided from every view at once (host.identity), 3-D tracking (host.track3d)
+and the body's facing (host.heading), on exact projections of known points."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hal.calibration import arc_rig, ring_rig
+from host.fusion import FusionConfig, Observations, RigCache, fuse, rays
+from host.heading import HeadingConfig, HeadingState, estimate, measure, view_deg
+from host.identity import IdentityConfig, resolve
+from host.track3d import Status, TrackState, update
+
+BLOBS = np.array([[0.0, 0.0, 1.62], [-0.35, 0.15, 1.1], [0.30, 0.25, 1.2], [-0.12, 0.0, 0.05], [0.14, 0.05, 0.05],
+                  [0.0, 0.0, 1.25]])
+
+
+def observe(rig, points, *, crossed=(), cross_feet=(), hidden=()):
+    """Every camera's exact projection of `points` (6×3); cameras in `crossed` (`cross_feet`)
+    report their hands (feet) the wrong way round; (camera, blob) in `hidden` is not seen."""
+    C = len(rig)
+    px = np.zeros((C, 6, 2))
+    rel = np.full((C, 6), 300.0)
+    for c, cam in enumerate(rig):
+        px[c] = cam.project(points)
+        if c in crossed:
+            px[c, [1, 2]] = px[c, [2, 1]]
+        if c in cross_feet:
+            px[c, [3, 4]] = px[c, [4, 3]]
+    for c, b in hidden:
+        rel[c, b] = 0.0
+    return Observations(px, rel)
+
+
+@pytest.mark.parametrize("rig", [arc_rig(4), ring_rig(4)], ids=["arc", "ring"])
+@pytest.mark.parametrize("crossed", [(0,), (1, 3), (0, 1, 2)])
+def test_crossed_views_are_found_from_the_rays_alone_and_the_majority_keeps_its_names(rig, crossed):
+    cache = RigCache.of(rig)
+    obs = observe(rig, BLOBS, crossed=crossed, cross_feet=(2,))
+    fixed, relabel = resolve(cache, obs, None)
+    if len(crossed) <= len(rig) // 2:
+        expect = set(crossed)              # the fewest crossings: the crossed minority is put right
+    else:
+        expect = set(range(len(rig))) - set(crossed)   # no prediction: most edges' own labels win
+    assert {c for c in range(len(rig)) if relabel.crossed[c, 0]} == expect
+    assert {c for c in range(len(rig)) if relabel.crossed[c, 1]} == {2}
+    points = fuse(cache, fixed, None, FusionConfig(method="lsq"))[0].points_m
+    if len(crossed) <= len(rig) // 2:
+        assert np.abs(points[1:5] - BLOBS[1:5]).max() < 1e-6
+
+
+def test_with_a_prediction_even_a_crossed_majority_is_put_right():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    obs = observe(rig, BLOBS, crossed=(0, 1, 2))
+    predicted = BLOBS + np.random.default_rng(0).normal(0, 0.02, BLOBS.shape)   # the last frame, moved on
+    fixed, relabel = resolve(cache, obs, predicted)
+    assert relabel.crossed[:, 0].tolist() == [True, True, True, False]
+    points = fuse(cache, fixed, None, FusionConfig(method="lsq"))[0].points_m
+    assert np.abs(points[1:3] - BLOBS[1:3]).max() < 1e-6
+
+
+def test_a_lone_blob_takes_the_label_of_the_point_its_ray_meets():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    obs = observe(rig, BLOBS, hidden=[(3, 1)])
+    # Camera 3 sees only the right hand, but calls it the left one.
+    px, rel = obs.px.copy(), obs.reliability.copy()
+    px[3, 1], rel[3, 1], rel[3, 2] = px[3, 2], 300.0, 0.0
+    fixed, relabel = resolve(cache, Observations(px, rel), BLOBS)
+    assert relabel.moved[3, 0] == 1 and fixed.reliability[3, 1] == 0 and fixed.reliability[3, 2] == 300.0
+    assert not relabel.crossed.any()
+
+
+def test_a_view_tracking_the_wrong_blob_does_not_get_a_good_view_crossed():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    # Cameras 2 and 3 do not see the right hand; camera 1's right-hand tracker sits on something
+    # else 0.7 m away (as on the `turn` motion: a blob low in the image). A plain least-squares
+    # score lets that stray view decide, and crosses camera 0, which is right.
+    obs = observe(rig, BLOBS, hidden=[(2, 2), (3, 2)])
+    px = obs.px.copy()
+    px[1, 2] = rig[1].project((BLOBS[2] + [0.2, -0.1, -0.65])[None])[0]
+    predicted = BLOBS + np.random.default_rng(1).normal(0, 0.02, BLOBS.shape)
+    fixed, relabel = resolve(cache, Observations(px, obs.reliability), predicted)
+    assert not relabel.crossed.any()
+    f = fuse(cache, fixed, None, FusionConfig(method="lsq"))[0]
+    assert f.valid[1] and np.linalg.norm(f.points_m[1] - BLOBS[1]) < 1e-6    # the left hand, all four views
+
+
+def test_identity_off_changes_nothing():
+    rig = arc_rig(4)
+    obs = observe(rig, BLOBS, crossed=(1,))
+    fixed, relabel = resolve(RigCache.of(rig), obs, None, IdentityConfig(enabled=False))
+    assert fixed is obs and not relabel.any
+
+
+# -- 3-D tracking ----------------------------------------------------------------------------------
+
+
+def fused_of(cache, points, hidden=()):
+    rig = cache.rig
+    obs = observe(rig, points, hidden=hidden)
+    return fuse(cache, obs, None, FusionConfig(method="lsq"))[0], rays(cache, obs)
+
+
+def test_a_blob_seen_by_one_camera_is_put_on_its_ray_and_one_seen_by_none_is_predicted_then_held():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    state = TrackState.initial()
+    period = 33_333_333
+    v = np.array([0.6, 0.0, 0.3])      # the left hand moves at 0.67 m/s
+    for k in range(10):
+        pts = BLOBS.copy()
+        pts[1] += v * k * period / 1e9
+        f, r = fused_of(cache, pts)
+        res, state = update(state, f, r, k * period, 1.75)
+        assert (res.status == Status.FUSED).all()
+    k = 10
+    pts = BLOBS.copy()
+    pts[1] += v * k * period / 1e9
+    f, r = fused_of(cache, pts, hidden=[(0, 1), (1, 1), (2, 1)])       # only camera 3 sees it
+    res, state = update(state, f, r, k * period, 1.75)
+    assert res.status[1] == Status.ONE_VIEW and np.linalg.norm(res.points_m[1] - pts[1]) < 0.01
+    for k in range(11, 30):
+        pts = BLOBS.copy()
+        pts[1] += v * k * period / 1e9
+        f, r = fused_of(cache, pts, hidden=[(c, 1) for c in range(4)])
+        res, state = update(state, f, r, k * period, 1.75)
+        if (k - 10) * period / 1e9 <= 0.3:
+            assert res.status[1] == Status.PREDICTED
+            assert np.linalg.norm(res.points_m[1] - pts[1]) < 0.02    # constant velocity: bridged
+        else:
+            assert res.status[1] == Status.HELD
+
+
+def test_an_impossible_jump_is_refused_until_it_persists():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    state = TrackState.initial()
+    period = 33_333_333
+    for k in range(5):
+        f, r = fused_of(cache, BLOBS)
+        res, state = update(state, f, r, k * period, 1.75)
+    jumped = BLOBS.copy()
+    jumped[2] += [1.2, 0.0, 0.0]            # the right hand 1.2 m away in one frame, outside reach
+    for k in range(5, 9):
+        f, r = fused_of(cache, jumped)
+        res, state = update(state, f, r, k * period, 1.75)
+        if k < 8:
+            assert res.status[2] == Status.PREDICTED and np.linalg.norm(res.points_m[2] - BLOBS[2]) < 0.01
+    assert res.status[2] == Status.FUSED    # the fourth refusal in a row: it really is there
+
+
+def test_a_refused_point_gives_way_to_the_view_that_still_sees_the_blob():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    state = TrackState.initial()
+    period = 33_333_333
+    for k in range(5):
+        f, r = fused_of(cache, BLOBS)
+        res, state = update(state, f, r, k * period, 1.75)
+    # Three views put the right hand 0.9 m away and agree with each other; camera 0 still sees it.
+    elsewhere = BLOBS.copy()
+    elsewhere[2] += [0.0, -0.4, -0.8]
+    obs = observe(rig, elsewhere)
+    px = obs.px.copy()
+    px[0, 2] = rig[0].project(BLOBS[2][None])[0]
+    obs = Observations(px, obs.reliability)
+    f, r = fuse(cache, obs, None, FusionConfig(method="lsq"))[0], rays(cache, obs)
+    assert np.linalg.norm(f.points_m[2] - elsewhere[2]) < 0.01
+    res, state = update(state, f, r, 5 * period, 1.75)
+    assert res.status[2] == Status.ONE_VIEW and np.linalg.norm(res.points_m[2] - BLOBS[2]) < 0.01
+
+
+# -- heading ---------------------------------------------------------------------------------------
+
+
+def rotated(points, heading):
+    c, s = math.cos(heading), math.sin(heading)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return points @ R.T
+
+
+def test_the_facing_is_followed_through_a_full_turn():
+    cfg = HeadingConfig()
+    state = HeadingState()
+    good = np.ones(6, dtype=bool)
+    period = 33_333_333
+    errors = []
+    for k in range(int(12 / (period / 1e9))):                # 12 s, one turn
+        truth = 2 * math.pi * k * period / 1e9 / 12.0
+        h, state = estimate(rotated(BLOBS, truth), good, state, k * period, cfg)
+        errors.append(abs((h - truth + math.pi) % (2 * math.pi) - math.pi))
+    assert max(errors[30:]) < math.radians(5)
+
+
+def test_a_kick_does_not_turn_the_body_and_a_frame_without_pairs_keeps_the_heading():
+    cfg = HeadingConfig()
+    state = HeadingState()
+    good = np.ones(6, dtype=bool)
+    h, state = estimate(BLOBS, good, state, 0, cfg)
+    kick = BLOBS.copy()
+    kick[4] = [0.15, 0.6, 0.9]                                 # the right foot high and forward
+    for k in range(1, 10):
+        h, state = estimate(kick, good, state, k * 33_333_333, cfg)
+    assert abs(h) < math.radians(15)
+    assert measure(BLOBS, np.zeros(6, dtype=bool))[1] == 0.0
+    assert estimate(BLOBS, np.zeros(6, dtype=bool), state, 11 * 33_333_333, cfg)[0] == h
+
+
+def test_view_deg_follows_the_facing():
+    rig = arc_rig(4)
+    centre = rig[0].centre
+    from hal.calibration import view_deg as rig_view_deg
+
+    assert view_deg(centre, np.zeros(3), 0.0) == pytest.approx(rig_view_deg(rig[0]))
+    assert view_deg(centre, np.zeros(3), math.pi) == pytest.approx(rig_view_deg(rig[0]) - 180.0 if rig_view_deg(rig[0]) > 0
+                                                                   else rig_view_deg(rig[0]) + 180.0)
