@@ -53,6 +53,7 @@ from host.body import BodyDims
 from hal.netns import Namespaces, check_available
 from host.edges import EdgeProcesses, EdgeStep, run_steps
 from host.export import ExportPaths, exporting
+from host.feedback import EdgeFeedback
 from host.loop import HostConfig, Pipeline, PoseFrame, run
 from host.receiver import Group, Receiver, camera_ids_of
 from host.record import recording
@@ -356,7 +357,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                 edges.check()
                 return receiver.stats().summary()
 
-            live_sinks = [keep, *sinks, *export_sinks, *([view.submit] if view is not None else []),
+            feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch)
+            live_sinks = [keep, feedback, *sinks, *export_sinks, *([view.submit] if view is not None else []),
                           *([relay.submit] if relay is not None else [])]
             if board is not None:
                 board.attach(stats=receiver.stats)
@@ -382,6 +384,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                         "malformed": rstats.malformed, "late": sum(c.late for c in cams),
                         "bad_time": sum(c.bad_time for c in cams)},
             "edge_exit_codes": codes, "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
+            "feedback": feedback.summary(),
         })
         return DemoResult(report, poses)
     finally:

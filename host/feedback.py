@@ -1,0 +1,120 @@
+# SPDX-License-Identifier: MIT
+"""The host's corrections to its edges: the one deliberate back edge of the data flow.
+
+The host decides each view's left/right labels from every camera (`host.identity`) and the
+body's facing from the 3-D blobs (`host.heading`); an edge knows only its own view. So the host
+tells each edge (`hal.wire.Correction`, on the link the edge sends from):
+
+* swap: a camera whose hands (feet) the host found crossed in `streak` consecutive poses is told
+  to rename them, once, then not again for `cooldown_s` (its next frames show whether it took);
+  its 2-D tracker then goes on under the names every view agrees on, and its own occlusion and
+  recovery rules (which depend on which hand is the near one) work again;
+* view: every `view_interval_s`, while the heading is known, where each camera now stands as the
+  subject faces it (`view_deg`: 0 in front, positive towards the subject's right), so an edge
+  whose performer has turned uses the right side for its start-up naming and depth order; a
+  rig's `[tracker] view_deg` becomes only the starting value.
+
+A pose sink (`__call__(pose)`): decisions are pure functions of the poses (their capture times
+as the clock); sending is `send(camera_id, bytes)`, which never blocks (UDP).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal import wire
+from hal.calibration import Rig
+from host.heading import view_deg
+
+__all__ = ["FeedbackConfig", "EdgeFeedback"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FeedbackConfig:
+    """streak: poses in a row a camera's pair must be found crossed before it is told. cooldown_s:
+    after telling, how long before telling it again. view_interval_s: how often the views are
+    sent. enabled: False sends nothing."""
+
+    streak: int = 3
+    cooldown_s: float = 0.5
+    view_interval_s: float = 0.5
+    enabled: bool = True
+
+    def __post_init__(self) -> None:
+        if self.streak < 1 or not (self.cooldown_s >= 0 and self.view_interval_s > 0):
+            raise ValueError("streak >= 1, cooldown_s >= 0 and view_interval_s > 0")
+
+
+class EdgeFeedback:
+    """Decides and sends the corrections (module docstring). send(camera_id, data) -> bool;
+    epoch_of(camera_id): the edge's sync epoch, None when it does not sync (it cannot receive)."""
+
+    def __init__(self, rig: Rig, send: Callable[[int, bytes], bool], epoch_of: Callable[[int], int | None],
+                 config: FeedbackConfig = FeedbackConfig()) -> None:
+        self.rig = rig
+        self.send = send
+        self.epoch_of = epoch_of
+        self.config = config
+        C = len(rig)
+        self._centres = np.array([c.centre for c in rig])
+        self._streak = np.zeros((C, 2), dtype=np.int64)
+        self._told_ns = np.full((C, 2), np.iinfo(np.int64).min // 2, dtype=np.int64)
+        self._view_ns: int | None = None
+        self._sequence = [0] * C
+        self.swaps_sent = 0
+        self.views_sent = 0
+        self.failed = 0
+
+    def _send(self, correction: wire.Correction) -> None:
+        if self.send(correction.camera_id, wire.encode_message(correction)):
+            return
+        self.failed += 1
+
+    def _next(self, camera: int) -> int:
+        self._sequence[camera] = (self._sequence[camera] + 1) & 0xFFFFFFFF
+        return self._sequence[camera]
+
+    def __call__(self, pose) -> None:
+        if not self.config.enabled or pose.relabel is None:
+            return
+        t = int(pose.t_capture_ns)
+        cooldown = round(self.config.cooldown_s * 1e9)
+        crossed = pose.relabel.crossed
+        for c in range(min(len(self.rig), crossed.shape[0])):
+            if c not in pose.packets:
+                continue
+            self._streak[c] = np.where(crossed[c], self._streak[c] + 1, 0)
+            due = (self._streak[c] >= self.config.streak) & (t - self._told_ns[c] >= cooldown)
+            if not due.any():
+                continue
+            epoch = self.epoch_of(c)
+            if epoch is None:
+                continue
+            packet = pose.packets[c]
+            self._send(wire.Correction(c, epoch, self._next(c), swap_hands=bool(due[0]), swap_feet=bool(due[1]),
+                                       t_capture_ns=int(packet.t_capture_ns)))
+            self._told_ns[c][due] = t
+            self._streak[c][due] = 0
+            self.swaps_sent += 1
+        interval = round(self.config.view_interval_s * 1e9)
+        if getattr(pose, "heading_known", False) and (self._view_ns is None or t - self._view_ns >= interval):
+            self._view_ns = t
+            subject = pose.blobs_m[5]
+            if not np.isfinite(subject).all():
+                return
+            for c in range(len(self.rig)):
+                epoch = self.epoch_of(c)
+                if epoch is None:
+                    continue
+                deg = view_deg(self._centres[c], subject, pose.heading_rad)
+                self._send(wire.Correction(c, epoch, self._next(c), view_deg=float(deg)))
+                self.views_sent += 1
+
+    def summary(self) -> dict:
+        return {"swaps_sent": self.swaps_sent, "views_sent": self.views_sent, "send_failed": self.failed}

@@ -1,0 +1,97 @@
+# SPDX-License-Identifier: MIT
+"""The host's corrections to its edges (host.feedback): what is sent when, and that an edge takes
+them (the agent renames its tracker's blobs and updates its view of the subject)."""
+
+from __future__ import annotations
+
+import dataclasses
+from types import MappingProxyType
+
+import numpy as np
+
+from hal import wire
+from hal.calibration import arc_rig
+from hal.clock import FakeClock
+from hal.clocksync import SyncClient
+from host.feedback import EdgeFeedback, FeedbackConfig
+from host.identity import Relabel
+
+P = 33_333_333
+
+
+class FakePose:
+    def __init__(self, k: int, crossed: np.ndarray, heading_known: bool = False, heading_rad: float = 0.0):
+        self.t_capture_ns = k * P
+        self.relabel = Relabel(crossed, np.zeros_like(crossed, dtype=np.int8), np.full(2, np.inf))
+        self.packets = MappingProxyType({c: wire.BlobPacket(c, k, k, k * P + c, 0, 0, 640, 480, ()) for c in range(4)})
+        self.heading_known = heading_known
+        self.heading_rad = heading_rad
+        self.blobs_m = np.zeros((6, 3)) + [0.0, 0.0, 1.0]
+
+
+def test_a_camera_crossed_three_poses_in_a_row_is_told_once_then_not_during_the_cooldown():
+    sent = []
+    fb = EdgeFeedback(arc_rig(4), lambda c, data: sent.append((c, wire.decode_message(data))) or True,
+                      lambda c: 100 + c, FeedbackConfig(streak=3, cooldown_s=0.5))
+    crossed = np.zeros((4, 2), dtype=bool)
+    crossed[2, 0] = True                                   # camera 2's hands crossed
+    for k in range(3):
+        fb(FakePose(k, crossed if k else np.zeros((4, 2), dtype=bool)))
+    assert sent == []                                      # two in a row so far
+    fb(FakePose(3, crossed))
+    ((cam, c),) = sent
+    assert cam == 2 and c.swap_hands and not c.swap_feet and c.epoch == 102 and c.t_capture_ns == 3 * P + 2
+    for k in range(4, 16):                                 # still crossed (the edge has not taken it yet)
+        fb(FakePose(k, crossed))
+    assert len(sent) == 1                                  # within the 0.5 s cooldown
+    for k in range(16, 22):
+        fb(FakePose(k, crossed))
+    assert len(sent) == 2 and sent[1][1].sequence > sent[0][1].sequence
+
+
+def test_views_follow_the_heading_and_edges_without_clock_sync_are_not_told():
+    sent = []
+    fb = EdgeFeedback(arc_rig(4), lambda c, data: sent.append((c, wire.decode_message(data))) or True,
+                      lambda c: None if c == 3 else 7, FeedbackConfig(view_interval_s=0.5))
+    none = np.zeros((4, 2), dtype=bool)
+    fb(FakePose(0, none))                                  # heading not known yet: no views
+    assert sent == []
+    fb(FakePose(1, none, heading_known=True, heading_rad=np.pi))   # the subject turned round
+    views = {c: m.view_deg for c, m in sent}
+    assert set(views) == {0, 1, 2}                         # camera 3's edge does not sync
+    from hal.calibration import view_deg
+
+    rig = arc_rig(4)
+    for c, v in views.items():
+        expect = view_deg(rig[c]) + (180.0 if view_deg(rig[c]) < 0 else -180.0)
+        assert abs(v - expect) < 1e-3
+    fb(FakePose(2, none, heading_known=True, heading_rad=np.pi))
+    assert len(sent) == 3                                  # not again within 0.5 s
+
+
+def test_the_edge_takes_the_newest_correction_for_its_own_process_only():
+    class Link:
+        def send(self, data):
+            return True
+
+        def recv(self, timeout_s):
+            return None
+
+    client = SyncClient(Link(), camera_id=1, clock=FakeClock(0), epoch=55)
+    client.handle(wire.encode_message(wire.Correction(1, 99, 1, swap_hands=True)), 0)    # another process's
+    client.handle(wire.encode_message(wire.Correction(2, 55, 1, swap_hands=True)), 0)    # another camera's
+    assert client.take_correction() is None
+    client.handle(wire.encode_message(wire.Correction(1, 55, 1, swap_feet=True)), 0)
+    client.handle(wire.encode_message(wire.Correction(1, 55, 2, view_deg=-30.0)), 0)
+    c = client.take_correction()
+    assert c.sequence == 2 and c.view_deg == -30.0 and client.take_correction() is None
+
+
+def test_swap_names_and_with_view_change_only_what_they_say():
+    from edge.blobs import BlobTrack, TrackState, swap_names
+
+    tracks = tuple(BlobTrack(x=float(i)) for i in range(6))
+    s = swap_names(TrackState(tracks, 9), hands=True)
+    assert [b.x for b in s.blobs] == [0, 2, 1, 3, 4, 5] and s.frames == 9
+    s = swap_names(s, feet=True)
+    assert [b.x for b in s.blobs] == [0, 2, 1, 4, 3, 5]
