@@ -14,10 +14,10 @@ assigned and the assignment is scored:
          + (|X_left − P_left|² + |X_right − P_right|²) / σ_pred²     (when predicted)
          + 1 for every camera whose labels are crossed
 
-The points X are placed so that one stray ray cannot drag them (`_robust_point`): triangulated
-from the rays that pass near the prediction (within 3 σ_pred, and under 0.4 of the two
-predictions' separation, so the partner's rays stay out), else from the rays near a first
-all-ray solution; each ray's cost is truncated at τ = 5 σ_ray. A view whose tracker sits on the
+The points X are placed so that one stray ray cannot drag them (`_robust_point`): of two
+starts, all the rays and the rays that pass near the prediction (within 3 σ_pred, and under 0.4
+of the two predictions' separation, so the partner's rays stay out), each refined twice from the
+rays within τ = 5 σ_ray of the point, the one that costs less; each ray's cost is truncated at τ. A view whose tracker sits on the
 wrong blob (it happens when hands merge in front of the body) then costs the same in every
 assignment and no longer decides which of the others is crossed: before this, on the `turn`
 motion seen from the arc, such a view made the host cross a good one and trade the hands for
@@ -113,20 +113,39 @@ def _triangulate(o: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> n
     return np.linalg.solve(M, v[..., None])[..., 0]
 
 
+def _refine(o: np.ndarray, d: np.ndarray, x: np.ndarray, inlier_m: float, rounds: int) -> np.ndarray:
+    """`rounds` times: the rays within `inlier_m` of the points x (…×3) triangulated again."""
+    for _ in range(rounds):
+        inl = _ray_dist(o, d, x[..., None, :]) < inlier_m
+        x = np.where((inl.sum(axis=-1) >= 2)[..., None], _triangulate(o, d, inl.astype(np.float64)), x)
+    return x
+
+
+def _label_cost(o: np.ndarray, d: np.ndarray, x: np.ndarray, pred: np.ndarray | None, inlier_m: float,
+                s_ray2: float, s_pred2: float) -> np.ndarray:
+    """… costs of the points x (…×3) for their rays: truncated ray distances, plus the distance
+    from the prediction."""
+    cost = np.minimum(_ray_dist(o, d, x[..., None, :]) ** 2, inlier_m ** 2).sum(axis=-1) / s_ray2
+    if pred is not None:
+        cost = cost + np.sum((x - pred) ** 2, axis=-1) / s_pred2
+    return cost
+
+
 def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m: float,
-                  inlier_m: float) -> np.ndarray:
-    """…×3 points of ray sets (o, d: …×n×3) that one stray ray cannot drag: the rays passing
-    within `seed_m` of the prediction `pred` (3, or None) are triangulated (one such ray: its
-    point nearest the prediction); with no prediction, or no ray near it, all rays are, then
-    again from those within `inlier_m` of that first point. A mislabelled or stray blob in one
-    view otherwise moves the point of every assignment it is in, and the comparison between
-    assignments is lost."""
-    x = _triangulate(o, d)
-    inl = _ray_dist(o, d, x[..., None, :]) < inlier_m
-    again = inl.sum(axis=-1) >= 2
-    x = np.where(again[..., None], _triangulate(o, d, inl.astype(np.float64)), x)
+                  inlier_m: float, s_ray2: float, s_pred2: float, rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(…×3 points, … costs) of ray sets (o, d: …×n×3) that one stray ray cannot drag.
+
+    Two starts, each refined `rounds` times from the rays within `inlier_m` of the point: every
+    ray triangulated; and, with a prediction `pred` (3), the rays passing within `seed_m` of it
+    (one such ray: its point nearest the prediction). Of the two, the one that costs less
+    (`_label_cost`). A stray ray drags the first start off and the second keeps clear of it; a
+    prediction that lags a fast foot by more than `seed_m` misses good rays in the second start
+    and the first finds them. Either way one bad view no longer moves the point of every
+    assignment it is in, which would lose the comparison between assignments."""
+    x = _refine(o, d, _triangulate(o, d), inlier_m, rounds)
+    cost = _label_cost(o, d, x, pred, inlier_m, s_ray2, s_pred2)
     if pred is None:
-        return x
+        return x, cost
     near = _ray_dist(o, d, pred) < seed_m
     k = near.sum(axis=-1)
     seeded = _triangulate(o, d, near.astype(np.float64))
@@ -134,9 +153,11 @@ def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m:
     o1 = np.take_along_axis(o, first[..., None, None], axis=-2)[..., 0, :]
     d1 = np.take_along_axis(d, first[..., None, None], axis=-2)[..., 0, :]
     t = np.maximum(np.sum((pred - o1) * d1, axis=-1), 0.0)
-    single = o1 + t[..., None] * d1
-    x = np.where((k >= 2)[..., None], seeded, x)
-    return np.where((k == 1)[..., None], single, x)
+    y = np.where((k == 1)[..., None], o1 + t[..., None] * d1, seeded)
+    y = _refine(o, d, y, inlier_m, rounds)
+    cost_y = _label_cost(o, d, y, pred, inlier_m, s_ray2, s_pred2)
+    better = (k >= 1) & (cost_y < cost)
+    return np.where(better[..., None], y, x), np.where(better, cost_y, cost)
 
 
 def _ray_dist(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -210,16 +231,13 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
             oo = np.broadcast_to(o[both][None], da.shape)
             # The seed must not take in the partner's rays: under half their separation.
             seed_k = min(seed, 0.4 * float(np.linalg.norm(pa - pb))) if has_pred else seed
-            xa_k = _robust_point(oo, da, pa if has_pred else None, seed_k, inlier)
-            xb_k = _robust_point(oo, db, pb if has_pred else None, seed_k, inlier)
-            # Truncated: a ray that meets neither point costs the same in every assignment.
-            ra = np.minimum(_ray_dist(oo, da, xa_k[:, None, :]) ** 2, inlier ** 2).sum(axis=1)
-            rb = np.minimum(_ray_dist(oo, db, xb_k[:, None, :]) ** 2, inlier ** 2).sum(axis=1)
-            cost = (ra + rb) / s_ray2 + config.flip_cost * combos.sum(axis=1)
-            if has_pred:
-                # Not truncated: when the views are a mess (hands merged, a tracker on the wrong
-                # blob) continuity is what keeps the two hands from trading names.
-                cost = cost + (np.sum((xa_k - pa) ** 2, axis=1) + np.sum((xb_k - pb) ** 2, axis=1)) / s_pred2
+            xa_k, ca = _robust_point(oo, da, pa if has_pred else None, seed_k, inlier, s_ray2, s_pred2)
+            xb_k, cb = _robust_point(oo, db, pb if has_pred else None, seed_k, inlier, s_ray2, s_pred2)
+            # Truncated ray distances: a ray that meets neither point costs the same in every
+            # assignment. The prediction's term is not truncated: when the views are a mess
+            # (hands merged, a tracker on the wrong blob) continuity is what keeps the two blobs
+            # from trading names.
+            cost = ca + cb + config.flip_cost * combos.sum(axis=1)
             order = np.argsort(cost, kind="stable")
             best = order[0]
             flips = combos[best]
@@ -234,8 +252,8 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
             if n >= 2:
                 da = np.where(flips[:, None], d[b, both], d[a, both])
                 db = np.where(flips[:, None], d[a, both], d[b, both])
-                xa = _robust_point(o[both], da, pa, seed, inlier)
-                xb = _robust_point(o[both], db, pb, seed, inlier)
+                xa = _robust_point(o[both], da, pa, seed, inlier, s_ray2, s_pred2)[0]
+                xb = _robust_point(o[both], db, pb, seed, inlier, s_ray2, s_pred2)[0]
         for i, c in enumerate(both):
             if flips[i]:
                 crossed[c, k] = True
