@@ -30,7 +30,7 @@ from hal import wire
 from hal.calibration import Rig
 from host.heading import view_deg
 
-__all__ = ["FeedbackConfig", "EdgeFeedback"]
+__all__ = ["FeedbackConfig", "EdgeFeedback", "Renames", "renamed"]
 
 logger = logging.getLogger(__name__)
 
@@ -118,3 +118,55 @@ class EdgeFeedback:
 
     def summary(self) -> dict:
         return {"swaps_sent": self.swaps_sent, "views_sent": self.views_sent, "send_failed": self.failed}
+
+
+# -- offline: the renames applied at the host ------------------------------------------------------
+
+_SWAPS = ((1, 2), (3, 4))      # (left, right) blob ids: hands, feet
+
+
+def renamed(packet: wire.BlobPacket, hands: bool, feet: bool) -> wire.BlobPacket:
+    """The packet with its left and right hands' (feet's) names exchanged, as an edge that was
+    told to swap them would have sent it."""
+    swap = {}
+    for on, (a, b) in zip((hands, feet), _SWAPS):
+        if on:
+            swap[a], swap[b] = b, a
+    if not swap:
+        return packet
+    import dataclasses
+
+    blobs = tuple(sorted((dataclasses.replace(bl, id=swap.get(bl.id, bl.id)) for bl in packet.blobs), key=lambda bl: bl.id))
+    return dataclasses.replace(packet, blobs=blobs)
+
+
+class Renames:
+    """What `EdgeFeedback` would have told recorded edges, applied by the host to their packets.
+
+    Offline (`blobcap-host process`) the edges ran before the host, so they cannot be told; but
+    a live edge renames its pair when told, and every later packet comes under the new names, so
+    without this the offline host would face an edge's crossed labels for the whole take where a
+    live one faces them for three poses, and its figures would not be the live system's. The
+    edges' 2-D trackers do not get the renames (their occlusion rules go on under the old
+    names), and the view angles are not applied. `send` is the `EdgeFeedback` transport;
+    `apply` renames a group's packets."""
+
+    def __init__(self, rig: Rig, config: FeedbackConfig = FeedbackConfig()) -> None:
+        self.state: dict[int, list[bool]] = {}
+        self.feedback = EdgeFeedback(rig, self.send, lambda camera: 0, config)
+
+    def send(self, camera: int, data: bytes) -> bool:
+        message = wire.decode_message(data)
+        if isinstance(message, wire.Correction):
+            flags = self.state.setdefault(camera, [False, False])
+            flags[0] ^= bool(message.swap_hands)
+            flags[1] ^= bool(message.swap_feet)
+        return True
+
+    def apply(self, group):
+        if not any(any(f) for f in self.state.values()):
+            return group
+        import dataclasses
+
+        packets = {c: renamed(p, *self.state.get(c, (False, False))) for c, p in group.packets.items()}
+        return dataclasses.replace(group, packets=packets)

@@ -38,6 +38,8 @@ from host.fusion import METHODS, Fused3D, FusionConfig, FusionState, RigCache, f
 from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
+from host.feedback import Renames
+from host.subject import HeadTorso, SubjectConfig, adjust
 from host.track3d import TrackConfig, TrackResult, TrackState
 from host.receiver import Group, ReceiverConfig, ReceiverStats
 
@@ -54,7 +56,10 @@ class HostConfig:
     group's instant (free-running cameras, `host.align`). identity: the left/right labels of every
     view decided jointly (`host.identity`). track: per-blob 3-D tracking after fusion
     (`host.track3d`). heading: the body's facing from the blobs over time (`host.heading`), used
-    by the IK. stats_interval_s: the status line."""
+    by the IK. subject: where the subject's torso blob sits on the trunk, measured from the
+    head–torso distance (`host.subject`). renames: apply to the edges' packets the renames the host
+    would tell them (`host.feedback.Renames`): for offline processing, whose edges ran before the
+    host and could not be told; live edges are told instead. stats_interval_s: the status line."""
 
     fusion: FusionConfig = field(default_factory=lambda: FusionConfig(method="lsq"))
     compare: bool = True
@@ -66,6 +71,8 @@ class HostConfig:
     identity: IdentityConfig = field(default_factory=IdentityConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     heading: HeadingConfig = field(default_factory=HeadingConfig)
+    subject: SubjectConfig = field(default_factory=SubjectConfig)
+    renames: bool = False
     stats_interval_s: float = 5.0
 
     def __post_init__(self) -> None:
@@ -136,7 +143,10 @@ class Pipeline:
         self.rig = rig
         self.config = config
         self.cache = RigCache.of(rig)
-        self.dims = BodyDims.from_height(config.height_m)
+        self.model_dims = BodyDims.from_height(config.height_m)
+        self.dims = self.model_dims
+        self._head_torso = HeadTorso(config.subject, config.height_m)
+        self.renames = Renames(rig) if config.renames else None
         for subset in config.subsets:
             bad = [c for c in subset if not 0 <= c < len(rig)]
             if bad or len(subset) < 2:
@@ -150,6 +160,8 @@ class Pipeline:
         self._index = 0
 
     def process(self, group: Group, now_ns: Callable[[], int]) -> PoseFrame:
+        if self.renames is not None:
+            group = self.renames.apply(group)
         captured = group
         group, self._history = align_group(group, self._history, self.config.receiver.period_ns, self.config.align)
         cfg = self.config
@@ -181,6 +193,14 @@ class Pipeline:
         points = tracked.points_m
         good = tracked.status <= track3d.Status.PREDICTED
         heading, self._heading = heading_mod.estimate(points, good, self._heading, group.t_ref_ns, cfg.heading)
+        if self._head_torso.add(points, tracked.status == track3d.Status.FUSED):
+            was_model = self.dims is self.model_dims
+            self.dims = adjust(self.model_dims, self._head_torso.value_m)
+            if was_model:
+                h = cfg.height_m
+                logger.info("subject: torso blob %.3f m below the head (%.3f H; the model's %.3f H): shoulders and hips "
+                            "placed from it", self._head_torso.value_m, self._head_torso.value_m / h,
+                            (self.model_dims.neck_m + self.model_dims.head_m) / h)
         ik = solve(points, self.dims, cfg.ik, heading_rad=heading) if np.isfinite(points).all() else None
         t_solved = now_ns()
         packets = group.packets.values()
@@ -194,6 +214,8 @@ class Pipeline:
                          packets=captured.packets, track=tracked, heading_rad=heading,
                          heading_known=self._heading.heading_rad is not None, relabel=relabel)
         self._index += 1
+        if self.renames is not None:
+            self.renames.feedback(pose)
         return pose
 
 

@@ -112,6 +112,9 @@ class ProcessConfig:
     MP4 files of the poses. keep_poses: return every `PoseFrame` (memory: a few kB each).
     variants: other host configurations to fuse the same packets with, for comparisons (their
     poses in `ProcessResult.variant_poses`, in order; nothing is exported or recorded for them).
+    renames: the host applies to each camera's packets the renames it would have told a live edge
+    (`HostConfig.renames`), so the poses are the live system's; False: the edges' labels as
+    recorded, every crossing left for the host to find anew each frame.
     """
 
     host: HostConfig = field(default_factory=lambda: HostConfig(compare=False))
@@ -122,6 +125,7 @@ class ProcessConfig:
     export: ExportPaths = field(default_factory=ExportPaths)
     keep_poses: bool = False
     variants: tuple[HostConfig, ...] = ()
+    renames: bool = True
 
     def __post_init__(self) -> None:
         if self.jobs is not None and (isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1):
@@ -543,7 +547,8 @@ def process(cameras: Sequence[CameraTake], rig: Rig, config: ProcessConfig | Non
         cams = _resolve(cameras, rig, work)
         _check_outputs(config)
         fps = _frame_rate(cams, config.fps)
-        host = dataclasses.replace(config.host, receiver=dataclasses.replace(config.host.receiver, fps=fps))
+        host = dataclasses.replace(config.host, receiver=dataclasses.replace(config.host.receiver, fps=fps),
+                                   renames=config.host.renames or config.renames)
         offsets = _offsets(cams)
         total = sum(c.frames for c in cams)
         jobs = min(config.workers, len(cams))
@@ -585,7 +590,8 @@ def process(cameras: Sequence[CameraTake], rig: Rig, config: ProcessConfig | Non
         variant_poses = []
         bare = dataclasses.replace(config, record=None, export=ExportPaths())
         for variant in config.variants:
-            other = dataclasses.replace(variant, receiver=dataclasses.replace(variant.receiver, fps=fps))
+            other = dataclasses.replace(variant, receiver=dataclasses.replace(variant.receiver, fps=fps),
+                                        renames=variant.renames or config.renames)
             got: list[PoseFrame] = []
             _fuse(list(streams.values()), rig, other, offsets, bare, [got.append], stop)
             variant_poses.append(tuple(got))
