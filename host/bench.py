@@ -5,14 +5,16 @@ The input is what a live host gets: one BlobPacket per camera of an arc rig (8 c
 default) for each instant of the simulator's `exercise`, its six blob centres projected into
 every camera with pixel noise and R from the simulated visibility (so occluded views carry R = 0
 as they would). Timed per frame with perf_counter_ns, one thread: the whole `Pipeline.process`
-(packets → observations → rays → fusion → IK), with only the driving estimator and with every
-estimator side by side. Figures are medians; machines here are shared and noisy, so compare
-ratios and repeat runs rather than trusting one number.
+(packets → observations → rays → fusion → identity, 3-D tracking, heading → IK), with only the
+driving estimator, with every estimator side by side, and with `lsq` but none of the body stages
+(the pipeline before them: their cost, read off the same run). Figures are medians; machines here
+are shared and noisy, so compare ratios and repeat runs rather than trusting one number.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -50,26 +52,54 @@ def _groups(cameras: int, frames: int, noise_px: float, seed: int) -> tuple[Any,
     return rig, groups
 
 
+def _plain(config: HostConfig) -> HostConfig:
+    """`config` without the body stages (identity, 3-D tracking, heading, learned swivel, the
+    measured torso): the pipeline as it was before them, so their cost is read off the same run."""
+    from host.heading import HeadingConfig
+    from host.identity import IdentityConfig
+    from host.ik import IKConfig
+    from host.subject import SubjectConfig
+    from host.track3d import TrackConfig
+
+    return replace(config, identity=IdentityConfig(enabled=False), track=TrackConfig(enabled=False),
+                   heading=HeadingConfig(enabled=False), ik=IKConfig(swivel="constant"), subject=SubjectConfig(enabled=False))
+
+
+VARIANTS = (("paper", "paper (eq. 5-7)"), ("lsq", "lsq (weighted, robust)"),
+            ("lsq_plain", "lsq, no body stages"), ("both", "both side by side"))
+
+
 def run(cameras: int = 8, frames: int = 600, noise_px: float = 0.5, seed: int = 0) -> dict[str, Any]:
-    """Median and p95 µs per frame of `Pipeline.process` for each estimator, alone and side by side."""
+    """Median and p95 µs per frame of `Pipeline.process` for each estimator, alone and side by
+    side, and for `lsq` without the body stages (`_plain`). The variants take turns frame by
+    frame, so a busy spell on the machine falls on all of them alike."""
     rig, groups = _groups(cameras, frames, noise_px, seed)
     clock = time.perf_counter_ns
-    out: dict[str, Any] = {"cameras": cameras, "blobs": 6, "frames": frames}
-    for label, method, compare in (("paper", "paper", False), ("lsq", "lsq", False), ("both", "lsq", True)):
-        pipeline = Pipeline(rig, HostConfig(fusion=FusionConfig(method=method), compare=compare))
+    configs = {"paper": HostConfig(fusion=FusionConfig(method="paper"), compare=False),
+               "lsq": HostConfig(fusion=FusionConfig(method="lsq"), compare=False),
+               "both": HostConfig(fusion=FusionConfig(method="lsq"), compare=True)}
+    configs["lsq_plain"] = _plain(configs["lsq"])
+    for config in configs.values():                  # warm-up: caches, the swivel model's load
+        pipeline = Pipeline(rig, config)
         for g in groups[:30]:
             pipeline.process(g, clock)
-        pipeline = Pipeline(rig, HostConfig(fusion=FusionConfig(method=method), compare=compare))
-        fuse_us, total_us = [], []
-        for g in groups:
+    pipelines = {label: Pipeline(rig, config) for label, config in configs.items()}
+    total_us: dict[str, list[float]] = {label: [] for label in configs}
+    fuse_us: dict[str, list[float]] = {label: [] for label in configs}
+    for g in groups:
+        for label, pipeline in pipelines.items():
             t0 = clock()
             pose = pipeline.process(g, clock)
             t1 = clock()
-            total_us.append((t1 - t0) / 1e3)
-            fuse_us.append((pose.t_fused_ns - t0) / 1e3)
-        out[label] = {"fusion_plus_ik_us": {"median": float(np.median(total_us)), "p95": float(np.percentile(total_us, 95))},
-                      "fusion_us": {"median": float(np.median(fuse_us))},
-                      "ik_us": {"median": float(np.median(np.subtract(total_us, fuse_us)))}}
+            total_us[label].append((t1 - t0) / 1e3)
+            fuse_us[label].append((pose.t_fused_ns - t0) / 1e3)
+    out: dict[str, Any] = {"cameras": cameras, "blobs": 6, "frames": frames}
+    for label in configs:
+        t, f = total_us[label], fuse_us[label]
+        out[label] = {"fusion_plus_ik_us": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))},
+                      "fusion_us": {"median": float(np.median(f))},
+                      "ik_us": {"median": float(np.median(np.subtract(t, f)))}}
+    out["body_stages_ratio"] = out["lsq"]["fusion_plus_ik_us"]["median"] / out["lsq_plain"]["fusion_plus_ik_us"]["median"]
     return out
 
 
@@ -77,8 +107,10 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [f"host per frame, {result['blobs']} blobs × {result['cameras']} cameras, {result['frames']} frames "
              f"(median µs; target: fusion + IK ≤ 300 µs)",
              f"{'estimator':<22}{'fusion+IK':>10}{'p95':>8}{'fusion':>8}{'IK':>8}"]
-    for label, text in (("paper", "paper (eq. 5-7)"), ("lsq", "lsq (weighted, robust)"), ("both", "both side by side")):
+    for label, text in VARIANTS:
         r = result[label]
         lines.append(f"{text:<22}{r['fusion_plus_ik_us']['median']:>10.0f}{r['fusion_plus_ik_us']['p95']:>8.0f}"
                      f"{r['fusion_us']['median']:>8.0f}{r['ik_us']['median']:>8.0f}")
+    lines.append(f"body stages (identity, 3-D tracking, heading, learned swivel, measured torso): lsq {result['body_stages_ratio']:.2f}× "
+                 "its time without them")
     return "\n".join(lines)

@@ -55,18 +55,18 @@ DEFINED_M = 0.010         # the swivel is defined when the middle joint is this 
 _EXPONENTS = tuple(e for e in itertools.product(range(DEGREE + 1), repeat=4) if sum(e) <= DEGREE)
 
 
+_EXP = np.array(_EXPONENTS, dtype=np.intp)            # K×4
+_POWERS = np.arange(DEGREE + 1, dtype=np.float64)
+
+
 def monomials(d: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """…×K features: the monomials of (dx, dy, dz, ρ) of total degree ≤ DEGREE (d: …×3 unit)."""
+    """…×K features: the monomials of (dx, dy, dz, ρ) of total degree ≤ DEGREE (d: …×3 unit).
+
+    A table of every variable's powers, then one product of four gathers: a handful of numpy
+    calls whatever the degree (this runs on every pose, for 4 limbs)."""
     v = np.concatenate([np.asarray(d, dtype=np.float64), np.asarray(reach, dtype=np.float64)[..., None]], axis=-1)
-    powers = [np.ones(v.shape[:-1])]
-    cols = []
-    for e in _EXPONENTS:
-        term = powers[0]
-        for i, p in enumerate(e):
-            if p:
-                term = term * v[..., i] ** p
-        cols.append(term)
-    return np.stack(cols, axis=-1)
+    pw = v[..., :, None] ** _POWERS                   # …×4×(DEGREE+1)
+    return pw[..., 0, _EXP[:, 0]] * pw[..., 1, _EXP[:, 1]] * pw[..., 2, _EXP[:, 2]] * pw[..., 3, _EXP[:, 3]]
 
 
 @dataclass(frozen=True, eq=False)
