@@ -382,6 +382,12 @@ def arc_rig(n: int, *, radius_m: float = 3.5, height_m: float = 1.6, target_m: S
     return Rig.of(cams)
 
 
+def ring_rig(n: int, **kwargs: object) -> Rig:
+    """`n` cameras evenly around the subject (`arc_rig` with the arc closed: 360°·(n−1)/n), all
+    looking at the subject; with 4, two diagonally in front and two diagonally behind."""
+    return arc_rig(n, arc_deg=360.0 * (n - 1) / n if n > 1 else 0.0, **kwargs)
+
+
 def view_deg(camera: CameraModel, subject_m: Sequence[float] = (0.0, 0.0), facing_deg: float = 90.0) -> float:
     """Where `camera` stands as the subject sees it: its horizontal bearing from the subject at
     `subject_m` (x, y, m; z is ignored) relative to the way the subject faces (`facing_deg`, as

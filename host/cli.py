@@ -199,6 +199,7 @@ def run(
     from hal.clock import SystemClock
     from host.console import StatusBoard, console_session
     from host.export import ExportPaths, exporting
+    from host.feedback import EdgeFeedback
     from host.loop import Pipeline
     from host.loop import run as run_loop
     from host.receiver import Receiver, camera_ids_of
@@ -224,8 +225,9 @@ def run(
         board.attach(stats=receiver.stats)
         logger.info("listening on %s for %d cameras (%s)", listen, len(rig_model), ", ".join(rig_model.names))
         view_sinks = [view.submit] if view is not None else []
+        feedback = EdgeFeedback(rig_model, receiver.send_to_camera, receiver.sync_epoch)
         stats = run_loop(receiver, pipeline, clock=clock, frames=frames, until_end=until_end, stop=stop,
-                         sinks=[lambda pose: latencies.append(pose.latency_ns), board.on_pose, *view_sinks,
+                         sinks=[lambda pose: latencies.append(pose.latency_ns), board.on_pose, feedback, *view_sinks,
                                 *export_sinks, *([relay.submit] if relay is not None else [])])
         rstats = receiver.stats()
     _summarize(stats, latencies, rstats, report, None if relay is None else {"robot": relay.summary()})
@@ -407,11 +409,28 @@ def bench(
         "--process", help="Instead: make 4 simulated 640×480 takes with blobcap-edge record and time blobcap-host "
                           "process on them: frames/s, real-time factor, per stage, accuracy (a few minutes).")] = False,
     lossy: Annotated[bool, typer.Option("--lossy", help="With --process: Motion-JPEG takes instead of PNG.")] = False,
+    suite: Annotated[bool, typer.Option(
+        "--suite", help="Instead: the accuracy benchmark, every motion (the built-in ones and the CMU and karate "
+                        "clips of ../shared/data) on a 4-camera arc and a 4-camera ring: a table row per clip and "
+                        "rig (about 10 minutes).")] = False,
+    clips: Annotated[str | None, typer.Option("--clips", metavar="A,B", help="With --suite: only these clips (names as "
+                                                                            "in the table).")] = None,
+    rigs: Annotated[str, typer.Option("--rigs", metavar="arc,ring", help="With --suite: the rigs.")] = "arc,ring",
+    max_seconds: Annotated[float | None, typer.Option("--max-seconds", min=1.0, metavar="S",
+                                                      help="With --suite: cut every clip to S seconds.")] = None,
 ) -> None:
     """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs).
 
     With --render: the live view's cost, frame time and what it adds to each pose's latency.
     With --isolate or --phases: whole demo runs compared (a few minutes)."""
+    if suite:
+        from host import suite as motion_suite
+
+        result = motion_suite.run(clips=[c.strip() for c in clips.split(",")] if clips else None,
+                                  rigs=[r.strip() for r in rigs.split(",") if r.strip()], max_seconds=max_seconds,
+                                  say=lambda text: typer.echo(text, err=True))
+        typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else motion_suite.format_table(result))
+        return
     if process:
         from host import process_bench
 

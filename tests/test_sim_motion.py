@@ -54,6 +54,8 @@ def test_stands_on_the_floor(motion):
 
 def test_faces_the_camera_arc(motion):
     m, frames = motion
+    if m.name == "turn":
+        pytest.skip("turn turns: test_turn_makes_a_full_turn_on_the_spot")
     fwd = np.array([p.pelvis_R[:, 1] for p, _ in frames])
     assert np.all(fwd[:, 1] > np.cos(np.radians(30)))
     for p, _ in frames:
@@ -124,3 +126,16 @@ def test_walk_alternates_feet_and_drifts_slowly():
 def test_unknown_motion_is_refused():
     with pytest.raises(ValueError, match="dance"):
         ProceduralMotion("dance")
+
+
+def test_turn_makes_a_full_turn_on_the_spot():
+    from hal.sim.motions import TURN_PERIOD_S
+
+    m = ProceduralMotion("turn")
+    times = np.arange(0.0, TURN_PERIOD_S, 0.25)
+    poses = [m.pose(t) for t in times]
+    heading = np.unwrap([np.arctan2(-p.pelvis_R[0, 1], p.pelvis_R[1, 1]) for p in poses])
+    assert heading[-1] - heading[0] == pytest.approx(2 * np.pi * (1 - 0.25 / TURN_PERIOD_S), abs=0.05)
+    assert np.all(np.diff(heading) > 0)                              # counter-clockwise throughout
+    pelvis = np.array([p.joint("left_hip") + p.joint("right_hip") for p in poses]) / 2
+    assert np.abs(pelvis[:, :2]).max() < 0.1                         # on the spot

@@ -3,7 +3,7 @@
 
 Each motion drives `hal.sim.performer.forward_kinematics` with joint angles only, so bone lengths
 never change; the pelvis height then follows from ground contact (the lower foot touches the
-floor), as it would for a real body. All four face the camera arc (+y).
+floor), as it would for a real body. All but ``turn`` face the camera arc (+y).
 
 * ``exercise`` (paper 5.2): both arms stretched alternately to the subject's left and right, 4 s
   per cycle. The leading arm points sideways; the trailing arm swings across the front of the
@@ -15,6 +15,10 @@ floor), as it would for a real body. All four face the camera arc (+y).
   stance foot slides back as on a belt) while the body drifts slowly around the origin, ±0.5 m
   in x (20 s period) and ±0.25 m in y (26 s period), always facing +y.
 * ``idle``: standing with breathing (4 s) and a slow postural sway.
+* ``turn``: a full turn on the spot, counter-clockwise, every 12 s (starting facing +y), stepping
+  in place (0.9 s a step) while the arms move: each arm rises in front and out to the side and
+  comes down, bending and stretching the elbow, the two arms 1.8 s apart (a 3.7 s cycle), so
+  every camera sees the performer's front, sides and back, and the hands cross the body.
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from hal.sim.performer import Angles, Body, Pose, Solids, forward_kinematics, gr
 from hal.sim.truth import JOINT_NAMES
 
 TAU = 2.0 * math.pi
-PROCEDURAL: tuple[str, ...] = ("exercise", "kick", "walk", "idle")
+PROCEDURAL: tuple[str, ...] = ("exercise", "kick", "walk", "idle", "turn")
+TURN_PERIOD_S = 12.0
 
 
 def _smooth(x: float) -> float:
@@ -151,7 +156,35 @@ def idle_angles(t_s: float) -> Angles:
     )
 
 
-_ANGLES = {"exercise": exercise_angles, "kick": kick_angles, "walk": walk_angles, "idle": idle_angles}
+def turn_angles(t_s: float) -> Angles:
+    heading = TAU * t_s / TURN_PERIOD_S           # radians, about +z: 0 faces +y, turning left
+    step = 0.9
+    legs = []
+    for phase0 in (0.0, 0.5):                       # left, right: each lifts its foot in turn
+        lift = _bump((t_s / step + phase0) % 1.0, 0.25, 0.09)
+        legs.append((0.35 * lift, 0.7 * lift))
+    (lf, lk), (rf, rk) = legs
+    arms = []
+    for phase0 in (0.0, 0.5):
+        ph = (t_s / 3.7 + phase0) % 1.0
+        el = 0.25 + 1.25 * _bump(ph, 0.35, 0.18)    # up to about shoulder height and above
+        az = 0.6 * math.sin(TAU * ph)               # sweeping from in front to out to the side
+        elbow = 0.2 + 1.1 * _bump(ph, 0.6, 0.12)    # bends on the way down
+        arms.append((el, az, elbow))
+    (lel, laz, lelb), (rel, raz, relb) = arms
+    return Angles(
+        yaw=heading, pitch=0.02, roll=0.0,
+        spine=(0.1 * math.sin(TAU * t_s / 3.7), 0.03, 0.0),
+        head=(0.15 * math.sin(TAU * t_s / 5.0), 0.05, 0.0),
+        arm_az=(math.pi / 2 - 0.9 + laz, -math.pi / 2 + 0.9 + raz), arm_el=(lel, rel),
+        arm_twist=(-(math.pi / 2 - 0.9 + laz), math.pi / 2 - 0.9 - raz), elbow=(lelb, relb),
+        hip_flex=(lf, rf), hip_abd=(0.06, 0.06), hip_rot=(0.12, 0.12),
+        knee=(0.05 + lk, 0.05 + rk), ankle=(_flat_foot(0.0, lf, 0.05 + lk), _flat_foot(0.0, rf, 0.05 + rk)),
+    )
+
+
+_ANGLES = {"exercise": exercise_angles, "kick": kick_angles, "walk": walk_angles, "idle": idle_angles,
+           "turn": turn_angles}
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,361 @@
+# SPDX-License-Identifier: MIT
+"""`blobcap-host bench --suite`: the accuracy benchmark, every motion on two rigs.
+
+The demo's figures hold for its own motion seen from the front; this is what the system is
+measured by instead. Each clip is played by the simulated performer and recorded by four
+simulated cameras, each camera's take processed by its own ``blobcap-edge`` (`host.process`:
+every frame, deterministic), and the poses are scored against the simulator's truth:
+
+clips  exercise, kick, walk, idle, turn (the built-in motions; `turn` is a full turn on the spot
+       while the arms move) and the real motion capture in ../shared/data: CMU 14_14 (jumping
+       jacks, jog, squats, twists, stretches), CMU 131_01 (start, walk, stop), and the karate
+       front kick, roundhouse kick and punch. The clips that travel more than a metre (131_01 and
+       the karate clips walk 2.6–3.8 m) are played in place (`hal.sim.clip`: the root's low-passed
+       horizontal path is removed, steps and sway stay), so they stay in every camera's view.
+rigs   ``arc``: the default arc of 4 cameras in front of the subject (`arc_rig(4)`, 120°);
+       ``ring``: 4 cameras around the subject (`ring_rig(4)`: two diagonally in front, two behind).
+
+A row per clip and rig:
+
+* blob error median / p95 (mm) for the head, hands (both), feet (both) and torso, over the frames
+  where at least two cameras see the blob (its visible pixels ≥ `SEEN_PX` in the take's truth);
+* identity: the share of frames (both blobs of the pair seen by two cameras) in which the fused
+  left and right hands (feet) are the right way round: the straight assignment to the true left
+  and right is nearer than the crossed one; and the share of camera frames whose 2-D labels were
+  crossed (what the edges sent);
+* elbows and knees median / p95 (mm), the body's joints against the performer's;
+* the share of frames with a solved pose.
+
+Each edge's config is what an operator deploys from the rig (`host.demo.edge_configs`:
+``[tracker] view_deg`` for a subject facing +y), and the host is given the performer's stature as
+its ``--height`` (1.75 m for the built-in motions, 1.54–1.79 m for the clips' skeletons), as an
+operator enters the subject's. Clips may be cut to `max_seconds`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hal import tomlw
+from hal.calibration import Rig, arc_rig, ring_rig
+from hal.take import TRUTH, Take
+from hal.wire import BLOB_NAMES
+from host.edges import EdgeStep, run_steps
+from host.loop import HostConfig, PoseFrame
+from host.process import CameraTake, ProcessConfig, process
+
+__all__ = ["Clip", "CLIPS", "RIGS", "SEEN_PX", "score", "run", "format_table"]
+
+logger = logging.getLogger(__name__)
+
+SEEN_PX = 32
+"""Visible pixels (calibrated 640×480 image) from which a camera counts as seeing a blob: the
+edge's Nmin of 8 pixels at its 320×240 processing size."""
+
+FPS = 30.0
+PAIRS = {"hands": (1, 2), "feet": (3, 4)}
+JOINTS = ("left_elbow", "right_elbow", "left_knee", "right_knee")
+
+
+@dataclass(frozen=True)
+class Clip:
+    """name: the table's; motion: a built-in motion or a path under the shared data folder;
+    seconds: how much of it (None: all of a BVH clip)."""
+
+    name: str
+    motion: str
+    seconds: float | None = None
+
+    @property
+    def is_file(self) -> bool:
+        return self.motion.endswith(".bvh")
+
+
+CLIPS: tuple[Clip, ...] = (
+    Clip("exercise", "exercise", 12.0), Clip("kick", "kick", 10.0), Clip("walk", "walk", 10.0),
+    Clip("idle", "idle", 6.0), Clip("turn", "turn", 13.0),
+    Clip("cmu 14_14", "cmu-bvh/14_14.bvh"), Clip("cmu 131_01", "cmu-bvh/131_01.bvh"),
+    Clip("front kick", "cmu-karate-bvh/frontkick001.bvh"), Clip("mawashi-geri", "cmu-karate-bvh/mawashigeri.bvh"),
+    Clip("oi-zuki", "cmu-karate-bvh/oiduki001.bvh"),
+)
+RIGS: dict[str, Callable[[], Rig]] = {"arc": lambda: arc_rig(4), "ring": lambda: ring_rig(4)}
+
+
+def _clip_seconds(clip: Clip, data: Path, max_seconds: float | None) -> float:
+    if clip.seconds is not None:
+        seconds = clip.seconds
+    else:
+        from hal.sim.bvh import load_bvh
+
+        c = load_bvh(data / clip.motion)
+        seconds = c.frames * c.frame_time_s
+    return min(seconds, max_seconds) if max_seconds else seconds
+
+
+# -- scoring --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class TakeTruth:
+    """The sim truth of a set of takes recorded together: per frame index k (frame k at k / fps).
+
+    blobs_m: K×6×3, joints_m: K×12×3 (hal.sim.truth.JOINT_NAMES), seen: K×C×6 bool (camera c sees
+    blob b), centroid_px: K×C×6×2 visible-mask centroids (NaN: nothing visible)."""
+
+    blobs_m: np.ndarray
+    joints_m: np.ndarray
+    seen: np.ndarray
+    centroid_px: np.ndarray
+
+    @classmethod
+    def load(cls, takes: Sequence[Path]) -> "TakeTruth":
+        arrays = []
+        for path in takes:
+            with np.load(Path(path) / TRUTH) as npz:
+                arrays.append({k: npz[k] for k in ("blob_centres_m", "joints_m", "visible_px", "centroid_px")})
+        k = min(len(a["blob_centres_m"]) for a in arrays)
+        return cls(blobs_m=arrays[0]["blob_centres_m"][:k], joints_m=arrays[0]["joints_m"][:k],
+                   seen=np.stack([a["visible_px"][:k] >= SEEN_PX for a in arrays], axis=1),
+                   centroid_px=np.stack([a["centroid_px"][:k] for a in arrays], axis=1))
+
+
+def _stats(errors_mm: np.ndarray) -> dict[str, float]:
+    e = np.asarray(errors_mm, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return {"median": float("nan"), "p95": float("nan"), "n": 0}
+    return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)), "n": int(e.size)}
+
+
+def score(poses: Sequence[PoseFrame], truth: TakeTruth, frames: int) -> dict[str, Any]:
+    """The suite's row for one clip and rig (module docstring)."""
+    from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
+    from host.body import JOINT_NAMES as BODY_JOINTS
+
+    period_ns = 1e9 / FPS
+    index = np.array([int(round(p.t_capture_ns / period_ns)) for p in poses], dtype=np.int64)
+    keep = (index >= 0) & (index < len(truth.blobs_m))
+    poses = [p for p, k in zip(poses, keep) if k]
+    index = index[keep]
+    est = np.array([p.blobs_m for p in poses]).reshape(-1, 6, 3)
+    ref = truth.blobs_m[index]
+    seen2 = truth.seen[index].sum(axis=1) >= 2                     # P×6
+    err = np.linalg.norm(est - ref, axis=2) * 1000.0
+    row: dict[str, Any] = {"frames": int(frames), "poses": len(poses),
+                           "pose_share": float(sum(p.ik is not None for p in poses) / max(1, frames))}
+    row["blobs"] = {name: _stats(np.where(seen2[:, b], err[:, b], np.nan)) for b, name in enumerate(BLOB_NAMES)}
+    identity = {}
+    for pair, (a, b) in PAIRS.items():
+        both = seen2[:, a] & seen2[:, b] & np.isfinite(est[:, a]).all(axis=1) & np.isfinite(est[:, b]).all(axis=1)
+        straight = np.linalg.norm(est[:, a] - ref[:, a], axis=1) + np.linalg.norm(est[:, b] - ref[:, b], axis=1)
+        crossed = np.linalg.norm(est[:, a] - ref[:, b], axis=1) + np.linalg.norm(est[:, b] - ref[:, a], axis=1)
+        ok = straight[both] <= crossed[both]
+        identity[pair] = float(ok.mean()) if ok.size else float("nan")
+        # What the edges sent: a camera frame is crossed when its left blob lies nearer the true
+        # right centroid than the true left one (both visible, both reported).
+        crossed_2d = total_2d = 0
+        for p, k in zip(poses, index):
+            for cam, packet in p.packets.items():
+                if cam >= truth.centroid_px.shape[1]:
+                    continue
+                got = {bl.id: bl for bl in packet.blobs if bl.reliability > 0}
+                ca, cb = truth.centroid_px[k, cam, a], truth.centroid_px[k, cam, b]
+                if a in got and b in got and np.isfinite(ca).all() and np.isfinite(cb).all() \
+                        and truth.seen[k, cam, a] and truth.seen[k, cam, b]:
+                    la, lb = np.array([got[a].x_px, got[a].y_px]), np.array([got[b].x_px, got[b].y_px])
+                    total_2d += 1
+                    crossed_2d += np.hypot(*(la - ca)) + np.hypot(*(lb - cb)) > np.hypot(*(la - cb)) + np.hypot(*(lb - ca))
+        identity[f"{pair}_2d_crossed"] = crossed_2d / total_2d if total_2d else float("nan")
+    row["identity"] = identity
+    solved = [i for i, p in enumerate(poses) if p.ik is not None]
+    joints = {}
+    for name in JOINTS:
+        if not solved:
+            joints[name] = _stats(np.array([]))
+            continue
+        got = np.array([poses[i].ik.joints_m[BODY_JOINTS.index(name)] for i in solved])
+        want = truth.joints_m[index[solved], SIM_JOINTS.index(name)]
+        joints[name] = _stats(np.linalg.norm(got - want, axis=1) * 1000.0)
+    row["joints"] = joints
+    return row
+
+
+# -- running --------------------------------------------------------------------------------------
+
+
+def _sim(rig_path: Path, camera: int, **options: Any) -> str:
+    from hal.url import build
+
+    return build("sim", "", rig=str(rig_path), camera=camera, rate="max", t0_ns=0, **options)
+
+
+def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[Path]]:
+    """The rig's file, each camera's background and colour model (through blobcap-edge, as the
+    demo does) and edge config. Returns (rig, rig.toml, edge configs)."""
+    from host.demo import DemoConfig, edge_configs, setup_steps
+
+    rig = RIGS[name]()
+    work.mkdir(parents=True, exist_ok=True)
+    rig_path = work / "rig.toml"
+    rig.dump(rig_path)
+    first, second = setup_steps(DemoConfig(cameras=len(rig), render=None), rig_path, len(rig), work)
+    run_steps(first, parallel=parallel)
+    run_steps(second, parallel=parallel)
+    configs = []
+    for k, path in enumerate(edge_configs(rig, work)):
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = {"camera_id": data.pop("camera_id"), "background": f"background_{k}.npz",
+                "colours": f"colours_{k}.toml", **data}
+        path.write_text(tomlw.dumps(data), encoding="utf-8")
+        configs.append(path)
+    return rig, rig_path, configs
+
+
+def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work: Path, data: Path,
+            max_seconds: float | None, host: HostConfig, parallel: int,
+            variants: dict[str, HostConfig] | None = None) -> dict[str, Any]:
+    """Record the clip's takes, process them, score: one row (and one per variant, fused from the
+    same packets, under "variants")."""
+    seconds = _clip_seconds(clip, data, max_seconds)
+    frames = int(seconds * FPS)
+    motion = str(data / clip.motion) if clip.is_file else clip.motion
+    takes_dir = work / clip.name.replace(" ", "_")
+    steps = [EdgeStep(("record", "--camera", _sim(rig_path, k, motion=motion), "--frames", str(frames), "--out",
+                       str(takes_dir / f"take_{k}"), "--force"), takes_dir / f"record_{k}.log",
+                      f"{clip.name}, camera {k}: blobcap-edge record") for k in range(len(rig))]
+    takes_dir.mkdir(parents=True, exist_ok=True)
+    run_steps(steps, parallel=parallel)
+    cameras = [CameraTake(takes_dir / f"take_{k}", configs[k]) for k in range(len(rig))]
+    # The subject's height, as an operator enters it (--height): the performer's stature.
+    height_m = round(_performer_height(motion), 2)
+    host = dataclasses.replace(host, height_m=height_m)
+    names = list(variants or {})
+    others = tuple(dataclasses.replace(v, height_m=height_m) for v in (variants or {}).values())
+    result = process(cameras, rig, ProcessConfig(host=host, keep_poses=True, jobs=parallel, variants=others))
+    truth = TakeTruth.load([c.take for c in cameras])
+    row = score(result.poses, truth, frames)
+    row.update(clip=clip.name, seconds=seconds, height_m=height_m)
+    if names:
+        row["variants"] = {n: score(p, truth, frames) for n, p in zip(names, result.variant_poses)}
+    return row
+
+
+def _performer_height(motion: str) -> float:
+    from hal.sim.world import SimConfig, World
+
+    return float(World(SimConfig(motion=motion)).body.height_m)
+
+
+def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ring"), data: Path | None = None,
+        max_seconds: float | None = None, host: HostConfig | None = None, workdir: Path | None = None,
+        say: Callable[[str], None] = lambda _: None, variants: dict[str, HostConfig] | None = None) -> dict[str, Any]:
+    """Every clip on every rig (module docstring). clips: names from CLIPS (None: all); clips
+    from the shared data are skipped, and listed, when it is absent. variants: named host
+    configurations also scored on the same packets (each row's "variants"). Returns {"rows":
+    [...], "skipped": [...]}."""
+    import shutil
+    import tempfile
+
+    from host.swivel import default_data_dir
+
+    data = Path(data) if data is not None else default_data_dir()
+    host = host or HostConfig(compare=False)
+    wanted = [c for c in CLIPS if clips is None or c.name in clips]
+    unknown = set(clips or ()) - {c.name for c in CLIPS}
+    if unknown:
+        from hal.errors import ConfigError
+
+        raise ConfigError(f"suite clips {sorted(unknown)}: unknown; the suite has {', '.join(c.name for c in CLIPS)}")
+    skipped = [c.name for c in wanted if c.is_file and not (data / c.motion).is_file()]
+    wanted = [c for c in wanted if c.name not in skipped]
+    parallel = max(1, os.cpu_count() or 1)
+    own = workdir is None
+    work = Path(tempfile.mkdtemp(prefix="blobcap-suite-")) if own else Path(workdir)
+    rows = []
+    try:
+        for rig_name in rigs:
+            say(f"suite: preparing the {rig_name} rig (backgrounds and colour models through blobcap-edge) ...")
+            rig, rig_path, configs = _prepare_rig(rig_name, work / rig_name, parallel)
+            for clip in wanted:
+                say(f"suite: {clip.name} on the {rig_name} rig ...")
+                row = run_one(clip, rig, rig_path, configs, work / rig_name, data, max_seconds, host, parallel, variants)
+                row["rig"] = rig_name
+                rows.append(row)
+                say("  " + format_row(row))
+    finally:
+        if own:
+            shutil.rmtree(work, ignore_errors=True)
+    return {"rows": rows, "skipped": skipped, "data": str(data)}
+
+
+# -- the table ------------------------------------------------------------------------------------
+
+
+def _mp(s: dict[str, float]) -> str:
+    return "–" if not s.get("n") else f"{s['median']:.0f}/{s['p95']:.0f}"
+
+
+def _pair(row: dict[str, Any], names: tuple[str, str], key: str = "blobs") -> str:
+    return " ".join(_mp(row[key][n]) for n in names)
+
+
+HEADER = (f"{'clip':<13}{'rig':<5}{'head':>8}{'hands':>16}{'feet':>16}{'torso':>8}{'id h/f %':>14}"
+          f"{'crossed 2-D %':>15}{'elbows':>16}{'knees':>16}{'pose %':>8}")
+
+
+def format_row(row: dict[str, Any]) -> str:
+    ident = row["identity"]
+    pct = lambda v: "–" if v != v else f"{100 * v:.1f}"  # noqa: E731
+    return (f"{row['clip']:<13}{row['rig']:<5}{_mp(row['blobs']['head']):>8}"
+            f"{_pair(row, ('left_hand', 'right_hand')):>16}{_pair(row, ('left_foot', 'right_foot')):>16}"
+            f"{_mp(row['blobs']['torso']):>8}{pct(ident['hands']) + '/' + pct(ident['feet']):>14}"
+            f"{pct(ident['hands_2d_crossed']) + '/' + pct(ident['feet_2d_crossed']):>15}"
+            f"{_pair(row, ('left_elbow', 'right_elbow'), 'joints'):>16}"
+            f"{_pair(row, ('left_knee', 'right_knee'), 'joints'):>16}{100 * row['pose_share']:>8.1f}")
+
+
+def format_table(result: dict[str, Any]) -> str:
+    lines = ["median/p95 mm (blobs over frames two cameras see them); identity: fused left/right the right way "
+             "round, % of frames; 2-D crossed: camera frames whose labels were crossed, %", HEADER]
+    lines += [format_row(r) for r in result["rows"]]
+    if result.get("skipped"):
+        lines.append(f"skipped (no {result['data']}): {', '.join(result['skipped'])}")
+    return "\n".join(lines)
+
+
+def rows_by_key(result: dict[str, Any]) -> dict[tuple[str, str], dict[str, Any]]:
+    return {(r["clip"], r["rig"]): r for r in result["rows"]}
+
+
+def with_host(config: HostConfig, **changes: Any) -> HostConfig:
+    return dataclasses.replace(config, **changes)
+
+
+def ablations(base: HostConfig | None = None) -> dict[str, HostConfig]:
+    """The host's body stages turned off one at a time, and all of them: what each one moves."""
+    from host.heading import HeadingConfig
+    from host.identity import IdentityConfig
+    from host.ik import IKConfig
+    from host.subject import SubjectConfig
+    from host.track3d import TrackConfig
+
+    base = base or HostConfig(compare=False)
+    return {
+        "no identity": dataclasses.replace(base, identity=IdentityConfig(enabled=False)),
+        "no tracking": dataclasses.replace(base, track=TrackConfig(enabled=False)),
+        "no heading": dataclasses.replace(base, heading=HeadingConfig(enabled=False)),
+        "constant swivel": dataclasses.replace(base, ik=IKConfig(swivel="constant")),
+        "model torso": dataclasses.replace(base, subject=SubjectConfig(enabled=False)),
+        "none of them": dataclasses.replace(base, identity=IdentityConfig(enabled=False), track=TrackConfig(enabled=False),
+                                            heading=HeadingConfig(enabled=False), ik=IKConfig(swivel="constant"),
+                                            subject=SubjectConfig(enabled=False)),
+    }

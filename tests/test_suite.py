@@ -1,0 +1,81 @@
+# SPDX-License-Identifier: MIT
+"""The motion suite (`blobcap-host bench --suite`): its scoring against known truth, and a short
+run of one clip through the real edges and host (the whole suite is the benchmark)."""
+
+from __future__ import annotations
+
+from types import MappingProxyType
+
+import numpy as np
+import pytest
+
+from hal.wire import Blob, BlobPacket, Status
+from host import suite
+
+P = 1e9 / 30
+
+
+class Pose:
+    def __init__(self, k, blobs, joints=None, packets=None):
+        self.t_capture_ns = int(k * P)
+        self.blobs_m = blobs
+        self.packets = packets or MappingProxyType({})
+
+        class IK:
+            joints_m = joints
+
+        self.ik = IK() if joints is not None else None
+
+
+def truth(frames=10, cameras=2):
+    blobs = np.tile(np.array([[0, 0, 1.6], [-0.4, 0, 1.2], [0.4, 0, 1.2], [-0.1, 0, 0.05], [0.1, 0, 0.05], [0, 0, 1.2]]),
+                    (frames, 1, 1))
+    return suite.TakeTruth(blobs_m=blobs, joints_m=np.zeros((frames, 12, 3)), seen=np.ones((frames, cameras, 6), bool),
+                           centroid_px=np.full((frames, cameras, 6, 2), np.nan))
+
+
+def test_scoring_counts_errors_identity_and_poses():
+    t = truth()
+    poses = []
+    for k in range(10):
+        b = t.blobs_m[k].copy()
+        b[:, 0] += 0.01                                    # 10 mm off everywhere
+        if k < 3:
+            b[[1, 2]] = b[[2, 1]]                          # hands crossed in 3 of 10 frames
+        poses.append(Pose(k, b))
+    row = suite.score(poses, t, frames=12)
+    assert row["blobs"]["head"]["median"] == pytest.approx(10.0)
+    assert row["identity"]["hands"] == pytest.approx(0.7) and row["identity"]["feet"] == 1.0
+    assert row["pose_share"] == 0.0 and row["poses"] == 10        # no IK: no solved pose
+
+
+def test_a_blob_seen_by_one_camera_is_not_scored():
+    t = truth()
+    t.seen[:, 1, 3] = False                                # only camera 0 sees the left foot
+    poses = [Pose(k, t.blobs_m[k] + 0.05) for k in range(10)]
+    row = suite.score(poses, t, frames=10)
+    assert row["blobs"]["left_foot"]["n"] == 0 and row["blobs"]["right_foot"]["n"] == 10
+
+
+def test_two_d_crossing_is_counted_from_the_packets():
+    t = truth(frames=4, cameras=1)
+    t.centroid_px[:, 0, 1] = [100.0, 200.0]
+    t.centroid_px[:, 0, 2] = [300.0, 200.0]
+    def packet(crossed):
+        xs = (300.0, 100.0) if crossed else (100.0, 300.0)
+        blobs = (Blob(1, Status.TRACKED, xs[0], 200.0, 50, 50), Blob(2, Status.TRACKED, xs[1], 200.0, 50, 50))
+        return BlobPacket(0, 0, 0, 0, 0, 0, 640, 480, blobs)
+    poses = [Pose(k, t.blobs_m[k], packets=MappingProxyType({0: packet(k == 0)})) for k in range(4)]
+    row = suite.score(poses, t, frames=4)
+    assert row["identity"]["hands_2d_crossed"] == pytest.approx(0.25)
+
+
+@pytest.mark.slow
+def test_a_turning_performer_on_the_ring_keeps_its_names_through_edges_and_host(tmp_path):
+    result = suite.run(clips=["turn"], rigs=["ring"], max_seconds=4.0, workdir=tmp_path)
+    (row,) = result["rows"]
+    print("\n" + suite.format_table(result))
+    assert row["poses"] >= 115 and row["pose_share"] == 1.0
+    assert row["identity"]["hands"] >= 0.99 and row["identity"]["feet"] >= 0.99
+    for blob in ("head", "left_hand", "right_hand"):
+        assert row["blobs"][blob]["median"] < 15.0, (blob, row["blobs"][blob])
