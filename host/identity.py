@@ -37,6 +37,7 @@ nearer to (by a clear margin). Pure: rays and predictions in, relabelled observa
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass, replace
@@ -97,9 +98,18 @@ class Relabel:
 
     @classmethod
     def none(cls, n_cameras: int) -> "Relabel":
-        """Nothing changed (a frame that was not suspect)."""
-        return cls(np.zeros((n_cameras, len(PAIRS)), dtype=bool), np.zeros((n_cameras, len(PAIRS)), dtype=np.int8),
-                   np.full(len(PAIRS), np.inf))
+        """Nothing changed (a frame that was not suspect). One shared, read-only instance per
+        camera count: this is most frames, and it is never modified."""
+        return _none(n_cameras)
+
+
+@functools.lru_cache(maxsize=8)
+def _none(n_cameras: int) -> Relabel:
+    arrays = (np.zeros((n_cameras, len(PAIRS)), dtype=bool), np.zeros((n_cameras, len(PAIRS)), dtype=np.int8),
+              np.full(len(PAIRS), np.inf))
+    for a in arrays:
+        a.setflags(write=False)
+    return Relabel(*arrays)
 
 
 def _triangulate(o: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
@@ -146,7 +156,7 @@ def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m:
     cost = _label_cost(o, d, x, pred, inlier_m, s_ray2, s_pred2)
     if pred is None:
         return x, cost
-    near = _ray_dist(o, d, pred) < seed_m
+    near = _ray_dist(o, d, pred[..., None, :]) < seed_m
     k = near.sum(axis=-1)
     seeded = _triangulate(o, d, near.astype(np.float64))
     first = np.argmax(near, axis=-1)
@@ -171,26 +181,42 @@ def _ray_dist(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
 _IDX = [b for pair in PAIRS for b in pair]          # left hand, right hand, left foot, right foot
 
 
-def suspect(fused, predicted_m: np.ndarray | None, config: IdentityConfig = IdentityConfig()) -> bool:
+_PARTNER = {1: 2, 2: 1, 3: 4, 4: 3}
+
+
+def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Rays | None = None) -> bool:
     """Whether a frame fused with the edges' own labels needs its labels decided (`resolve`):
-    no prediction yet, or, for a hand or foot, a view fusion threw out (a crossed view does not
-    meet the others), a blob two cameras saw that could not be fused, or a fused point farther
-    than `suspect_m` from its prediction (a swap moves a blob onto its partner). The usual frame
-    passes all of these from fusion's own figures, so it costs nothing more."""
+    no prediction yet, or, for a hand or foot, a blob two cameras saw that could not be fused, a
+    fused point farther than `suspect_m` from its prediction (a swap moves a blob onto its
+    partner), or a view fusion threw out whose ray passes near the partner's point (a crossed
+    view, or a lone blob under the other name). Fusion throws out a partly hidden hand's ray in
+    most frames of a real take, and that alone says nothing about names; without the rays `r`
+    every thrown-out view counts. The usual frame passes all of these from fusion's own figures
+    and a few distances, so it costs nothing more."""
     if predicted_m is None:
         return True
-    pts, pred = fused.points_m.tolist(), predicted_m.tolist()
+    pts = fused.points_m.tolist()
+    pred = predicted_m.tolist() if isinstance(predicted_m, np.ndarray) else predicted_m
     n_rays, n_cand, valid = fused.n_rays.tolist(), fused.n_candidates.tolist(), fused.valid.tolist()
     limit2 = config.suspect_m ** 2
+    near = config.inlier_sigmas * config.sigma_ray_m
     for b in _IDX:
         p = pred[b]
         if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
             return True
-        if n_rays[b] < n_cand[b] or (not valid[b] and n_cand[b] >= 2):
+        if not valid[b] and n_cand[b] >= 2:
             return True
         if valid[b]:
             x = pts[b]
             if (x[0] - p[0]) ** 2 + (x[1] - p[1]) ** 2 + (x[2] - p[2]) ** 2 > limit2:
+                return True
+        if n_rays[b] < n_cand[b]:
+            if r is None:
+                return True
+            other = _PARTNER[b]
+            q = pts[other] if valid[other] else pred[other]
+            thrown = np.flatnonzero((r.reliability[b] > 0) & ~fused.used[b])
+            if len(thrown) and _ray_dist(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
                 return True
     return False
 
@@ -231,8 +257,11 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
             oo = np.broadcast_to(o[both][None], da.shape)
             # The seed must not take in the partner's rays: under half their separation.
             seed_k = min(seed, 0.4 * float(np.linalg.norm(pa - pb))) if has_pred else seed
-            xa_k, ca = _robust_point(oo, da, pa if has_pred else None, seed_k, inlier, s_ray2, s_pred2)
-            xb_k, cb = _robust_point(oo, db, pb if has_pred else None, seed_k, inlier, s_ray2, s_pred2)
+            # Both labels in one batch (2×K×n×3): half the numpy calls.
+            x2, c2 = _robust_point(np.stack([oo, oo]), np.stack([da, db]),
+                                   np.stack([pa, pb])[:, None, :] if has_pred else None, seed_k, inlier, s_ray2, s_pred2)
+            xa_k, xb_k = x2
+            ca, cb = c2
             # Truncated ray distances: a ray that meets neither point costs the same in every
             # assignment. The prediction's term is not truncated: when the views are a mess
             # (hands merged, a tracker on the wrong blob) continuity is what keeps the two blobs

@@ -170,9 +170,10 @@ class Pipeline:
         results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)
         relabel = identity.Relabel.none(len(self.rig))
         if cfg.identity.enabled:
-            predicted = self._track.predict(group.t_ref_ns, cfg.track.max_bridge_s) if cfg.track.enabled else None
-            if identity.suspect(results[cfg.fusion.method][0], predicted, cfg.identity):
-                obs, relabel = identity.resolve(self.cache, obs, predicted, cfg.identity, r)
+            predicted = self._track.predict_lists(group.t_ref_ns, cfg.track.max_bridge_s) if cfg.track.enabled else None
+            if identity.suspect(results[cfg.fusion.method][0], predicted, cfg.identity, r):
+                obs, relabel = identity.resolve(self.cache, obs, None if predicted is None else np.array(predicted),
+                                                cfg.identity, r)
                 if relabel.any:   # fuse again under the names every view agrees on
                     r = rays(self.cache, obs)
                     results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)
@@ -191,9 +192,13 @@ class Pipeline:
         tracked, self._track = track3d.update(self._track, fused, r, group.t_ref_ns, cfg.height_m, cfg.track)
         t_fused = now_ns()
         points = tracked.points_m
-        good = tracked.status <= track3d.Status.PREDICTED
-        heading, self._heading = heading_mod.estimate(points, good, self._heading, group.t_ref_ns, cfg.heading)
-        if self._head_torso.add(points, tracked.status == track3d.Status.FUSED):
+        status = tracked.status.tolist()
+        if cfg.heading.enabled:
+            good = [s <= track3d.Status.PREDICTED for s in status]
+            heading, self._heading = heading_mod.estimate(points, good, self._heading, group.t_ref_ns, cfg.heading)
+        else:
+            heading = cfg.heading.initial_rad
+        if cfg.subject.enabled and self._head_torso.add(points, [s == track3d.Status.FUSED for s in status]):
             was_model = self.dims is self.model_dims
             self.dims = adjust(self.model_dims, self._head_torso.value_m)
             if was_model:

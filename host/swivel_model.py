@@ -56,7 +56,9 @@ _EXPONENTS = tuple(e for e in itertools.product(range(DEGREE + 1), repeat=4) if 
 
 
 _EXP = np.array(_EXPONENTS, dtype=np.intp)            # K×4
-_POWERS = np.arange(DEGREE + 1, dtype=np.float64)
+_FLAT = _EXP + np.arange(4) * (DEGREE + 1)             # K×4 indices into a flattened 4×(DEGREE+1) power table
+assert DEGREE == 3   # SwivelModel.predict's a⊗a⊗a is degree 3
+_MIRROR = np.array([[-1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [-1.0, 1.0, 1.0], [1.0, 1.0, 1.0]])   # left limbs onto right
 
 
 def monomials(d: np.ndarray, reach: np.ndarray) -> np.ndarray:
@@ -65,8 +67,12 @@ def monomials(d: np.ndarray, reach: np.ndarray) -> np.ndarray:
     A table of every variable's powers, then one product of four gathers: a handful of numpy
     calls whatever the degree (this runs on every pose, for 4 limbs)."""
     v = np.concatenate([np.asarray(d, dtype=np.float64), np.asarray(reach, dtype=np.float64)[..., None]], axis=-1)
-    pw = v[..., :, None] ** _POWERS                   # …×4×(DEGREE+1)
-    return pw[..., 0, _EXP[:, 0]] * pw[..., 1, _EXP[:, 1]] * pw[..., 2, _EXP[:, 2]] * pw[..., 3, _EXP[:, 3]]
+    powers = [np.ones_like(v), v]
+    for _ in range(DEGREE - 1):
+        powers.append(powers[-1] * v)                 # products, not pow(): several times faster
+    pw = np.stack(powers, axis=-1)                    # …×4×(DEGREE+1)
+    flat = pw.reshape(pw.shape[:-2] + (-1,))
+    return flat[..., _FLAT].prod(axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,14 +85,32 @@ class SwivelModel:
     trained_on: tuple[str, ...] = ()
 
     def predict(self, directions: np.ndarray, reach: np.ndarray) -> np.ndarray:
-        """4 swivels φ (radians, LIMB_NAMES order) from 4×3 unit torso-frame directions and 4 reaches."""
-        d = np.array(directions, dtype=np.float64)
-        d[[0, 2], 0] *= -1.0                        # left limbs onto right ones
-        m = monomials(d, reach)                     # 4×K
-        cs = np.empty((4, 2))
-        cs[:2] = m[:2] @ self.arms
-        cs[2:] = m[2:] @ self.legs
+        """4 swivels φ (radians, LIMB_NAMES order) from 4×3 unit torso-frame directions and 4 reaches.
+
+        Every monomial of degree ≤ 3 in v = (dx, dy, dz, ρ) is a product a_i·a_j·a_k of
+        a = (1, v): so the outer product a⊗a⊗a (125 numbers, each monomial at least once) times a
+        125×2 table holding each coefficient once (`_outer`) is the model, in five numpy calls
+        (this runs on every pose; the `monomials` route took three times as long)."""
+        a = np.empty((4, 5))
+        a[:, 0] = 1.0
+        a[:, 1:4] = np.asarray(directions, dtype=np.float64) * _MIRROR
+        a[:, 4] = reach
+        aa = (a[:, :, None] * a[:, None, :]).reshape(4, 25, 1) * a[:, None, :]       # 4×25×5
+        cs = np.matmul(aa.reshape(4, 1, 125), self._outer)[:, 0]                    # 4×2
         return np.arctan2(cs[:, 1], cs[:, 0])
+
+    @functools.cached_property
+    def _outer(self) -> np.ndarray:
+        """4×125×2: each limb's coefficients on a⊗a⊗a (`predict`), each monomial's coefficient
+        at one of the index triples that make it, zeros at the others."""
+        table = np.zeros((2, 5, 5, 5, 2))
+        for n, e in enumerate(_EXPONENTS):
+            factors = [1 + var for var, p in enumerate(e) for _ in range(p)]     # a indices, 1..4
+            i, j, k = (factors + [0, 0, 0])[:3]
+            table[0, i, j, k] = self.arms[n]
+            table[1, i, j, k] = self.legs[n]
+        table = table.reshape(2, 125, 2)
+        return np.stack([table[0], table[0], table[1], table[1]])
 
     def to_dict(self) -> dict:
         return {"model_format": MODEL_FORMAT, "degree": DEGREE, "trained_on": list(self.trained_on),

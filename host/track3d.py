@@ -14,7 +14,8 @@ p̂ = p + v·Δt:
   point is replaced by the prediction; `reacquire_frames` refusals in a row and the blob is
   taken where fusion puts it (it really went there: a tracking loss, not a jump);
 * one ray, or a fused point refused: the point nearest to p̂ of the ray that passes nearest to
-  it, when that is within the gate ("one view");
+  it, when that is within the gate ("one view"; along the ray the point is the prediction
+  itself, so the velocity is not updated from it, only halved each frame);
 * no ray: p̂ for up to `max_bridge_s` ("predicted"), then held in place ("held").
 
 Status per blob (`STATUS`): fused, one_view, predicted, held, none (never seen). The cost is a
@@ -93,11 +94,16 @@ class TrackState:
 
     def predict(self, t_ns: int, max_bridge_s: float = 0.3) -> np.ndarray:
         """6×3 predicted positions at `t_ns` (NaN: never seen; the last position past the bridge)."""
+        return np.array(self.predict_lists(t_ns, max_bridge_s))
+
+    def predict_lists(self, t_ns: int, max_bridge_s: float = 0.3) -> list:
+        """`predict` as 6 lists of 3 floats (what the per-pose scalar code wants)."""
         out = []
+        t_ns = int(t_ns)
         for p, v, t in zip(self.points_m, self.velocity_m_s, self.t_seen_ns):
-            c = min(max((int(t_ns) - t) / 1e9, 0.0), max_bridge_s)
+            c = min(max((t_ns - t) / 1e9, 0.0), max_bridge_s)
             out.append([p[0] + v[0] * c, p[1] + v[1] * c, p[2] + v[2] * c])
-        return np.array(out)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,6 +116,15 @@ class TrackResult:
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(STATUS[s] for s in self.status)
+
+
+_FUSED, _ONE_VIEW, _PREDICTED, _HELD, _NONE = (int(s) for s in Status)
+_NAN3 = (math.nan, math.nan, math.nan)     # shared: entries are replaced, never changed in place
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+def _finite(p) -> bool:
+    return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
 
 def _nearest_on_ray(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -127,38 +142,42 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
         status = np.where(fused.valid, Status.FUSED, Status.HELD).astype(np.int64)
         return TrackResult(fused.points_m, status), state
     n = len(BLOB_NAMES)
-    pts = [list(p) for p in state.points_m]
-    vel = [list(v) for v in state.velocity_m_s]
+    # Shallow copies: a blob's entry is replaced, never changed in place, so the old state's
+    # lists are shared safely.
+    pts = list(state.points_m)
+    vel = list(state.velocity_m_s)
     t_seen = list(state.t_seen_ns)
     refused = list(state.refused)
     xs = fused.points_m.tolist()
     valid = fused.valid.tolist()
     bridge_s, gate, gain0 = config.max_bridge_s, config.gate_m, config.velocity_gain
+    max_speed, reacquire = config.max_speed_m_s, config.reacquire_frames
     t_ns = int(t_ns)
     known, dt, pred = [], [], []
     for b in range(n):
-        k = all(math.isfinite(v) for v in pts[b])
+        p, v = pts[b], vel[b]
+        k = _finite(p)
         d = (t_ns - t_seen[b]) / 1e9
         c = min(max(d, 0.0), bridge_s)
         known.append(k)
         dt.append(d)
-        pred.append([pts[b][i] + vel[b][i] * c for i in range(3)] if k else [math.nan] * 3)
-    ok_x = [valid[b] and all(math.isfinite(v) for v in xs[b]) for b in range(n)]
+        pred.append([p[0] + v[0] * c, p[1] + v[1] * c, p[2] + v[2] * c] if k else _NAN3)
+    ok_x = [valid[b] and _finite(xs[b]) for b in range(n)]
     torso = xs[TORSO] if ok_x[TORSO] else pred[TORSO]
-    torso_ok = all(math.isfinite(v) for v in torso)
+    torso_ok = _finite(torso)
     reach = (math.inf, config.reach[0], config.reach[0], config.reach[1], config.reach[1], math.inf)
-    out = [[math.nan] * 3 for _ in range(n)]
-    status = [int(Status.NONE)] * n
+    out = [_NAN3] * n
+    status = [_NONE] * n
     for b in range(n):
         recent = known[b] and dt[b] <= bridge_s
         new, gain = None, gain0
         if ok_x[b]:
             x = xs[b]
-            far = recent and math.dist(x, pred[b]) > gate + config.max_speed_m_s[b] * max(dt[b], 0.0)
+            far = recent and math.dist(x, pred[b]) > gate + max_speed[b] * max(dt[b], 0.0)
             if not far and torso_ok and reach[b] != math.inf:
                 far = math.dist(x, torso) > reach[b] * height_m
-            if not far or not known[b] or refused[b] + 1 >= config.reacquire_frames:
-                new, refused[b], status[b] = x, 0, int(Status.FUSED)
+            if not far or not known[b] or refused[b] + 1 >= reacquire:
+                new, refused[b], status[b] = x, 0, _FUSED
             else:
                 refused[b] += 1
         if new is None and recent and r is not None:
@@ -168,21 +187,31 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             best, best_d = None, gate
             p_b = np.array(pred[b])
             for c in np.flatnonzero(r.reliability[b] > 0).tolist():
-                y = _nearest_on_ray(r.o[:, c], r.d[:, b, c], p_b)
-                dist = math.dist(y.tolist(), pred[b])
+                y = _nearest_on_ray(r.o[:, c], r.d[:, b, c], p_b).tolist()
+                dist = math.dist(y, pred[b])
                 if dist <= best_d:
-                    best, best_d = y.tolist(), dist
+                    best, best_d = y, dist
             if best is not None:
-                new, gain, status[b] = best, gain0 * 0.5, int(Status.ONE_VIEW)
+                new, status[b] = best, _ONE_VIEW
         if new is not None:
-            if known[b] and 0 < dt[b] <= bridge_s:
-                vel[b] = [gain * (new[i] - pts[b][i]) / dt[b] + (1.0 - gain) * vel[b][i] for i in range(3)]
+            d = dt[b]
+            if status[b] == _ONE_VIEW:
+                # One ray fixes the blob across it, not along it: there the "measurement" is
+                # the prediction echoed back, and fed to the velocity it runs away along the ray
+                # frame after frame (a punch seen by one camera: 2.7 m in a second). So the
+                # velocity is not updated from it, only let die out.
+                v = vel[b]
+                vel[b] = [0.5 * v[0], 0.5 * v[1], 0.5 * v[2]]
+            elif known[b] and 0 < d <= bridge_s:
+                p, v, keep = pts[b], vel[b], 1.0 - gain
+                vel[b] = [gain * (new[0] - p[0]) / d + keep * v[0], gain * (new[1] - p[1]) / d + keep * v[1],
+                          gain * (new[2] - p[2]) / d + keep * v[2]]
             else:
-                vel[b] = [0.0, 0.0, 0.0]
-            pts[b], t_seen[b], out[b] = list(new), t_ns, list(new)
+                vel[b] = _ZERO3
+            pts[b], t_seen[b], out[b] = new, t_ns, new
         elif recent:
-            out[b], status[b] = pred[b], int(Status.PREDICTED)
+            out[b], status[b] = pred[b], _PREDICTED
         elif known[b]:
-            out[b], status[b] = list(pts[b]), int(Status.HELD)
-            vel[b] = [0.0, 0.0, 0.0]
+            out[b], status[b] = pts[b], _HELD
+            vel[b] = _ZERO3
     return TrackResult(np.array(out), np.array(status, dtype=np.int64)), TrackState(pts, vel, t_seen, refused)

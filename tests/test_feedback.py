@@ -95,3 +95,41 @@ def test_swap_names_and_with_view_change_only_what_they_say():
     assert [b.x for b in s.blobs] == [0, 2, 1, 3, 4, 5] and s.frames == 9
     s = swap_names(s, feet=True)
     assert [b.x for b in s.blobs] == [0, 2, 1, 4, 3, 5]
+
+
+# -- offline: the host applies the renames itself ---------------------------------------------
+
+
+def test_renamed_exchanges_the_pair_s_names_and_keeps_the_rest():
+    from host.feedback import renamed
+
+    blobs = tuple(wire.Blob(b, wire.Status.TRACKED, 10.0 * b, 5.0 * b, 100 + b, 100 + b) for b in range(6))
+    packet = wire.BlobPacket(1, 7, 7, 1000, 0, 0, 640, 480, blobs)
+    out = renamed(packet, hands=False, feet=True)
+    assert [(b.id, b.x_px) for b in out.blobs] == [(0, 0.0), (1, 10.0), (2, 20.0), (3, 40.0), (4, 30.0), (5, 50.0)]
+    assert renamed(packet, hands=False, feet=False) is packet
+    assert wire.decode(wire.encode(out)) == out                       # still a valid packet
+
+
+def test_offline_renames_apply_from_the_pose_after_the_host_would_have_told_the_edge():
+    from host.feedback import Renames
+    from host.receiver import Group
+
+    renames = Renames(arc_rig(4))
+    crossed = np.zeros((4, 2), dtype=bool)
+    crossed[1, 1] = True                                   # camera 1's feet crossed
+    blobs = tuple(wire.Blob(b, wire.Status.TRACKED, 10.0 * b, 0.0, 100, 100) for b in range(6))
+
+    def group(k):
+        packets = {c: wire.BlobPacket(c, k, k, k * P, 0, 0, 640, 480, blobs) for c in range(4)}
+        return Group(index=k, t_ref_ns=k * P, packets=packets, t_received_ns={c: k * P for c in range(4)},
+                     t_capture_ns={c: k * P for c in range(4)}, expected=(0, 1, 2, 3), complete=True,
+                     reason="complete", t_first_received_ns=k * P, t_emitted_ns=k * P)
+
+    feet_x = []
+    for k in range(6):
+        g = renames.apply(group(k))
+        feet_x.append([b.x_px for b in g.packets[1].blobs][3])
+        renames.feedback(FakePose(k, crossed if k < 3 else np.zeros((4, 2), dtype=bool)))
+    assert feet_x == [30.0, 30.0, 30.0, 40.0, 40.0, 40.0]   # told after the third crossed pose
+    assert [b.x_px for b in renames.apply(group(9)).packets[0].blobs][3] == 30.0   # the others untouched

@@ -111,29 +111,42 @@ def fused_of(cache, points, hidden=()):
 def test_a_blob_seen_by_one_camera_is_put_on_its_ray_and_one_seen_by_none_is_predicted_then_held():
     rig = arc_rig(4)
     cache = RigCache.of(rig)
-    state = TrackState.initial()
     period = 33_333_333
     v = np.array([0.6, 0.0, 0.3])      # the left hand moves at 0.67 m/s
-    for k in range(10):
+
+    def at(k):
         pts = BLOBS.copy()
         pts[1] += v * k * period / 1e9
-        f, r = fused_of(cache, pts)
+        return pts
+
+    def tracked_until(k_end):
+        state = TrackState.initial()
+        for k in range(k_end):
+            f, r = fused_of(cache, at(k))
+            res, state = update(state, f, r, k * period, 1.75)
+            assert (res.status == Status.FUSED).all()
+        return state
+
+    state = tracked_until(10)
+    errors = []
+    for k in range(10, 40):                                           # only camera 3 sees it, for 1 s
+        f, r = fused_of(cache, at(k), hidden=[(0, 1), (1, 1), (2, 1)])
         res, state = update(state, f, r, k * period, 1.75)
-        assert (res.status == Status.FUSED).all()
-    k = 10
-    pts = BLOBS.copy()
-    pts[1] += v * k * period / 1e9
-    f, r = fused_of(cache, pts, hidden=[(0, 1), (1, 1), (2, 1)])       # only camera 3 sees it
-    res, state = update(state, f, r, k * period, 1.75)
-    assert res.status[1] == Status.ONE_VIEW and np.linalg.norm(res.points_m[1] - pts[1]) < 0.01
-    for k in range(11, 30):
-        pts = BLOBS.copy()
-        pts[1] += v * k * period / 1e9
-        f, r = fused_of(cache, pts, hidden=[(c, 1) for c in range(4)])
+        assert res.status[1] == Status.ONE_VIEW
+        errors.append(np.linalg.norm(res.points_m[1] - at(k)[1]))
+    # On its ray, off only in depth: the first frames bridged by the velocity, then no further
+    # off than the hand has moved along the ray (its depth is the prediction echoed back, and
+    # must not run away, as it did when the echo fed the velocity).
+    moved_along = abs((at(39)[1] - at(10)[1]) @ r.d[:, 1, 3])
+    assert max(errors[:2]) < 0.01 and max(errors) <= moved_along + 0.01
+
+    state = tracked_until(10)
+    for k in range(10, 30):                                           # no camera sees it
+        f, r = fused_of(cache, at(k), hidden=[(c, 1) for c in range(4)])
         res, state = update(state, f, r, k * period, 1.75)
-        if (k - 10) * period / 1e9 <= 0.3:
+        if (k - 9) * period / 1e9 <= 0.3:
             assert res.status[1] == Status.PREDICTED
-            assert np.linalg.norm(res.points_m[1] - pts[1]) < 0.02    # constant velocity: bridged
+            assert np.linalg.norm(res.points_m[1] - at(k)[1]) < 0.02    # constant velocity: bridged
         else:
             assert res.status[1] == Status.HELD
 
