@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,9 +56,9 @@ class HeadingConfig:
             raise ValueError("hands_weight >= 0, lift_m > 0, start_weight >= 0 and a finite initial_rad")
 
 
-@dataclass(frozen=True)
-class HeadingState:
-    """heading_rad: the current estimate (None: not yet set); t_ns: when it was last updated."""
+class HeadingState(NamedTuple):
+    """heading_rad: the current estimate (None: not yet set); t_ns: when it was last updated.
+    (A named tuple, not a frozen dataclass: one is made per pose, and this is cheaper.)"""
 
     heading_rad: float | None = None
     t_ns: int | None = None

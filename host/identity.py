@@ -142,7 +142,7 @@ def _label_cost(o: np.ndarray, d: np.ndarray, x: np.ndarray, pred: np.ndarray | 
 
 
 def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m: float,
-                  inlier_m: float, s_ray2: float, s_pred2: float, rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                  inlier_m: float, s_ray2: float, s_pred2: float, rounds: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(…×3 points, … costs) of ray sets (o, d: …×n×3) that one stray ray cannot drag.
 
     Two starts, each refined `rounds` times from the rays within `inlier_m` of the point: every

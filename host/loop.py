@@ -44,6 +44,7 @@ from host.track3d import TrackConfig, TrackResult, TrackState
 from host.receiver import Group, ReceiverConfig, ReceiverStats
 
 logger = logging.getLogger(__name__)
+_FUSED, _PREDICTED = int(track3d.Status.FUSED), int(track3d.Status.PREDICTED)
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,7 @@ class Pipeline:
         r = rays(self.cache, obs)
         results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)
         relabel = identity.Relabel.none(len(self.rig))
+        predicted = None
         if cfg.identity.enabled:
             predicted = self._track.predict_lists(group.t_ref_ns, cfg.track.max_bridge_s) if cfg.track.enabled else None
             if identity.suspect(results[cfg.fusion.method][0], predicted, cfg.identity, r):
@@ -189,16 +191,17 @@ class Pipeline:
             f, st = fuse_methods(self.cache, sub, previous, self.config.fusion, (method,))[method]
             self._subset_states[subset] = st
             alternatives[subset_name(subset)] = f
-        tracked, self._track = track3d.update(self._track, fused, r, group.t_ref_ns, cfg.height_m, cfg.track)
+        tracked, self._track = track3d.update(self._track, fused, r, group.t_ref_ns, cfg.height_m, cfg.track, predicted)
         t_fused = now_ns()
         points = tracked.points_m
-        status = tracked.status.tolist()
+        if cfg.heading.enabled or cfg.subject.enabled:      # scalar code below: lists, once
+            status, listed = tracked.status.tolist(), points.tolist()
         if cfg.heading.enabled:
-            good = [s <= track3d.Status.PREDICTED for s in status]
-            heading, self._heading = heading_mod.estimate(points, good, self._heading, group.t_ref_ns, cfg.heading)
+            good = [s <= _PREDICTED for s in status]
+            heading, self._heading = heading_mod.estimate(listed, good, self._heading, group.t_ref_ns, cfg.heading)
         else:
             heading = cfg.heading.initial_rad
-        if cfg.subject.enabled and self._head_torso.add(points, [s == track3d.Status.FUSED for s in status]):
+        if cfg.subject.enabled and self._head_torso.add(listed, [s == _FUSED for s in status]):
             was_model = self.dims is self.model_dims
             self.dims = adjust(self.model_dims, self._head_torso.value_m)
             if was_model:

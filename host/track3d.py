@@ -133,14 +133,14 @@ def _nearest_on_ray(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_m: float,
-           config: TrackConfig = TrackConfig()) -> tuple[TrackResult, TrackState]:
+           config: TrackConfig = TrackConfig(), predicted: list | None = None) -> tuple[TrackResult, TrackState]:
     """One frame (module docstring). `r`: the rays fusion saw (for the one-view case).
+    `predicted`: `state.predict_lists(t_ns, config.max_bridge_s)` if the caller has it already.
 
     Scalar Python over the six blobs: for 6×3 numbers that is several times faster than numpy's
     per-call overhead, and this runs on every pose."""
     if not config.enabled:
-        status = np.where(fused.valid, Status.FUSED, Status.HELD).astype(np.int64)
-        return TrackResult(fused.points_m, status), state
+        return TrackResult(fused.points_m, np.where(fused.valid, _FUSED, _HELD)), state
     n = len(BLOB_NAMES)
     # Shallow copies: a blob's entry is replaced, never changed in place, so the old state's
     # lists are shared safely.
@@ -153,15 +153,9 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
     bridge_s, gate, gain0 = config.max_bridge_s, config.gate_m, config.velocity_gain
     max_speed, reacquire = config.max_speed_m_s, config.reacquire_frames
     t_ns = int(t_ns)
-    known, dt, pred = [], [], []
-    for b in range(n):
-        p, v = pts[b], vel[b]
-        k = _finite(p)
-        d = (t_ns - t_seen[b]) / 1e9
-        c = min(max(d, 0.0), bridge_s)
-        known.append(k)
-        dt.append(d)
-        pred.append([p[0] + v[0] * c, p[1] + v[1] * c, p[2] + v[2] * c] if k else _NAN3)
+    known = [_finite(p) for p in pts]
+    dt = [(t_ns - t) / 1e9 for t in t_seen]
+    pred = predicted if predicted is not None else state.predict_lists(t_ns, bridge_s)
     ok_x = [valid[b] and _finite(xs[b]) for b in range(n)]
     torso = xs[TORSO] if ok_x[TORSO] else pred[TORSO]
     torso_ok = _finite(torso)
