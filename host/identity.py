@@ -190,15 +190,17 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
     fused point farther than `suspect_m` from its prediction (a swap moves a blob onto its
     partner), or a view fusion threw out whose ray passes near the partner's point (a crossed
     view, or a lone blob under the other name). Fusion throws out a partly hidden hand's ray in
-    most frames of a real take, and that alone says nothing about names; without the rays `r`
-    every thrown-out view counts. The usual frame passes all of these from fusion's own figures
-    and a few distances, so it costs nothing more."""
+    most frames of a real take (86 % of a karate take's frames had one), and far from the
+    partner that says nothing about names; without the rays `r` every one counts. Measured on
+    the suite's takes: 9–57 % of frames are suspect. (Narrower tests, a jump only towards the
+    partner or a thrown-out ray only when the same camera's partner ray is thrown out too, missed
+    real swaps: the roundhouse kick's hands on the ring fell to 65 %.)"""
     if predicted_m is None:
         return True
     pts = fused.points_m.tolist()
     pred = predicted_m.tolist() if isinstance(predicted_m, np.ndarray) else predicted_m
     n_rays, n_cand, valid = fused.n_rays.tolist(), fused.n_candidates.tolist(), fused.valid.tolist()
-    limit2 = config.suspect_m ** 2
+    limit = config.suspect_m
     near = config.inlier_sigmas * config.sigma_ray_m
     for b in _IDX:
         p = pred[b]
@@ -206,14 +208,12 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
             return True
         if not valid[b] and n_cand[b] >= 2:
             return True
-        if valid[b]:
-            x = pts[b]
-            if (x[0] - p[0]) ** 2 + (x[1] - p[1]) ** 2 + (x[2] - p[2]) ** 2 > limit2:
-                return True
+        other = _PARTNER[b]
+        if valid[b] and math.dist(pts[b], p) > limit:
+            return True
         if n_rays[b] < n_cand[b]:
             if r is None:
                 return True
-            other = _PARTNER[b]
             q = pts[other] if valid[other] else pred[other]
             thrown = np.flatnonzero((r.reliability[b] > 0) & ~fused.used[b])
             if len(thrown) and _ray_dist(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
