@@ -72,7 +72,7 @@ import numpy as np
 
 from hal.errors import ConfigError, NotSupported
 from hal.wire import BLOB_NAMES
-from host.body import JOINT_NAMES, PART_NAMES, BodyDims, Pose, forward_kinematics
+from host.body import JOINT_NAMES, PART_NAMES, BodyDims, Pose, forward_kinematics, torso_rotation
 from host.loop import HostConfig, PoseFrame
 
 __all__ = ["BVH_JOINTS", "BVH_POINTS", "BVH_CHANNEL_ORDER", "Z_UP_TO_BVH", "CSV_COLUMNS", "BvhWriter", "CsvWriter",
@@ -226,6 +226,22 @@ class BvhWriter:
         stream.write(f"{0:<{_FRAMES_WIDTH}d}\nFrame Time: {1.0 / self.fps:.9f}\n".encode("ascii"))
         self._patched = 0
 
+    def _on_skeleton(self, ik) -> Pose:
+        """The pose on this file's skeleton. The host measures where the subject's torso blob sits
+        on the trunk (`host.subject`) after the header is written; that moves the blob along the
+        trunk against the joints, not the joints against each other, so the root (this file's
+        torso) is put where the skeleton's torso is, and every other joint lands where the pose
+        stream has it."""
+        used = ik.dims
+        if used is None:
+            return ik.pose
+        shift = (used.neck_m + used.head_m) - (self.dims.neck_m + self.dims.head_m)
+        if abs(shift) < 1e-12:
+            return ik.pose
+        p = ik.pose
+        axis = torso_rotation(p.torso_rad)[:, 2]
+        return Pose.trusted(p.translation_m + shift * axis, p.torso_rad, p.limbs_rad)
+
     def write(self, pose: PoseFrame) -> None:
         if pose.ik is None and self._last_line is None:
             return  # the file starts at the first body
@@ -235,7 +251,7 @@ class BvhWriter:
         if k <= self._last_k:
             return  # an instant already written (a second group for it): keep the first
         line = self._last_line if pose.ik is None else (
-            " ".join(f"{v:.6f}" for v in bvh_frame(pose.ik.pose, self.dims)) + "\n").encode("ascii")
+            " ".join(f"{v:.6f}" for v in bvh_frame(self._on_skeleton(pose.ik), self.dims)) + "\n").encode("ascii")
         gap = k - self._last_k - 1
         if self._last_line is not None and 0 < gap <= self.max_fill:
             self.stream.write(self._last_line * gap)

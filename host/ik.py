@@ -433,7 +433,7 @@ class IKResult:
     reached: 4 bool per limb (LIMB_NAMES), the hand / foot centre is on its blob. goal_distances_m:
     4, root → goal distances before clamping (arms: to the hand blob; legs: to the ankle goal, the
     foot blob minus the flat foot's offset). swivels_rad: 4, the swivel φ used (the continuous
-    form, not the Pose's raw chain angle).
+    form, not the Pose's raw chain angle). dims: the subject's dims it was fitted with.
     """
 
     pose: Pose
@@ -441,6 +441,7 @@ class IKResult:
     reached: np.ndarray
     goal_distances_m: np.ndarray
     swivels_rad: np.ndarray
+    dims: BodyDims | None = None
 
     def joint(self, name: str) -> np.ndarray:
         return self.joints_m[JOINT_NAMES.index(name)]
@@ -507,7 +508,7 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
     joints[J_ENDS] = roots + end @ rb.T
     joints[J_ENDS.start + 2:J_ENDS.stop] += foot_m
     pose = Pose.trusted(t.copy(), np.array([tilt_y, tilt_x, heading]), angles)
-    return IKResult(pose=pose, joints_m=joints, reached=reached, goal_distances_m=dist, swivels_rad=sw)
+    return IKResult(pose=pose, joints_m=joints, reached=reached, goal_distances_m=dist, swivels_rad=sw, dims=dims)
 
 
 # -- timing -----------------------------------------------------------------------------------

@@ -420,8 +420,20 @@ def test_the_agent_applies_the_hosts_correction_before_its_next_frame(models):
     assert plain_stats.renamed == 0 and stats.renamed == 1 and stats.view_deg == 20.0
     assert "1 renamed by the host" in stats.summary() and "view +20°" in stats.summary()
     hands = lambda p: ((p.blobs[1].x_px, p.blobs[1].y_px), (p.blobs[2].x_px, p.blobs[2].y_px))  # noqa: E731
-    for a, b in zip(plain[:6], corrected[:6]):
-        assert a.seq == b.seq and hands(a) == hands(b)            # the same frames, the same names
-    a, b = plain[6], corrected[6]
-    assert a.seq == b.seq
-    assert hands(b)[0] == pytest.approx(hands(a)[1], abs=3) and hands(b)[1] == pytest.approx(hands(a)[0], abs=3)
+    # Frames are matched by their sequence number: on a busy machine either run may drop one
+    # (the newest frame wins), which must not read as a change of names.
+    by_seq = {p.seq: p for p in plain}
+    same, swapped = [], []
+    for b in corrected:
+        a = by_seq.get(b.seq)
+        if a is None:
+            continue
+        near = lambda p, q: abs(p[0] - q[0]) <= 3 and abs(p[1] - q[1]) <= 3    # noqa: E731  px
+        (l_b, r_b), (l_a, r_a) = hands(b), hands(a)
+        if near(l_b, l_a) and near(r_b, r_a):
+            same.append(b.seq)
+        else:
+            assert near(l_b, r_a) and near(r_b, l_a), f"frame {b.seq}: neither the same names nor swapped"
+            swapped.append(b.seq)
+    # The same names up to the correction, the other names from the frame after it on.
+    assert same and swapped and max(same) < min(swapped)

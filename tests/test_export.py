@@ -19,7 +19,7 @@ from hal.calibration import arc_rig
 from hal.errors import NotSupported
 from hal.sim.world import SimConfig, World
 from hal.wire import BLOB_NAMES
-from host.body import JOINT_NAMES, BodyDims, rot_x, rot_y, rot_z
+from host.body import JOINT_NAMES, BodyDims, rot_x, rot_y, rot_z, torso_rotation
 from host.export import (BVH_POINTS, CSV_COLUMNS, Z_UP_TO_BVH, BackgroundSink, BvhWriter, CsvWriter, ExportPaths,
                          VideoWriter, euler_zxy_deg, exporting, video_renderer)
 from host.loop import HostConfig, Pipeline
@@ -105,6 +105,14 @@ def test_bvh_read_by_pybvh_matches_the_pose_stream_to_1mm(tmp_path, poses):
     world = positions @ Z_UP_TO_BVH                           # rows: p_world = Cᵀ·p_file
     rows = [JOINT_NAMES.index(p) for p in BVH_POINTS]
     expected = np.array([p.ik.joints_m[rows] for p in poses])
+    # The root is the skeleton's torso: where the subject's measured torso blob (host.subject)
+    # sits on the trunk moves the blob, not the joints, so the root is the blob moved along the
+    # trunk by that shift (0 until it is measured) and every other joint is the pose stream's.
+    torso = BVH_POINTS.index("torso")
+    shift = np.array([(p.ik.dims.neck_m + p.ik.dims.head_m) - (dims.neck_m + dims.head_m) for p in poses])
+    axis = np.array([torso_rotation(p.ik.pose.torso_rad)[:, 2] for p in poses])
+    expected[:, torso] += shift[:, None] * axis
+    assert np.abs(shift).max() > 0.005                        # the take's blob was measured, and moved
     err_m = np.linalg.norm(world - expected, axis=2)
     assert err_m.max() < 1e-3, f"worst {err_m.max() * 1000:.3f} mm at {BVH_POINTS[err_m.max(axis=0).argmax()]}"
     # The rest offsets are the subject's segment lengths.
