@@ -46,7 +46,7 @@ import numpy as np
 
 from host.fusion import Observations, Rays, RigCache, rays
 
-__all__ = ["IdentityConfig", "Relabel", "PAIRS", "resolve", "suspect", "suspect_pairs"]
+__all__ = ["IdentityConfig", "Relabel", "PAIRS", "resolve"]
 
 PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (3, 4))   # (left_hand, right_hand), (left_foot, right_foot)
 
@@ -195,54 +195,34 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
     the suite's takes: 9–57 % of frames are suspect. (Narrower tests, a jump only towards the
     partner or a thrown-out ray only when the same camera's partner ray is thrown out too, missed
     real swaps: the roundhouse kick's hands on the ring fell to 65 %.)"""
-    return bool(suspect_pairs(fused, predicted_m, config, r))
-
-
-def suspect_pairs(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Rays | None = None
-                  ) -> tuple[int, ...]:
-    """`suspect`, per pair: the indices into `PAIRS` (hands 0, feet 1) that need deciding, so
-    `resolve` searches only those."""
     if predicted_m is None:
-        return _BOTH
+        return True
     pts = fused.points_m.tolist()
     pred = predicted_m.tolist() if isinstance(predicted_m, np.ndarray) else predicted_m
     n_rays, n_cand, valid = fused.n_rays.tolist(), fused.n_candidates.tolist(), fused.valid.tolist()
     limit = config.suspect_m
     near = config.inlier_sigmas * config.sigma_ray_m
-    out = []
-    for k, (a, b_) in enumerate(PAIRS):
-        for b in (a, b_):
-            if _blob_suspect(b, pts, pred, n_rays, n_cand, valid, fused, r, limit, near):
-                out.append(k)
-                break
-    return tuple(out)
-
-
-_BOTH = tuple(range(len(PAIRS)))
-
-
-def _blob_suspect(b, pts, pred, n_rays, n_cand, valid, fused, r, limit, near) -> bool:
-    p = pred[b]
-    if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
-        return True
-    if not valid[b] and n_cand[b] >= 2:
-        return True
-    other = _PARTNER[b]
-    if valid[b] and math.dist(pts[b], p) > limit:
-        return True
-    if n_rays[b] < n_cand[b]:
-        if r is None:
+    for b in _IDX:
+        p = pred[b]
+        if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
             return True
-        q = pts[other] if valid[other] else pred[other]
-        thrown = np.flatnonzero((r.reliability[b] > 0) & ~fused.used[b])
-        if len(thrown) and _ray_dist(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
+        if not valid[b] and n_cand[b] >= 2:
             return True
+        other = _PARTNER[b]
+        if valid[b] and math.dist(pts[b], p) > limit:
+            return True
+        if n_rays[b] < n_cand[b]:
+            if r is None:
+                return True
+            q = pts[other] if valid[other] else pred[other]
+            thrown = np.flatnonzero((r.reliability[b] > 0) & ~fused.used[b])
+            if len(thrown) and _ray_dist(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
+                return True
     return False
 
 
 def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
-            config: IdentityConfig = IdentityConfig(), r: Rays | None = None,
-            pairs: tuple[int, ...] | None = None) -> tuple[Observations, Relabel]:
+            config: IdentityConfig = IdentityConfig(), r: Rays | None = None) -> tuple[Observations, Relabel]:
     """The observations with every camera's left/right labels decided (module docstring).
 
     predicted_m: 6×3 predicted blob positions (NaN rows: none). r: the observations' rays if
@@ -263,8 +243,6 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
     inlier, seed = config.inlier_sigmas * config.sigma_ray_m, config.seed_sigmas * config.sigma_pred_m
     px, R = obs.px.copy(), obs.reliability.copy()
     for k, (a, b) in enumerate(PAIRS):
-        if pairs is not None and k not in pairs:
-            continue
         seen_a, seen_b = rel[:, a] > 0, rel[:, b] > 0
         both = np.flatnonzero(seen_a & seen_b)
         pa, pb = pred[a], pred[b]

@@ -173,10 +173,9 @@ class Pipeline:
         predicted = None
         if cfg.identity.enabled:
             predicted = self._track.predict_lists(group.t_ref_ns, cfg.track.max_bridge_s) if cfg.track.enabled else None
-            pairs = identity.suspect_pairs(results[cfg.fusion.method][0], predicted, cfg.identity, r)
-            if pairs:
+            if identity.suspect(results[cfg.fusion.method][0], predicted, cfg.identity, r):
                 obs, relabel = identity.resolve(self.cache, obs, None if predicted is None else np.array(predicted),
-                                                cfg.identity, r, pairs)
+                                                cfg.identity, r)
                 if relabel.any:   # fuse again under the names every view agrees on
                     r = rays(self.cache, obs)
                     results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)
