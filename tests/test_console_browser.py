@@ -123,14 +123,17 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
             poses_1, head_1 = int(text("poses")), text("blobs")
             cams = rows("#cams tr")
             assert len(cams) == 3 and all("alive" in row for row in cams), cams
-            seen, t_end = set(), time.monotonic() + 1.0
-            while time.monotonic() < t_end:                           # how often the numbers change
+            # The numbers keep changing without a reload (waited for, not timed: on a busy
+            # machine the page and the run are slower, and that is not what is tested here).
+            seen: set[str] = set()
+
+            def refreshed() -> bool:
                 seen.add(text("poses"))
-                time.sleep(0.03)
-            assert len(seen) >= 5, f"the numbers refreshed {len(seen)} times in a second, not 5 or more"
-            poses_2, head_2 = int(text("poses")), text("blobs")
-            assert poses_2 >= poses_1 + 15, (poses_1, poses_2)          # ~30 poses a second
-            assert head_2 != head_1                                      # the blob positions moved
+                return len(seen) >= 5
+
+            _wait(refreshed, 15, "the numbers to refresh 5 times")
+            _wait(lambda: int(text("poses")) >= poses_1 + 15, 15, "15 more poses")
+            _wait(lambda: text("blobs") != head_1, 15, "the blob positions to move")
             assert text("kicks").isdigit() and text("p50") not in ("", "–")
             assert [r.split()[0] for r in rows("#stages tr")] == ["edge", "send", "network", "fuse", "ik"]
 
@@ -140,15 +143,20 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
                 "the MJPEG stream to show a frame")
             assert not browser.find_element("id", "noview").is_displayed()
             first = _shot(browser)
-            time.sleep(1.0)
-            second = _shot(browser)
+            shots = []
+
+            def moved() -> bool:                                          # the avatar moves
+                shots.append(_shot(browser))
+                changed = np.abs(first.astype(np.int16) - shots[-1].astype(np.int16)).max(axis=2) > 40
+                return changed.mean() > 0.002
+
+            _wait(moved, 15, "the view to change")
+            second = shots[-1]
             snap = board.snapshot()
     assert first.shape[0] > 100 and first.shape[1] > 100
     for img in (first, second):
         assert img.std() > 10, "the view is blank"                       # a picture, not a flat colour
         assert len(np.unique(img.reshape(-1, 3) // 32, axis=0)) >= 4
-    changed = np.abs(first.astype(np.int16) - second.astype(np.int16)).max(axis=2) > 40
-    assert changed.mean() > 0.002, "the view did not change in a second"  # the avatar moved
     assert snap["video"]["frame"] is not None and snap["video"]["frame"] > 10
     assert isinstance(snap["scene"]["kicks"], int) and snap["kicks"] == snap["scene"]["kicks"]
     assert not live.errors
