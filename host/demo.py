@@ -244,8 +244,13 @@ def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, t
         edges.check()
         waiting = [s for s in waiting if "-> 2DPM" not in _read(s.log)]
         if waiting:
-            # No frame is captured before t0, so no group can come out of this; it only answers.
-            receiver.next_groups(0.1)
+            # No frame is captured before t0, so no group can come out of this while it waits
+            # no later than t0; it only answers. (Waiting past t0, as a fixed 0.1 s did on a
+            # busy machine, took the first frames' group here, where nothing processed it:
+            # the recording had a pose the live run never made.)
+            left_s = (t0_ns - clock.now_ns()) / 1e9
+            if left_s > 0:
+                receiver.next_groups(min(0.1, left_s))
     for step in waiting:
         logger.warning("%s was not ready at the start instant; it joins late", step.what)
 
