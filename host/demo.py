@@ -35,6 +35,7 @@ import logging
 import math
 import shutil
 import tempfile
+import tomllib
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -150,6 +151,21 @@ def edge_configs(rig: Rig, work: Path) -> list[Path]:
         path.write_text(tomlw.dumps({"camera_id": i, "tracker": {"view_deg": round(view_deg(cam), 3)}}))
         paths.append(path)
     return paths
+
+
+def deployed_edge_configs(rig: Rig, work: Path) -> list[Path]:
+    """`edge_configs` that also name each camera's background and colour model
+    (``background_K.npz``, ``colours_K.toml`` beside the config, as `setup_steps` writes them),
+    so a config alone runs its camera: what ``blobcap-host process`` and the benches hand on."""
+    out = []
+    for k, path in enumerate(edge_configs(rig, work)):
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        # Paths relative to the config, as an operator keeps a camera's files together.
+        data = {"camera_id": data.pop("camera_id"), "background": f"background_{k}.npz",
+                "colours": f"colours_{k}.toml", **data}
+        path.write_text(tomlw.dumps(data), encoding="utf-8")
+        out.append(path)
+    return out
 
 
 def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int, t0_ns: int,

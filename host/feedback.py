@@ -20,6 +20,7 @@ as the clock); sending is `send(camera_id, bytes)`, which never blocks (UDP).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -134,8 +135,6 @@ def renamed(packet: wire.BlobPacket, hands: bool, feet: bool) -> wire.BlobPacket
             swap[a], swap[b] = b, a
     if not swap:
         return packet
-    import dataclasses
-
     blobs = tuple(sorted((dataclasses.replace(bl, id=swap.get(bl.id, bl.id)) for bl in packet.blobs), key=lambda bl: bl.id))
     return dataclasses.replace(packet, blobs=blobs)
 
@@ -166,7 +165,5 @@ class Renames:
     def apply(self, group):
         if not any(any(f) for f in self.state.values()):
             return group
-        import dataclasses
-
         packets = {c: renamed(p, *self.state.get(c, (False, False))) for c, p in group.packets.items()}
         return dataclasses.replace(group, packets=packets)

@@ -17,7 +17,6 @@ import os
 import shutil
 import tempfile
 import time
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hal import tomlw
 from hal.calibration import Rig
 from hal.take import Take
 from host.edges import EdgeStep
@@ -51,7 +49,7 @@ def prepare_sim_takes(work: Path, *, cameras: int = 4, frames: int = 300, motion
     the rig and the cameras to hand to `process`.
     """
     from hal.calibration import arc_rig
-    from host.demo import DemoConfig, edge_configs, run_steps, setup_steps, sim_url
+    from host.demo import DemoConfig, deployed_edge_configs, run_steps, setup_steps, sim_url
 
     work.mkdir(parents=True, exist_ok=True)
     demo = DemoConfig(cameras=cameras, motion=motion, background_frames=model_frames, training_frames=model_frames,
@@ -67,15 +65,7 @@ def prepare_sim_takes(work: Path, *, cameras: int = 4, frames: int = 300, motion
     at_once = parallel or max(1, os.cpu_count() or 1)
     run_steps([*first, *takes], parallel=at_once)
     run_steps(second, parallel=at_once)
-    out = []
-    for k, path in enumerate(edge_configs(rig, work)):
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-        # Paths relative to the config, as an operator keeps a camera's files together.
-        data = {"camera_id": data.pop("camera_id"), "background": f"background_{k}.npz",
-                "colours": f"colours_{k}.toml", **data}
-        path.write_text(tomlw.dumps(data), encoding="utf-8")
-        out.append(CameraTake(work / f"take_{k}", path))
-    return rig, out
+    return rig, [CameraTake(work / f"take_{k}", path) for k, path in enumerate(deployed_edge_configs(rig, work))]
 
 
 def bench(*, frames: int = 300, cameras: int = 4, jobs: int | None = None, lossless: bool = True,

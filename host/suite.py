@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +44,6 @@ from typing import Any
 
 import numpy as np
 
-from hal import tomlw
 from hal.calibration import Rig, arc_rig, ring_rig
 from hal.take import TRUTH, Take
 from hal.wire import BLOB_NAMES
@@ -201,7 +199,7 @@ def _sim(rig_path: Path, camera: int, **options: Any) -> str:
 def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[Path]]:
     """The rig's file, each camera's background and colour model (through blobcap-edge, as the
     demo does) and edge config. Returns (rig, rig.toml, edge configs)."""
-    from host.demo import DemoConfig, edge_configs, setup_steps
+    from host.demo import DemoConfig, deployed_edge_configs, setup_steps
 
     rig = RIGS[name]()
     work.mkdir(parents=True, exist_ok=True)
@@ -210,14 +208,7 @@ def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[
     first, second = setup_steps(DemoConfig(cameras=len(rig), render=None), rig_path, len(rig), work)
     run_steps(first, parallel=parallel)
     run_steps(second, parallel=parallel)
-    configs = []
-    for k, path in enumerate(edge_configs(rig, work)):
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-        data = {"camera_id": data.pop("camera_id"), "background": f"background_{k}.npz",
-                "colours": f"colours_{k}.toml", **data}
-        path.write_text(tomlw.dumps(data), encoding="utf-8")
-        configs.append(path)
-    return rig, rig_path, configs
+    return rig, rig_path, deployed_edge_configs(rig, work)
 
 
 def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work: Path, data: Path,

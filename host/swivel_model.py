@@ -158,17 +158,27 @@ def _samples(track, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from host.ik import measure_swivels
 
     S, E, W, R = track.root_m, track.mid_m, track.end_m, track.torso_frames
+    d, reach = _directions_and_reach(track)
+    phi = measure_swivels(S, E, W, config, frames=R, limb=track.limb_index)
+    p = np.einsum("fji,fj->fi", R, E - S)
+    defined = np.linalg.norm(p - np.sum(p * d, axis=1, keepdims=True) * d, axis=1) >= DEFINED_M
+    return _mirrored(track, d)[defined], reach[defined], phi[defined]
+
+
+def _directions_and_reach(track) -> tuple[np.ndarray, np.ndarray]:
+    """(N×3 unit root → end directions in the torso frame, N reaches as shares of the limb's own
+    length: the medians of its two links over the track) of one limb."""
+    S, E, W, R = track.root_m, track.mid_m, track.end_m, track.torso_frames
     l1 = float(np.median(np.linalg.norm(E - S, axis=1)))
     l2 = float(np.median(np.linalg.norm(W - E, axis=1)))
     v = W - S
     dist = np.linalg.norm(v, axis=1)
-    d = np.einsum("fji,fj->fi", R, v) / np.maximum(dist, 1e-12)[:, None]
-    phi = measure_swivels(S, E, W, config, frames=R, limb=track.limb_index)
-    p = np.einsum("fji,fj->fi", R, E - S)
-    defined = np.linalg.norm(p - np.sum(p * d, axis=1, keepdims=True) * d, axis=1) >= DEFINED_M
-    if track.limb.startswith("left"):
-        d = d * np.array([-1.0, 1.0, 1.0])
-    return d[defined], (dist / (l1 + l2))[defined], phi[defined]
+    return np.einsum("fji,fj->fi", R, v) / np.maximum(dist, 1e-12)[:, None], dist / (l1 + l2)
+
+
+def _mirrored(track, d: np.ndarray) -> np.ndarray:
+    """Directions of a left limb mirrored onto the right one (the model's convention)."""
+    return d * np.array([-1.0, 1.0, 1.0]) if track.limb.startswith("left") else d
 
 
 def _fit(d: np.ndarray, reach: np.ndarray, phi: np.ndarray, prior_rad: float) -> np.ndarray:
@@ -236,15 +246,8 @@ def _errors_mm(track, swivels: np.ndarray) -> np.ndarray:
 
 def predict_track(model: SwivelModel, track) -> np.ndarray:
     """The model's swivel for every frame of one limb (its own lengths for the reach)."""
-    S, E, W, R = track.root_m, track.mid_m, track.end_m, track.torso_frames
-    l1 = float(np.median(np.linalg.norm(E - S, axis=1)))
-    l2 = float(np.median(np.linalg.norm(W - E, axis=1)))
-    v = W - S
-    dist = np.linalg.norm(v, axis=1)
-    d = np.einsum("fji,fj->fi", R, v) / np.maximum(dist, 1e-12)[:, None]
-    if track.limb.startswith("left"):
-        d = d * np.array([-1.0, 1.0, 1.0])
-    m = monomials(d, dist / (l1 + l2))
+    d, reach = _directions_and_reach(track)
+    m = monomials(_mirrored(track, d), reach)
     cs = m @ (model.arms if track.limb.endswith("arm") else model.legs)
     return np.arctan2(cs[:, 1], cs[:, 0])
 

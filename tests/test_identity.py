@@ -151,14 +151,20 @@ def test_a_blob_seen_by_one_camera_is_put_on_its_ray_and_one_seen_by_none_is_pre
             assert res.status[1] == Status.HELD
 
 
+def still(cache, frames: int, period: int):
+    """A track of the standing subject over `frames` frames."""
+    state = TrackState.initial()
+    for k in range(frames):
+        f, r = fused_of(cache, BLOBS)
+        res, state = update(state, f, r, k * period, 1.75)
+    return state
+
+
 def test_an_impossible_jump_is_refused_until_it_persists():
     rig = arc_rig(4)
     cache = RigCache.of(rig)
-    state = TrackState.initial()
     period = 33_333_333
-    for k in range(5):
-        f, r = fused_of(cache, BLOBS)
-        res, state = update(state, f, r, k * period, 1.75)
+    state = still(cache, 5, period)
     jumped = BLOBS.copy()
     jumped[2] += [1.2, 0.0, 0.0]            # the right hand 1.2 m away in one frame, outside reach
     for k in range(5, 9):
@@ -172,11 +178,8 @@ def test_an_impossible_jump_is_refused_until_it_persists():
 def test_a_refused_point_gives_way_to_the_view_that_still_sees_the_blob():
     rig = arc_rig(4)
     cache = RigCache.of(rig)
-    state = TrackState.initial()
     period = 33_333_333
-    for k in range(5):
-        f, r = fused_of(cache, BLOBS)
-        res, state = update(state, f, r, k * period, 1.75)
+    state = still(cache, 5, period)
     # Three views put the right hand 0.9 m away and agree with each other; camera 0 still sees it.
     elsewhere = BLOBS.copy()
     elsewhere[2] += [0.0, -0.4, -0.8]
