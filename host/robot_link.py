@@ -67,6 +67,7 @@ import logging
 import math
 import os
 import socket
+import stat
 import tempfile
 import threading
 import time
@@ -604,6 +605,46 @@ def default_control_path() -> Path:
     return Path(base) / f"blobcap-robot-{os.getuid()}.sock"
 
 
+def _clear_stale_socket(path: Path) -> None:
+    """Make `path` free to bind, or say why it is not (DeviceError, one line).
+
+    A link killed with SIGKILL (or a crash of the interpreter) runs no clean-up, so its socket file
+    stays behind with nobody listening: connecting is refused, and that file alone would make every
+    later link fail to bind. So: a socket whose connect is refused is removed; one that accepts (or
+    whose backlog is full: a busy listener) belongs to a live link, which we must not displace.
+    Only a connect tells the two apart, not a command: a live link that answers slowly or oddly is
+    still live. Anything that is not a socket is somebody's file and is left alone."""
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise DeviceError(f"robot control socket {path}: cannot inspect it ({exc.strerror}); "
+                          f"give --control PATH") from exc
+    if not stat.S_ISSOCK(mode):
+        raise DeviceError(f"robot control socket {path}: exists and is not a socket; "
+                          f"remove it or give --control PATH")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(0.5)
+    try:
+        probe.connect(str(path))
+    except ConnectionRefusedError:     # nobody listens: left by a link that died without cleaning up
+        path.unlink(missing_ok=True)
+        logger.info("robot control socket %s: removed a stale socket (no link was listening)", path)
+        return
+    except FileNotFoundError:          # removed while we looked: free
+        return
+    except (TimeoutError, BlockingIOError):   # backlog full: a listener is there, only busy
+        pass
+    except OSError as exc:
+        raise DeviceError(f"robot control socket {path}: cannot probe it ({exc.strerror or exc}); "
+                          f"remove it or give --control PATH") from exc
+    finally:
+        probe.close()
+    raise DeviceError(f"robot control socket {path}: another robot link is running; "
+                      f"stop it or give --control PATH")
+
+
 class ControlServer:
     """A Unix stream socket serving one-line commands to a link: ``estop``, ``release``,
     ``state``; each answered by one JSON line (the link's `state()`, or ``{"error": ...}``)."""
@@ -618,14 +659,7 @@ class ControlServer:
         self._stop = threading.Event()
 
     def start(self) -> "ControlServer":
-        if self.path.exists():
-            try:   # a live link already listens there: refuse to take its place
-                send_control("state", self.path, timeout_s=0.5)
-            except (DeviceError, OSError):
-                self.path.unlink(missing_ok=True)   # a stale socket left by a crash
-            else:
-                raise DeviceError(f"robot control socket {self.path}: another robot link is running; "
-                                  f"stop it or give --control PATH")
+        _clear_stale_socket(self.path)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             sock.bind(str(self.path))
