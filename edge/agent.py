@@ -21,7 +21,8 @@ the loop; its figures are in the stats line. When the run ends the agent sends a
 Timestamps, all from the injected clock (CLOCK_MONOTONIC ns in production): ``t_capture_ns`` is
 the frame's, stamped once by the camera; ``t_processed_ns`` when extract_blobs returns;
 ``t_sent_ns`` just before the datagram is handed to the socket (so encoding, ~10 µs, counts as
-sending). Packet ``counter`` increases by one per packet sent or attempted; ``seq`` is the
+sending). Packet ``counter`` is the process's epoch (high 32 bits: `hal.auth.new_epoch`, the
+clock sync's) and, below it, one more per packet sent or attempted; ``seq`` is the
 camera's (it restarts when a camera is reopened, the counter does not). Flags:
 FLAG_FRAMES_LOST when the camera itself lost frames since the previous packet (a gap in its seq,
 V4L2's ``meta["lost"]``, or a reopen); frames the agent dropped are visible to the host as seq
@@ -45,7 +46,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import secrets
 import statistics
 import threading
 from collections.abc import Callable, Mapping
@@ -56,7 +56,7 @@ from edge.background import BackgroundModel
 from edge.blobs import Perception, TrackState, extract_blobs, resize_to, swap_names
 from edge.colour import ColourModel
 from edge.config import EdgeConfig
-from hal import wire
+from hal import auth, wire
 from hal.camera import Camera, Frame
 from hal.clock import Clock
 from hal.errors import ConfigError, EndOfStream, HalError
@@ -399,6 +399,10 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     timings = _Timings()
     interval_ns = round(config.stats_interval_s * 1e9)
     processed = sent = send_errors = corrected = 0
+    # The counter's high half: this process's epoch (hal.wire), so a restarted edge's packets are
+    # newer than its last run's and a replay of those is refused (host.receiver).
+    epoch = getattr(sync, "epoch", None)
+    epoch = auth.new_epoch() if epoch is None else epoch
     host_view: float | None = None
     last_seq, last_capture_ns = 0, 0
     state: TrackState | None = None
@@ -457,7 +461,8 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
             t_processed_ns = clock.now_ns()
             t_sent_ns = clock.now_ns()
             data = wire.encode(wire.BlobPacket(
-                camera_id=camera_id, seq=frame.seq & 0xFFFFFFFF, counter=processed, t_capture_ns=frame.t_capture_ns,
+                camera_id=camera_id, seq=frame.seq & 0xFFFFFFFF, counter=(epoch << 32) | (processed & 0xFFFFFFFF),
+                t_capture_ns=frame.t_capture_ns,
                 t_processed_ns=t_processed_ns, t_sent_ns=t_sent_ns, width=width, height=height, blobs=tuple(blobs),
                 flags=_flags(frame, lost)))
             if sender.send(data):
@@ -478,7 +483,7 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
             logger.warning("camera %s: the capture thread did not stop within %.0f s", url, _JOIN_S)
         reason = _END_REASONS[ended] if completed and capture.error is None else wire.EndReason.FAILED
         end = wire.encode_message(wire.EndOfStream(
-            camera_id=camera_id, epoch=getattr(sync, "epoch", None) or secrets.randbits(32), counter=processed,
+            camera_id=camera_id, epoch=epoch, counter=(epoch << 32) | (processed & 0xFFFFFFFF),
             last_seq=last_seq & 0xFFFFFFFF, frames=processed, t_last_capture_ns=last_capture_ns, reason=reason))
         for _ in range(_END_COPIES):
             sender.send(end)

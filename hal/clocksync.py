@@ -34,12 +34,11 @@ from __future__ import annotations
 
 import logging
 import math
-import secrets
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from hal import wire
+from hal import auth, wire
 from hal.clock import Anchor, Clock, ClockModel, IDENTITY, SyncState, SystemClock, domain_id
 from hal.errors import WireError
 
@@ -229,7 +228,8 @@ class SyncClient:
     """The edge's clock-sync thread and its `hal.clock.Timeline` (module docstring).
 
     link: a two-way sender (`send(bytes)`, `recv(timeout_s) -> (bytes, t_ns) | None`, stamping
-    arrivals with `clock`). camera_id: this edge's. epoch: random per process unless given.
+    arrivals with `clock`). camera_id: this edge's. epoch: this edge start's (`hal.auth.new_epoch`)
+    unless given; the agent's packet counters carry the same.
     """
 
     shared = True
@@ -240,7 +240,7 @@ class SyncClient:
         self.camera_id = int(camera_id)
         self.clock = clock or SystemClock()
         self.config = config or SyncConfig()
-        self.epoch = secrets.randbits(32) if epoch is None else int(epoch) & 0xFFFFFFFF
+        self.epoch = auth.new_epoch() if epoch is None else int(epoch) & 0xFFFFFFFF
         self.estimator = OffsetEstimator(self.config.estimator)
         self._lock = threading.Condition()
         self._model: ClockModel = IDENTITY

@@ -36,10 +36,14 @@ import select
 import socket
 import threading
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from hal.clock import Clock, SystemClock
 from hal.errors import BadURL, ConfigError, DeviceError
 from hal.url import Opt, Scheme, parse
+
+if TYPE_CHECKING:
+    from hal.auth import RigKey
 
 UDP_SEND = Scheme("udp", "HOST:PORT", {}, target_required=True, summary="send datagrams to HOST:PORT")
 UDP_RECV = Scheme("udp", "HOST:PORT", {"rcvbuf": Opt(int, 4 << 20, "socket receive buffer, bytes", min=4096)},
@@ -384,3 +388,41 @@ def open_receiver(url: str, clock: Clock | None = None) -> DatagramReceiver:
         return MemReceiver(url, _mem_queue(parsed.target, parsed["depth"]), clock)
     host, port = _host_port(url, parsed.target)
     return UdpReceiver(url, host, port, parsed["rcvbuf"], clock)
+
+
+class SignedSender:
+    """An edge's sender with the rig key (`hal.auth`): every datagram it sends is signed
+    (`hal.wire.sign`), and a reply that the key does not vouch for is dropped and counted in
+    `auth_failed` (by cause) instead of being returned: nobody but the host can answer the
+    edge's clock sync or correct its labels. Everything else is the wrapped sender's."""
+
+    def __init__(self, inner: DatagramSender, key: "RigKey") -> None:
+        from hal import wire
+
+        self._inner, self._key, self._wire = inner, key, wire
+        self.auth_failed: dict[str, int] = {}
+
+    def send(self, data: bytes) -> bool:
+        return self._inner.send(self._wire.sign(data, self._key))
+
+    def recv(self, timeout_s: float) -> tuple[bytes, int] | None:
+        # One datagram per call, as the wrapped recv: a refused one makes this call return None
+        # (the caller's loop calls again), so a flood of forgeries cannot hold it here.
+        got = self._inner.recv(timeout_s)
+        if got is None:
+            return None
+        try:
+            self._wire.verify(got[0], self._key)
+        except self._wire.AuthError as exc:
+            self.auth_failed[exc.cause] = self.auth_failed.get(exc.cause, 0) + 1
+            return None
+        return got
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+    def __enter__(self) -> "SignedSender":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._inner.close()

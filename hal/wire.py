@@ -21,8 +21,8 @@ records, a CRC-32 and an optional authentication tag::
      40     8  t_sent_ns       handed to the socket, same clock
      48     2  image width px  the calibrated image size the centroids refer to
      50     2  image height px
-     52     1  auth tag length in bytes (0: none; 16 reserved for truncated HMAC-SHA256)
-     53     1  key id (0 when unauthenticated)
+     52     1  auth tag length in bytes (0: none; 16: signed with the rig key, `sign`)
+     53     1  key id (0 when unauthenticated; else the rig key's id, `hal.auth.RigKey.key_id`)
      54     2  reserved, 0
      56  32·n  blobs, each:
                +0  1  blob id (index in BLOB_NAMES: head, left_hand, right_hand,
@@ -37,16 +37,22 @@ records, a CRC-32 and an optional authentication tag::
               +24  4  sxy px², float32  in calibrated pixels
               +28  4  syy px², float32
     56+32n  4  CRC-32 (zlib) of every byte before it
-    60+32n  t  authentication tag (t = auth tag length) over every byte before it
+    60+32n  t  authentication tag (t = auth tag length) over every byte before it: keyed
+               BLAKE2s truncated to 16 bytes (`hal.auth`)
 
 With six blobs a packet is 252 bytes (268 with a 16-byte tag), far below the 1200-byte cap that
 keeps datagrams clear of IP fragmentation. Decoding checks length, magic, version, type, counts,
 CRC, ids, statuses and that every float is finite, and raises `WireError` saying which; it never
 returns a half-parsed packet.
 
-Besides the blob packet, three small messages share the magic, version, type, flags and camera
+Counter (authenticated rigs and every edge since the rig key): the high 32 bits are the edge
+process's epoch (`hal.auth.epoch_from_wall`, 10 ms ticks of the wall clock at its start), the low
+32 count its packets from 0; so a restarted edge's counters are newer than any of its last run.
+
+Besides the blob packet, four small messages share the magic, version, type, flags and camera
 id at the same offsets, so one datagram socket carries all of them (`peek_type`,
-`decode_message`). Clock sync is NTP's four timestamps (hal.md §3.2): the edge sends a request
+`decode_message`). Their bytes 10 and 11 are the auth tag length and key id (as the blob
+packet's 52 and 53), and a signed one ends with the tag after its CRC, like the blob packet. Clock sync is NTP's four timestamps (hal.md §3.2): the edge sends a request
 stamped t0 on its clock, the host stamps its arrival t1 and its reply's departure t2 on the
 host clock, the edge stamps the reply's arrival t3. Each request also carries the edge's current
 model of the two clocks (`hal.clocksync.ClockModel`), which is what the host converts capture
@@ -54,7 +60,7 @@ times with, and, for replayed takes, a request to place the take on the host's s
 
     SYNC REQUEST (type 2, edge -> host), 88 bytes
       0  10  magic, version, type, flags (0), camera id: as above
-     10   2  reserved, 0
+     10   2  auth tag length, key id
      12   4  epoch: random per edge process start (a restart is a new epoch)
      16   4  exchange number, counting from 0 in each epoch
      20   4  reserved, 0
@@ -73,7 +79,7 @@ times with, and, for replayed takes, a request to place the take on the host's s
 
     SYNC REPLY (type 3, host -> edge), 84 bytes
       0  10  magic, version, type, flags (0), camera id (the request's)
-     10   2  reserved, 0
+     10   2  auth tag length, key id
      12   4  epoch, echoed
      16   4  exchange number, echoed
      20   8  host clock id, uint64: names the host's CLOCK_MONOTONIC (its boot and time
@@ -91,7 +97,7 @@ times with, and, for replayed takes, a request to place the take on the host's s
 
     END OF STREAM (type 4, edge -> host), 48 bytes: this camera sends no more frames
       0  10  magic, version, type, flags (0), camera id
-     10   2  reserved, 0
+     10   2  auth tag length, key id
      12   4  epoch
      16   8  counter: the blob packets this edge sent (the next packet's counter)
      24   4  the last frame's seq
@@ -104,7 +110,7 @@ times with, and, for replayed takes, a request to place the take on the host's s
 
     CORRECTION (type 5, host -> edge), 44 bytes: what the host, from every view, knows better
       0  10  magic, version, type, flags (0), camera id
-     10   2  reserved, 0
+     10   2  auth tag length, key id
      12   4  epoch: the edge process it is for (its sync epoch); another epoch ignores it
      16   4  sequence: the host's correction number for this camera (newer wins)
      20   1  what: bit 0 swap the hands' names, bit 1 swap the feet's, bit 2 view_deg is valid
@@ -124,6 +130,7 @@ import zlib
 from dataclasses import dataclass, field
 
 from hal.clock import ClockModel
+from hal.auth import TAG_SIZE, RigKey
 from hal.errors import WireError
 
 BLOB_NAMES: tuple[str, ...] = ("head", "left_hand", "right_hand", "left_foot", "right_foot", "torso")
@@ -268,10 +275,10 @@ def decode(data: bytes) -> BlobPacket:
 
 # -- clock sync and end of stream ---------------------------------------------------------------------
 
-_SYNC_REQUEST = struct.Struct("<4sBBHHHIIIqqqdIIHBBQq")
-_SYNC_REPLY = struct.Struct("<4sBBHHHIIQqqqQqqBBH")
-_END = struct.Struct("<4sBBHHHIQIIqBBH")
-_CORRECTION = struct.Struct("<4sBBHHHIIBBHqfI")
+_SYNC_REQUEST = struct.Struct("<4sBBHHBBIIIqqqdIIHBBQq")
+_SYNC_REPLY = struct.Struct("<4sBBHHBBIIQqqqQqqBBH")
+_END = struct.Struct("<4sBBHHBBIQIIqBBH")
+_CORRECTION = struct.Struct("<4sBBHHBBIIBBHqfI")
 SYNC_REQUEST_SIZE = _SYNC_REQUEST.size + _CRC.size
 CORRECTION_SIZE = _CORRECTION.size + _CRC.size
 SYNC_REPLY_SIZE = _SYNC_REPLY.size + _CRC.size
@@ -379,23 +386,23 @@ def encode_message(message: Message) -> bytes:
         if isinstance(message, SyncRequest):
             m = message.model
             return _seal(_SYNC_REQUEST.pack(
-                MAGIC, VERSION, MSG_SYNC_REQUEST, 0, message.camera_id, 0, message.epoch, message.exchange, 0,
+                MAGIC, VERSION, MSG_SYNC_REQUEST, 0, message.camera_id, 0, 0, message.epoch, message.exchange, 0,
                 message.t0_ns, m.offset_ns, m.t_ref_ns, m.drift, _u32_ns(m.uncertainty_ns), _u32_ns(m.rtt_ns),
                 min(m.samples, 0xFFFF), int(m.state), 0, message.timeline_domain, message.timeline_first_ns))
         if isinstance(message, SyncReply):
             return _seal(_SYNC_REPLY.pack(
-                MAGIC, VERSION, MSG_SYNC_REPLY, 0, message.camera_id, 0, message.epoch, message.exchange,
+                MAGIC, VERSION, MSG_SYNC_REPLY, 0, message.camera_id, 0, 0, message.epoch, message.exchange,
                 message.host_clock_id, message.t0_ns, message.t1_ns, message.t2_ns, message.timeline_domain,
                 message.anchor_rec_ns, message.anchor_host_ns, int(message.timeline), 0, 0))
         if isinstance(message, Correction):
             what = (SWAP_HANDS if message.swap_hands else 0) | (SWAP_FEET if message.swap_feet else 0) | (
                 VIEW_VALID if message.view_deg is not None else 0)
             return _seal(_CORRECTION.pack(
-                MAGIC, VERSION, MSG_CORRECTION, 0, message.camera_id, 0, message.epoch, message.sequence, what, 0, 0,
+                MAGIC, VERSION, MSG_CORRECTION, 0, message.camera_id, 0, 0, message.epoch, message.sequence, what, 0, 0,
                 message.t_capture_ns, 0.0 if message.view_deg is None else float(message.view_deg), 0))
         if isinstance(message, EndOfStream):
             return _seal(_END.pack(
-                MAGIC, VERSION, MSG_END_OF_STREAM, 0, message.camera_id, 0, message.epoch, message.counter,
+                MAGIC, VERSION, MSG_END_OF_STREAM, 0, message.camera_id, 0, 0, message.epoch, message.counter,
                 message.last_seq & 0xFFFFFFFF, message.frames & 0xFFFFFFFF, message.t_last_capture_ns,
                 int(message.reason), 0, 0))
     except struct.error as exc:
@@ -414,7 +421,10 @@ def peek_type(data: bytes) -> int | None:
 
 def _checked(data: bytes, struct_: struct.Struct, what: str) -> tuple:
     size = len(data)
-    expected = struct_.size + _CRC.size
+    tag_len = data[_TAG_LEN_AT] if size > _TAG_LEN_AT else 0
+    if tag_len > MAX_AUTH_TAG:
+        raise WireError(f"{what}: header claims a {tag_len}-byte tag, more than fit")
+    expected = struct_.size + _CRC.size + tag_len
     if size != expected:
         kind = "truncated" if size < expected else "oversized"
         raise WireError(f"{what}: {kind}, {size} bytes where it has {expected}")
@@ -423,6 +433,74 @@ def _checked(data: bytes, struct_: struct.Struct, what: str) -> tuple:
     if zlib.crc32(memoryview(data)[:struct_.size]) != crc:
         raise WireError(f"{what} from camera {fields[4]}: bad checksum")
     return fields
+
+
+# -- authentication (hal.auth: the key; here: where its tag and id sit) -----------------------------
+
+class AuthError(WireError):
+    """A datagram the rig key does not vouch for. cause: "unsigned" (no tag), "wrong key" (another
+    key's id), "bad tag" (forged or damaged), "malformed" (not even a message to check)."""
+
+    def __init__(self, message: str, cause: str) -> None:
+        super().__init__(message)
+        self.cause = cause
+
+
+AUTH_CAUSES = ("unsigned", "wrong key", "bad tag", "malformed")
+_TAG_LEN_AT = 10                 # every message but the blob packet: tag length, key id at 10, 11
+_BLOB_TAG_LEN_AT = 52            # the blob packet: at 52, 53 (its bytes 10..11 are the blob count)
+_MIN_MESSAGE = min(CORRECTION_SIZE, END_OF_STREAM_SIZE, SYNC_REPLY_SIZE, SYNC_REQUEST_SIZE, HEADER_SIZE + _CRC.size)
+
+
+def _auth_at(data: bytes | bytearray) -> int:
+    kind = data[5]
+    if kind == MSG_BLOBS:
+        return _BLOB_TAG_LEN_AT
+    if kind in MESSAGE_TYPES:
+        return _TAG_LEN_AT
+    raise WireError(f"blobcap message: unknown message type {kind}")
+
+
+def sign(data: bytes, key: RigKey) -> bytes:
+    """An unsigned datagram (`encode`, `encode_message`) -> the same message signed with `key`:
+    its header says a TAG_SIZE-byte tag and the key's id, its CRC is recomputed over that, and
+    the tag over every byte before it is appended. Raises WireError for what is not an unsigned
+    blobcap message."""
+    if len(data) < _MIN_MESSAGE or data[:4] != MAGIC or data[4] != VERSION:
+        raise WireError("sign: not a blobcap message")
+    at = _auth_at(data)
+    if data[at]:
+        raise WireError("sign: the message is already signed")
+    buf = bytearray(data)
+    buf[at], buf[at + 1] = TAG_SIZE, key.key_id
+    crc_at = len(buf) - _CRC.size
+    _CRC.pack_into(buf, crc_at, zlib.crc32(memoryview(buf)[:crc_at]))
+    if len(buf) + TAG_SIZE > MAX_DATAGRAM:
+        raise WireError(f"sign: a signed message would exceed {MAX_DATAGRAM} bytes")
+    return bytes(buf) + key.tag(buf)
+
+
+def verify(data: bytes, key: RigKey) -> None:
+    """Raise AuthError unless `data` is a message signed with `key` (its cheapest checks first:
+    size, magic, the header's tag length and key id, then the tag). The message itself (CRC,
+    fields) is checked by `decode_message` afterwards."""
+    size = len(data)
+    if size < _MIN_MESSAGE or size > MAX_DATAGRAM or data[:4] != MAGIC or data[4] != VERSION:
+        raise AuthError("not a blobcap message of this version", "malformed")
+    try:
+        at = _auth_at(data)
+    except WireError as exc:
+        raise AuthError(str(exc), "malformed") from None
+    tag_len, key_id = data[at], data[at + 1]
+    if tag_len == 0:
+        raise AuthError("unsigned: this host requires the rig key (give the edge --key FILE)", "unsigned")
+    if size < _MIN_MESSAGE + TAG_SIZE:
+        raise AuthError(f"{size} bytes: too short for a signed message", "malformed")
+    if key_id != key.key_id or tag_len != TAG_SIZE:
+        raise AuthError(f"signed with key id {key_id}, this host has key id {key.key_id}: another rig's key "
+                        f"(copy this rig's key file to the edge)", "wrong key")
+    if not key.check(memoryview(data)[:size - TAG_SIZE], data[size - TAG_SIZE:]):
+        raise AuthError("bad tag: forged, or damaged in transit", "bad tag")
 
 
 def decode_message(data: bytes) -> Message:
@@ -440,7 +518,7 @@ def decode_message(data: bytes) -> Message:
     if kind == MSG_BLOBS:
         return decode(data)
     if kind == MSG_SYNC_REQUEST:
-        (_m, _v, _t, _f, cam, _r, epoch, exchange, _r2, t0, offset, t_ref, drift, unc, rtt, samples, state, _r3,
+        (_m, _v, _t, _f, cam, _tl, _kid, epoch, exchange, _r2, t0, offset, t_ref, drift, unc, rtt, samples, state, _r3,
          domain, first) = _checked(data, _SYNC_REQUEST, "sync request")
         if state > 2 or not math.isfinite(drift) or abs(drift) > 0.01:
             raise WireError(f"sync request from camera {cam}: bad clock model (state {state}, drift {drift!r})")
@@ -448,19 +526,19 @@ def decode_message(data: bytes) -> Message:
                            else unc, rtt_ns=-1 if rtt == UNKNOWN_NS else rtt, samples=samples, state=state)
         return SyncRequest(cam, epoch, exchange, t0, model, domain, first)
     if kind == MSG_SYNC_REPLY:
-        (_m, _v, _t, _f, cam, _r, epoch, exchange, clock_id, t0, t1, t2, domain, a_rec, a_host, state, _r2,
+        (_m, _v, _t, _f, cam, _tl, _kid, epoch, exchange, clock_id, t0, t1, t2, domain, a_rec, a_host, state, _r2,
          _r3) = _checked(data, _SYNC_REPLY, "sync reply")
         if state > TimelineState.SET:
             raise WireError(f"sync reply for camera {cam}: bad timeline state {state}")
         return SyncReply(cam, epoch, exchange, clock_id, t0, t1, t2, domain, a_rec, a_host, TimelineState(state))
     if kind == MSG_END_OF_STREAM:
-        (_m, _v, _t, _f, cam, _r, epoch, counter, last_seq, frames, t_last, reason, _r2,
+        (_m, _v, _t, _f, cam, _tl, _kid, epoch, counter, last_seq, frames, t_last, reason, _r2,
          _r3) = _checked(data, _END, "end of stream")
         if reason not in EndReason._value2member_map_:
             raise WireError(f"end of stream from camera {cam}: bad reason {reason}")
         return EndOfStream(cam, epoch, counter, last_seq, frames, t_last, EndReason(reason))
     if kind == MSG_CORRECTION:
-        (_m, _v, _t, _f, cam, _r, epoch, sequence, what, _r2, _r3, t_cap, view, _r4) = _checked(
+        (_m, _v, _t, _f, cam, _tl, _kid, epoch, sequence, what, _r2, _r3, t_cap, view, _r4) = _checked(
             data, _CORRECTION, "correction")
         if what & ~(SWAP_HANDS | SWAP_FEET | VIEW_VALID):
             raise WireError(f"correction for camera {cam}: unknown bits in {what:#x}")

@@ -70,12 +70,21 @@ A camera that asks later, while the timeline still plays, joins it; once every c
 played it has ended or died, the next request starts a new one.
 
 Link statistics per camera come from the packet ``counter``, strictly increasing per sender (the
-frame ``seq`` restarts when an edge reopens its camera): a forward gap counts as lost, a counter
-below the highest seen and not seen before is reordered (and no longer lost), one seen before is a
-duplicate (dropped). A counter going back with a newer capture time is the sender restarting
-(``restarts``; the counter window starts again). Packets from camera ids not in the rig are counted
-per id and dropped; datagrams that do not decode are counted per camera when their source address
-has sent that camera's packets before, else per source address.
+frame ``seq`` restarts when an edge reopens its camera). Its high 32 bits are the edge process's
+epoch (`hal.auth.new_epoch`): a newer epoch is the edge restarting (``restarts``; the window starts
+again), an older one a replay of an earlier run (``stale_epoch``, dropped). Within an epoch the
+counter runs through a window of the last 1024 (RFC 6479's replay window): a forward gap counts as
+lost (a gap of more than `MAX_GAP` is a counter jump, not loss: ``counter_jumps``), a counter below
+the highest seen and not seen before is reordered (and no longer lost), one seen before, or older
+than the window, is a duplicate (dropped). (Epoch 0, senders before the rig key: a counter going
+back with a newer capture time is the sender restarting.) Only packets that are authentic (with a
+rig key), from a rig camera and timely (not ``bad_time``) touch a camera's counters, loss, restart
+detection or liveness, so a forged, replayed or mistimed packet cannot move them. Packets from camera
+ids not in the rig are counted per id and dropped; datagrams that do not decode are counted per
+camera when their source address has sent that camera's packets before, else per source address;
+datagrams the rig key refuses (`Receiver` with `key`) are counted per source and cause
+(``auth_failed``) before anything else looks at them. Warnings about any of these are rate-limited:
+one line per camera (or source) per cause every `WARN_EVERY_NS`, saying how many were not logged.
 """
 
 from __future__ import annotations
@@ -90,7 +99,7 @@ from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any, Protocol
 
-from hal import wire
+from hal import auth, wire
 from hal.clock import IDENTITY, Anchor, Clock, ClockModel, SystemClock, clock_id
 from hal.link import open_receiver
 from hal.wire import FLAG_DAMAGED_FRAME, FLAG_FRAMES_LOST, BlobPacket, decode_message
@@ -105,6 +114,34 @@ REASONS = ("complete", "overtaken", "deadline", "flushed", "overflow")
 _RATE_WINDOW_NS = 1_000_000_000   # packets/s over the last second
 _MAX_KEYS = 64                    # distinct unknown ids / bad sources remembered (the rest pooled)
 _OTHER = "other"
+MAX_GAP = 1 << 16                 # a larger forward jump of the counter is not loss (36 min at 30 fps)
+WARN_EVERY_NS = 5_000_000_000     # one warning line per camera/source per cause this often
+
+
+class _Warnings:
+    """Rate-limited logging: one line per key every `every_ns`, the next line saying how many
+    were held back. Time is the caller's (arrival stamps), so replays log alike."""
+
+    def __init__(self, every_ns: int = WARN_EVERY_NS) -> None:
+        self.every_ns = every_ns
+        self._last: dict[Any, int] = {}
+        self._held: dict[Any, int] = {}
+
+    def __call__(self, key: Any, now_ns: int, level: int, message: str, *args: Any) -> None:
+        last = self._last.get(key)
+        if last is not None and now_ns - last < self.every_ns:
+            self._held[key] = self._held.get(key, 0) + 1
+            return
+        if len(self._last) >= 4 * _MAX_KEYS and key not in self._last:
+            key = _OTHER   # a flood of new keys must not grow this without bound
+            if self._last.get(key) is not None and now_ns - self._last[key] < self.every_ns:
+                self._held[key] = self._held.get(key, 0) + 1
+                return
+        held = self._held.pop(key, 0)
+        self._last[key] = now_ns
+        if held:
+            message += f" ({held} more like it not logged)"
+        logger.log(level, message, *args)
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,7 +203,9 @@ class CameraStats:
     (host clock) over recent packets. silent_s: since the last packet (None: never heard).
     offset_ns: the clock offset now (host − edge). clock: the edge's clock model (state 0: none
     reported; then this camera's capture times are taken as host times). sync_requests: clock-sync
-    requests answered. ended: the edge said its stream ended.
+    requests answered. ended: the edge said its stream ended. stale_epoch: authentic packets of
+    an earlier edge start (a replay), dropped. counter_jumps: forward counter gaps beyond MAX_GAP
+    (not counted as loss).
     """
 
     camera_id: int
@@ -194,6 +233,8 @@ class CameraStats:
     clock: ClockModel = IDENTITY
     sync_requests: int = 0
     ended: bool = False
+    stale_epoch: int = 0
+    counter_jumps: int = 0
 
     @property
     def clock_synced(self) -> bool:
@@ -215,6 +256,8 @@ class ReceiverStats:
     malformed_by_source: Mapping[str, int]
     datagrams: int = 0
     handoff_dropped: int = 0
+    auth_failed: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
+    auth_failed_by_source: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
 
     def camera(self, camera_id: int) -> CameraStats:
         for c in self.cameras:
@@ -241,6 +284,8 @@ class ReceiverStats:
                  f"{self.mean_cameras_per_group:.1f} views)"]
         for name, value in (("late", late), ("duplicates", dup), ("malformed", self.malformed),
                             ("unknown camera", sum(self.unknown_cameras.values())),
+                            ("auth failed", sum(self.auth_failed.values())),
+                            ("stale epoch", sum(c.stale_epoch for c in self.cameras)),
                             ("hand-off dropped", self.handoff_dropped)):
             if value:
                 parts.append(f"{name} {value}")
@@ -275,6 +320,8 @@ class _Camera:
         self.alive = True
         self.last_seen_ns: int | None = None
         self.last_counter: int | None = None
+        self.epoch: int | None = None          # the high half of the counter (the edge start)
+        self.sync_exchange: int | None = None  # the newest sync exchange taken in sync_epoch
         self.last_seq: int | None = None
         self.newest_capture_ns: int | None = None     # edge clock
         self.seen: set[int] = set()
@@ -283,10 +330,9 @@ class _Camera:
         self.arrivals: collections.deque[int] = collections.deque(maxlen=1024)
         self.latencies: collections.deque[int] = collections.deque(maxlen=64)
         self.latency_ns: int | None = None   # median of the last few: when its next frame is due
-        self.warned_time = False
         self.counts = dict.fromkeys(("received", "lost", "reordered", "duplicates", "late", "superseded",
                                      "bad_time", "malformed", "restarts", "deaths", "edge_lost_frames",
-                                     "damaged_frames"), 0)
+                                     "damaged_frames", "stale_epoch", "counter_jumps"), 0)
 
     def remember(self, counter: int) -> None:
         self.seen.add(counter)
@@ -294,19 +340,42 @@ class _Camera:
         if len(self.seen_order) > self.window:
             self.seen.discard(self.seen_order.popleft())
 
-    def sequence(self, packet: BlobPacket) -> bool:
-        """Account for the packet's counter; False for a duplicate (to be dropped)."""
+    def sequence(self, packet: BlobPacket, warn: "_Warnings", now_ns: int) -> bool:
+        """Account for the packet's counter; False for a duplicate, a replay or an earlier edge
+        start's packet (to be dropped). Called only for authentic, timely packets."""
         c, n = packet.counter, self.counts
+        epoch = c >> 32
+        if self.epoch is not None and epoch != self.epoch:
+            if self.epoch and not (epoch and auth.epoch_newer(epoch, self.epoch)):
+                n["stale_epoch"] += 1
+                warn((self.id, "stale epoch"), now_ns, logging.WARNING,
+                     "camera %d: packets of an earlier edge start (epoch %08x, now %08x): a replay, dropped; "
+                     "if that edge's wall clock was set back, restart it once more", self.id, epoch, self.epoch)
+                return False
+            n["restarts"] += 1
+            warn((self.id, "restart"), now_ns, logging.INFO, "camera %d: a new edge start (epoch %08x after %08x)",
+                 self.id, epoch, self.epoch)
+            self.seen.clear()
+            self.seen_order.clear()
+            self.last_counter = None
+        self.epoch = epoch
         if self.last_counter is None or c > self.last_counter:
             if self.last_counter is not None:
-                n["lost"] += c - self.last_counter - 1
+                gap = c - self.last_counter - 1
+                if gap > MAX_GAP:
+                    n["counter_jumps"] += 1
+                    warn((self.id, "jump"), now_ns, logging.WARNING, "camera %d: its packet counter jumped by "
+                         "%d: not counted as loss", self.id, gap)
+                else:
+                    n["lost"] += gap
             self.last_counter = c
-        elif self.newest_capture_ns is not None and packet.t_capture_ns > self.newest_capture_ns:
-            # The counter went back but the frame is newer than any seen: the sender restarted
-            # from 0. (Checked before duplicates: a duplicate repeats an old capture time.)
+        elif not epoch and self.newest_capture_ns is not None and packet.t_capture_ns > self.newest_capture_ns:
+            # An epoch-0 sender (before the rig key) restarted from 0: the counter went back but the
+            # frame is newer than any seen. (Checked before duplicates: a duplicate repeats an old
+            # capture time.)
             n["restarts"] += 1
-            logger.info("camera %d: packet counter restarted (%d after %d): the edge restarted", self.id, c,
-                        self.last_counter)
+            warn((self.id, "restart"), now_ns, logging.INFO, "camera %d: packet counter restarted (%d after %d): "
+                 "the edge restarted", self.id, c, self.last_counter)
             self.seen.clear()
             self.seen_order.clear()
             self.last_counter = c
@@ -403,6 +472,9 @@ class Assembler:
         self._bad_sources: dict[str, int] = {}
         self._source_camera: dict[str, int] = {}
         self._malformed = 0
+        self._auth_failed: dict[str, int] = {}
+        self._auth_sources: dict[str, int] = {}
+        self._warn = _Warnings()
         self.timelines = Timelines(self, timeline_gather_ns, timeline_lead_ns)
 
     # -- configuration hooks --------------------------------------------------------------------
@@ -423,12 +495,17 @@ class Assembler:
 
     # -- clock sync and end of stream -------------------------------------------------------------
 
-    def sync_request(self, request: wire.SyncRequest, t_received_ns: int) -> tuple[wire.TimelineState, Anchor | None]:
+    def sync_request(self, request: wire.SyncRequest,
+                     t_received_ns: int) -> tuple[wire.TimelineState, Anchor | None] | None:
         """Take an edge's sync request (its clock model, its timeline question) -> the timeline's
         state and anchor for the reply. Requests from ids not in the rig still get their answer
-        (a recorder syncing to this host is not one of its cameras) but change nothing here."""
+        (a recorder syncing to this host is not one of its cameras) but change nothing here.
+        None (no answer, nothing changed): a replayed request, of an earlier edge start or an
+        exchange already taken, which would put an old clock model back."""
         self._advance(t_received_ns)
         cam = self._cams.get(request.camera_id)
+        if cam is not None and not self._fresh_sync(cam, request):
+            return None
         if cam is not None:
             cam.sync_requests += 1
             now = self._now_ns
@@ -438,15 +515,26 @@ class Assembler:
             if not cam.alive and cam.last_seen_ns is None and not cam.ended:
                 cam.alive = True
                 logger.info("camera %d: its edge is up (clock sync); waiting for its frames", cam.id)
+            if cam.sync_epoch is not None and cam.sync_epoch != request.epoch:
+                logger.info("camera %d: a new edge process (sync epoch %08x)", cam.id, request.epoch)
+            cam.sync_epoch = request.epoch
             if request.model.synced:
-                if cam.sync_epoch is not None and cam.sync_epoch != request.epoch:
-                    logger.info("camera %d: a new edge process (sync epoch %08x)", cam.id, request.epoch)
-                cam.sync_epoch = request.epoch
                 cam.clock = request.model
         if not request.timeline_domain:
             return wire.TimelineState.NONE, None
         return self.timelines.request(request.timeline_domain, request.camera_id, request.epoch,
                                       request.timeline_first_ns, self._now_ns)
+
+    def _fresh_sync(self, cam: _Camera, request: wire.SyncRequest) -> bool:
+        e, last = request.epoch, cam.sync_epoch
+        if last is not None and e != last and last and e and not auth.epoch_newer(e, last):
+            cam.counts["stale_epoch"] += 1
+            return False
+        if last is not None and e == last and cam.sync_exchange is not None and request.exchange <= cam.sync_exchange:
+            cam.counts["duplicates"] += 1
+            return False
+        cam.sync_exchange = request.exchange
+        return True
 
     def end_of_stream(self, message: wire.EndOfStream, t_received_ns: int) -> list[Group]:
         """An edge's end of stream: its camera is not waited for from now -> groups now ready."""
@@ -487,30 +575,29 @@ class Assembler:
         cam = self._cams.get(packet.camera_id)
         if cam is None:
             key = packet.camera_id if (packet.camera_id in self._unknown or len(self._unknown) < _MAX_KEYS) else -1
-            if key not in self._unknown:
-                logger.warning("packets from camera id %d, which is not in the rig (%s): dropped", packet.camera_id,
-                               ", ".join(map(str, self.camera_ids)))
+            self._warn(("unknown", key), now, logging.WARNING, "packets from camera id %d, which is not in the rig "
+                       "(%s): dropped", packet.camera_id, ", ".join(map(str, self.camera_ids)))
             self._unknown[key] = self._unknown.get(key, 0) + 1
+            return out
+        n = cam.counts
+        t_cap = cam.clock.to_host(packet.t_capture_ns)
+        if self.max_clock_error_ns is not None and abs(now - t_cap) > self.max_clock_error_ns:
+            # Dropped before its counter is looked at: a mistimed packet is no sign of life (a
+            # camera whose frames can never join a group must not be waited for, so it goes dead
+            # after dead_after_ns like a silent one) and must not move the loss figures.
+            n["bad_time"] += 1
+            self._warn((cam.id, "bad time"), now, logging.WARNING, "camera %d: %s; its packets are dropped",
+                       cam.id, _bad_time_cause(cam, t_cap, now))
+            return out
+        if not cam.sequence(packet, self._warn, now):
             return out
         if source is not None and len(self._source_camera) < _MAX_KEYS:
             self._source_camera[source] = cam.id
-        if not cam.sequence(packet):
-            return out
-        n = cam.counts
         n["received"] += 1
         n["edge_lost_frames"] += bool(packet.flags & FLAG_FRAMES_LOST)
         n["damaged_frames"] += bool(packet.flags & FLAG_DAMAGED_FRAME)
         cam.last_seq = packet.seq
         cam.arrivals.append(now)
-        t_cap = cam.clock.to_host(packet.t_capture_ns)
-        if self.max_clock_error_ns is not None and abs(now - t_cap) > self.max_clock_error_ns:
-            # Not a sign of life for grouping: a camera whose frames can never join a group must
-            # not be waited for, so it goes dead after dead_after_ns like a silent one.
-            n["bad_time"] += 1
-            if not cam.warned_time:
-                cam.warned_time = True
-                logger.warning("camera %d: %s; its packets are dropped", cam.id, _bad_time_cause(cam, t_cap, now))
-            return out
         if cam.ended:
             cam.ended = False
             logger.info("camera %d: packets again after its end of stream (a restarted edge)", cam.id)
@@ -591,6 +678,15 @@ class Assembler:
             return
         key = source if (source in self._bad_sources or len(self._bad_sources) < _MAX_KEYS) else _OTHER
         self._bad_sources[key] = self._bad_sources.get(key, 0) + 1
+
+    def note_auth_failed(self, source: str, cause: str, t_received_ns: int) -> None:
+        """Count a datagram the rig key refused, per cause and per source address. Touches no
+        camera: a forgery under a camera's id must not move that camera's figures."""
+        self._auth_failed[cause] = self._auth_failed.get(cause, 0) + 1
+        key = source if (source in self._auth_sources or len(self._auth_sources) < _MAX_KEYS) else _OTHER
+        self._auth_sources[key] = self._auth_sources.get(key, 0) + 1
+        self._warn(("auth", key, cause), t_received_ns, logging.WARNING,
+                   "datagram from %s refused by the rig key (%s)", source, cause)
 
     # -- time -----------------------------------------------------------------------------------
 
@@ -720,12 +816,15 @@ class Assembler:
                 latency_ms=lat, last_seen_ns=c.last_seen_ns,
                 silent_s=None if c.last_seen_ns is None else (now - c.last_seen_ns) / 1e9,
                 last_seq=c.last_seq, last_counter=c.last_counter, offset_ns=c.offset_ns, clock=c.clock,
-                sync_requests=c.sync_requests, ended=c.ended))
+                sync_requests=c.sync_requests, ended=c.ended, stale_epoch=n["stale_epoch"],
+                counter_jumps=n["counter_jumps"]))
         return ReceiverStats(t_ns=now, cameras=tuple(cams), groups=self._emitted,
                              groups_by_reason=MappingProxyType(dict(self._reasons)),
                              mean_cameras_per_group=self._views / self._emitted if self._emitted else 0.0,
                              open_groups=len(self._open), unknown_cameras=MappingProxyType(dict(self._unknown)),
-                             malformed=self._malformed, malformed_by_source=MappingProxyType(dict(self._bad_sources)))
+                             malformed=self._malformed, malformed_by_source=MappingProxyType(dict(self._bad_sources)),
+                             auth_failed=MappingProxyType(dict(self._auth_failed)),
+                             auth_failed_by_source=MappingProxyType(dict(self._auth_sources)))
 
 
 def _bad_time_cause(cam: _Camera, t_cap: int, now: int) -> str:
@@ -873,14 +972,18 @@ class Receiver:
     link: a `hal.link` receiver (its clock stamps arrivals and should be `clock`). camera_ids: the
     rig's camera ids (indices 0..C-1). Use `next_groups` from one loop, or `start()` a thread and
     `get()` from another; not both. tap: an optional `ReceiverTap` (settable later, before the
-    first call), e.g. a recorder.
+    first call), e.g. a recorder. key: the rig key (`hal.auth`): every datagram must be signed with
+    it, what is not is counted (``auth_failed``) and dropped before it is decoded, and every
+    answer (clock sync, corrections) is signed; None: nothing is checked or signed (a replay of a
+    recording, whose datagrams were checked when they were recorded; a loopback-only host).
     """
 
     def __init__(self, link: Any, camera_ids: Iterable[int], config: ReceiverConfig | None = None,
                  clock: Clock | None = None, offsets_ns: Mapping[int, int] | None = None,
-                 tap: ReceiverTap | None = None) -> None:
+                 tap: ReceiverTap | None = None, key: auth.RigKey | None = None) -> None:
         self.link = link
         self.tap = tap
+        self.key = key
         self.config = config or ReceiverConfig()
         self.clock = clock or getattr(link, "clock", None) or SystemClock()
         self.assembler = self.config.assembler(camera_ids, offsets_ns)
@@ -897,10 +1000,11 @@ class Receiver:
 
     @classmethod
     def open(cls, url: str, camera_ids: Iterable[int], config: ReceiverConfig | None = None,
-             clock: Clock | None = None, offsets_ns: Mapping[int, int] | None = None) -> "Receiver":
+             clock: Clock | None = None, offsets_ns: Mapping[int, int] | None = None,
+             key: auth.RigKey | None = None) -> "Receiver":
         """Bind ``udp://HOST:PORT`` (or ``mem://NAME``). Raises BadURL or DeviceError."""
         clock = clock or SystemClock()
-        return cls(open_receiver(url, clock=clock), camera_ids, config, clock, offsets_ns)
+        return cls(open_receiver(url, clock=clock), camera_ids, config, clock, offsets_ns, key=key)
 
     @property
     def address(self) -> Any:
@@ -909,21 +1013,31 @@ class Receiver:
     # -- one loop -------------------------------------------------------------------------------
 
     def handle(self, data: bytes, t_received_ns: int, source: str = "?") -> list[Group]:
-        """One datagram -> the groups it made ready. Bad bytes are counted, never raised."""
+        """One datagram -> the groups it made ready. Bad bytes are counted, never raised.
+
+        The cheapest checks come first, so a flood of garbage costs little per datagram: with a
+        key, its tag (size, magic, key id, MAC: a few µs) before anything else; then decoding.
+        A refused datagram advances no time (the next poll does) and reaches no camera state."""
         with self._lock:
-            if self.tap is not None:
-                self.tap.datagram(data, t_received_ns, source)
             self._datagrams += 1
+            if self.key is not None:
+                try:
+                    wire.verify(data, self.key)
+                except wire.AuthError as exc:
+                    self.assembler.note_auth_failed(source, exc.cause, t_received_ns)
+                    return []
+            if self.tap is not None:   # after the key: a recording holds what was let in
+                self.tap.datagram(data, t_received_ns, source)
             try:
                 message = decode_message(data)
             except ValueError as exc:  # WireError is a ValueError; decode raises nothing else on purpose
                 logger.debug("malformed datagram from %s: %s", source, exc)
                 self.assembler.note_malformed(source)
-                return self.assembler.poll(t_received_ns)
+                return []
             except Exception as exc:  # noqa: BLE001 - bytes from the network must never stop the host
                 logger.warning("undecodable datagram from %s (%s: %s)", source, type(exc).__name__, exc)
                 self.assembler.note_malformed(source)
-                return self.assembler.poll(t_received_ns)
+                return []
             if isinstance(message, BlobPacket):
                 return self.assembler.push(message, t_received_ns, source)
             if isinstance(message, wire.SyncRequest):
@@ -934,18 +1048,22 @@ class Receiver:
                 self.assembler.note_malformed(source)
             return self.assembler.poll(t_received_ns)
 
+    def _seal(self, data: bytes) -> bytes:
+        return data if self.key is None else wire.sign(data, self.key)
+
     def _answer(self, request: wire.SyncRequest, t1_ns: int, source: str) -> None:
         """Take a clock-sync request and answer it at once (t2 stamped just before sending)."""
-        state, anchor = self.assembler.sync_request(request, t1_ns)
+        taken = self.assembler.sync_request(request, t1_ns)
         send_to = getattr(self.link, "send_to", None)
-        if send_to is None:   # a replayed log: nobody to answer, the model change is what matters
+        if taken is None or send_to is None:   # a replayed request; a replayed log: nobody to answer
             return
+        state, anchor = taken
         # t2 as late as it can be: what happens after it (encoding, a few µs) counts as the
         # return leg's delay, which the edge's minimum filter sees.
         reply = wire.SyncReply(request.camera_id, request.epoch, request.exchange, self.host_clock_id, request.t0_ns,
                                t1_ns, self.clock.now_ns(), request.timeline_domain,
                                anchor.rec_ns if anchor else 0, anchor.host_ns if anchor else 0, state)
-        if send_to(wire.encode_message(reply), source):
+        if send_to(self._seal(wire.encode_message(reply)), source):
             self.replies += 1
         else:
             self.reply_errors += 1
@@ -1055,7 +1173,7 @@ class Receiver:
         send_to = getattr(self.link, "send_to", None)
         with self._lock:
             source = self.assembler.source_of(camera_id)
-        return bool(send_to is not None and source is not None and send_to(data, source))
+        return bool(send_to is not None and source is not None and send_to(self._seal(data), source))
 
     def sync_epoch(self, camera_id: int) -> int | None:
         with self._lock:

@@ -81,7 +81,9 @@ def test_runs_exactly_n_frames_with_a_fake_clock(models):
     assert isinstance(stats, AgentStats)
     assert stats.frames == 12 and stats.sent == 12 and stats.send_errors == 0 and stats.ended == "frames"
     assert len(packets) == 12
-    assert [p.counter for p in packets] == list(range(12))
+    # One epoch (this edge start's) in the high half, the packets counted from 0 below it.
+    assert len({p.counter >> 32 for p in packets}) == 1 and packets[0].counter >> 32 > 0
+    assert [p.counter & 0xFFFFFFFF for p in packets] == list(range(12))
     seqs = [p.seq for p in packets]
     assert all(b > a for a, b in zip(seqs, seqs[1:]))
     for p in packets:
@@ -241,7 +243,7 @@ def test_a_failing_camera_is_reopened_with_backoff_and_reported(models, caplog):
     assert "cannot reopen it: sim://flaky: no such camera (unplugged?); retrying in 1.0 s" in text
     assert f"camera {CAMERA}&rate=max: reopened" in text
     # The counter goes on across the reopen; the seq restarts with the new camera, flagged.
-    assert [p.counter for p in packets] == list(range(8))
+    assert [p.counter & 0xFFFFFFFF for p in packets] == list(range(8))
     restarted = [i + 1 for i, (a, b) in enumerate(zip(packets, packets[1:])) if b.seq <= a.seq]
     assert len(restarted) == 1, [p.seq for p in packets]
     assert [bool(p.flags & wire.FLAG_FRAMES_LOST) for p in packets] == [i == restarted[0] for i in range(8)]
@@ -334,7 +336,7 @@ def test_the_run_ends_with_an_end_of_stream_the_host_can_act_on(models):
     assert len(set(ends)) == 1                      # three copies of one message
     end = ends[0]
     assert isinstance(end, wire.EndOfStream) and end.reason == wire.EndReason.FRAMES
-    assert (end.camera_id, end.counter, end.frames) == (7, 5, 5)
+    assert (end.camera_id, end.counter & 0xFFFFFFFF, end.frames) == (7, 5, 5) and end.counter >> 32 == end.epoch
     assert (end.last_seq, end.t_last_capture_ns) == (packets[-1].seq, packets[-1].t_capture_ns)
 
 

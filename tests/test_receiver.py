@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import dataclasses
 import os
 import socket
@@ -537,8 +539,13 @@ from hal.clock import ClockModel, SyncState  # noqa: E402
 HOUR = 3_600_000_000_000
 
 
-def sync_request(cam: int, model: ClockModel, *, epoch: int = 1, exchange: int = 0, t0: int = 0,
+_EXCHANGES = itertools.count()
+
+
+def sync_request(cam: int, model: ClockModel, *, epoch: int = 1, exchange: int | None = None, t0: int = 0,
                  domain: int = 0, first_ns: int = 0) -> wire.SyncRequest:
+    # Each request a new exchange, as an edge's are (the host refuses one it has taken: a replay).
+    exchange = next(_EXCHANGES) if exchange is None else exchange
     return wire.SyncRequest(cam, epoch, exchange, t0, model, domain, first_ns)
 
 
