@@ -9,6 +9,10 @@ receives, groups, fuses and solves it on its own thread, feeding the given sinks
 
 from __future__ import annotations
 
+import json
+import selectors
+import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -130,6 +134,7 @@ class LiveRun:
         self.stop = threading.Event()
         self.receiver: Receiver | None = None
         self.errors: list[BaseException] = []
+        self.sent = 0                # frames (one packet per camera each) sent so far
         self._threads: list[threading.Thread] = []
 
     def _send(self) -> None:
@@ -144,6 +149,7 @@ class LiveRun:
                     for p in synthetic_packets(self.rig, k, self.clock.now_ns() - 3_000_000, self.world, lost):
                         tx.send(encode(p))
                     k += 1
+                    self.sent = k
                     self.stop.wait(max(0.0, t0 + k / FPS - time.monotonic()))
         except BaseException as exc:  # noqa: BLE001 - surfaced by the test
             self.errors.append(exc)
@@ -169,3 +175,146 @@ class LiveRun:
             t.join(5.0)
         if self.receiver is not None:
             self.receiver.close()
+
+
+# -- many stream clients ---------------------------------------------------------------------------------
+
+
+class _StreamReader:
+    """One ``/stream.mjpg`` client's parser: the response head, then the multipart parts, counted
+    whole (closing boundary read) and checked to be JPEGs."""
+
+    def __init__(self, boundary: bytes) -> None:
+        self.boundary = b"--" + boundary + b"\r\n"
+        self.buf = bytearray()
+        self.status: int | None = None
+        self.state = "head"
+        self.length = 0
+        self.frames = 0
+        self.bad = 0
+        self.body = b""          # a refusal's body
+        self.first_s: float | None = None   # when its first whole frame came, from the burst's start
+
+    def feed(self, data: bytes) -> None:
+        self.buf += data
+        while True:
+            if self.state == "head":
+                end = self.buf.find(b"\r\n\r\n")
+                if end < 0:
+                    return
+                self.status = int(self.buf[:end].split(b" ", 2)[1])
+                del self.buf[:end + 4]
+                self.state = "boundary" if self.status == 200 else "refused"
+            elif self.state == "refused":
+                self.body += bytes(self.buf)
+                self.buf.clear()
+                return
+            elif self.state == "boundary":
+                if len(self.buf) < len(self.boundary):
+                    return
+                self.bad += self.buf[:len(self.boundary)] != self.boundary
+                del self.buf[:len(self.boundary)]
+                self.state = "part"
+            elif self.state == "part":
+                end = self.buf.find(b"\r\n\r\n")
+                if end < 0:
+                    return
+                headers = dict(line.split(b":", 1) for line in bytes(self.buf[:end]).split(b"\r\n"))
+                self.length = int(headers[b"Content-Length"])
+                del self.buf[:end + 4]
+                self.state = "body"
+            elif self.state == "body":
+                if len(self.buf) < self.length + 2:
+                    return
+                jpeg = self.buf[:self.length]
+                self.bad += not (jpeg[:2] == b"\xff\xd8" and jpeg[-2:] == b"\xff\xd9" and
+                                 self.buf[self.length:self.length + 2] == b"\r\n")
+                del self.buf[:self.length + 2]
+                self.frames += 1
+                if self.first_s is None:
+                    self.first_s = time.monotonic()
+                self.state = "boundary"
+
+
+def stream_clients(address: tuple[str, int], n: int, want: int, *, boundary: str = "blobcapframe",
+                   path: str = "/stream.mjpg", deadline_s: float = 60.0, stop: threading.Event | None = None,
+                   on_ready: Callable[[list[int | None]], None] | None = None) -> list[dict]:
+    """`n` clients of ``path`` read by one selector: every connection opened at once (the burst
+    that a listen backlog of 5 could not take), then read until each streaming one has `want`
+    frames, every refused one its body, or `stop` is set, or `deadline_s` passes (a failure bound,
+    not a measure). on_ready(statuses): once every client has its response status. Per client:
+    status, frames, bad (malformed parts), body, first_s (seconds from the burst to its first
+    whole frame, None without one)."""
+    sel = selectors.DefaultSelector()
+    t0 = time.monotonic()
+    readers: dict[socket.socket, _StreamReader] = {}
+    for _ in range(n):
+        sock = socket.socket(socket.AF_INET6 if ":" in address[0] else socket.AF_INET, socket.SOCK_STREAM)
+        sock.setblocking(False)
+        sock.connect_ex(address)
+        readers[sock] = _StreamReader(boundary.encode())
+        sel.register(sock, selectors.EVENT_WRITE)
+    request = f"GET {path} HTTP/1.1\r\nHost: {address[0]}\r\n\r\n".encode()
+    open_ = set(readers)
+    ready = False
+    deadline = time.monotonic() + deadline_s
+    try:
+        while open_ and time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+            for key, mask in sel.select(0.1):
+                sock, r = key.fileobj, readers[key.fileobj]
+                if mask & selectors.EVENT_WRITE:           # connected: send the request, then only read
+                    try:
+                        sock.sendall(request)
+                    except OSError:
+                        r.status = r.status or -1
+                        open_.discard(sock)
+                        sel.unregister(sock)
+                        continue
+                    sel.modify(sock, selectors.EVENT_READ)
+                    continue
+                try:
+                    data = sock.recv(1 << 16)
+                except BlockingIOError:
+                    continue
+                except OSError:
+                    data = b""
+                if data:
+                    r.feed(data)
+                if not data or (r.status == 200 and r.frames >= want):
+                    r.status = r.status or -1
+                    open_.discard(sock)
+                    sel.unregister(sock)
+            if not ready and all(r.status is not None for r in readers.values()):
+                ready = True
+                if on_ready is not None:
+                    on_ready([r.status for r in readers.values()])
+    finally:
+        for sock in readers:
+            sock.close()
+        sel.close()
+    return [{"status": r.status, "frames": r.frames, "bad": r.bad, "body": r.body.decode("latin-1"),
+             "first_s": None if r.first_s is None else r.first_s - t0} for r in readers.values()]
+
+
+def _main_stream_clients(argv: list[str]) -> None:
+    """``python tests/console_helpers.py HOST PORT N WANT``: `stream_clients` in a process of its
+    own (so the readers' Python does not share the served process's GIL). Prints one line
+    ``ready [statuses]`` once every client has its status, then the per-client JSON; stops early
+    when stdin closes."""
+    host, port, n, want = argv[0], int(argv[1]), int(argv[2]), int(argv[3])
+    stop = threading.Event()
+
+    def watch_stdin() -> None:
+        sys.stdin.read()
+        stop.set()
+
+    threading.Thread(target=watch_stdin, daemon=True).start()
+
+    def ready(statuses: list[int | None]) -> None:
+        print("ready", json.dumps(statuses), flush=True)
+
+    print(json.dumps(stream_clients((host, port), n, want, stop=stop, on_ready=ready)), flush=True)
+
+
+if __name__ == "__main__":
+    _main_stream_clients(sys.argv[1:])

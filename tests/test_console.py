@@ -1,6 +1,7 @@
 # SPDX-License-Identifier: MIT
 """host.console: the status board's JSON, the HTTP endpoints (page, status, MJPEG), slow and
-stalled clients, the bind warning, --no-console, and the terminal table."""
+stalled clients, the access token beyond loopback, --no-console, and the terminal table.
+(Many stream clients at once: test_console_clients.py.)"""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from hal.sim.world import SimConfig, World
 from hal.wire import BLOB_NAMES, encode
 from host.console import (STAGES, ConsoleConfig, ConsoleServer, StatusBoard, TerminalStatus, console_session,
                           format_table)
-from host.console.server import _STATUS_MAX_AGE_S, BOUNDARY, page_html
+from host.console.server import _STATUS_MAX_AGE_S, BOUNDARY, Access, check_token, page_html
 from host.loop import HostConfig, Pipeline
 from host.receiver import ReceiverConfig
 
@@ -276,9 +277,16 @@ def test_a_stalled_client_blocks_nothing(served):
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     stalled.connect(server.address)
     stalled.sendall(b"GET /stream.mjpg HTTP/1.1\r\nHost: x\r\n\r\n")   # ... and never reads
-    time.sleep(1.0)                                      # its handler is now stuck in a send
+    # Its first ~0.4 MB part cannot fit the socket buffers: once the stream thread has fetched 20
+    # newer frames meanwhile, that part has been pending on a full socket all along.
+    deadline = time.monotonic() + 30
+    while server.fanout.counters().streams == 0 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    first = frames.counter
+    while frames.counter < first + 20 and time.monotonic() < deadline:
+        time.sleep(0.02)
     status = strict_json(urllib.request.urlopen(server.url + "status.json", timeout=5).read())
-    assert status["video"]["streams"] == 1
+    assert status["video"]["streams"] == 1 and status["video"]["frames_sent"] == 0
 
     # The board's writer is as fast as ever ...
     rig = arc_rig(2)
@@ -357,16 +365,109 @@ def test_a_slow_client_gets_the_latest_frame_not_a_backlog():
     assert status["video"]["frames_skipped"] >= 30
 
 
-def test_binding_beyond_loopback_warns(caplog):
+def test_binding_beyond_loopback_prints_a_token_url_in_one_warning(caplog):
     board = StatusBoard()
-    with caplog.at_level(logging.WARNING, logger="host.console.server"):
-        with ConsoleServer(board, ConsoleConfig(host="127.0.0.1", port=0)).start():
-            pass
-        assert not caplog.records
+    with caplog.at_level(logging.INFO, logger="host.console.server"):
+        with ConsoleServer(board, ConsoleConfig(host="127.0.0.1", port=0)).start() as server:
+            assert server.token is None and server.open_url == server.url
+            url = server.url
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert [r.getMessage() for r in caplog.records] == [f"console: {url}"]
+        caplog.clear()
         with ConsoleServer(board, ConsoleConfig(host="0.0.0.0", port=0)).start() as server:
-            assert server.url.startswith("http://0.0.0.0:")
-    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warnings) == 1 and "no authentication" in warnings[0] and "\n" not in warnings[0]
+            assert server.url.startswith("http://0.0.0.0:") and len(server.token) >= 32
+            assert server.open_url == f"{server.url}?token={server.token}"
+            url = server.open_url
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 1 and caplog.records[0].levelno == logging.WARNING and "\n" not in lines[0]
+    assert lines[0].startswith(f"console: {url} ") and "other machines" in lines[0]
+    other = ConsoleServer(board, ConsoleConfig(host="0.0.0.0", port=0))
+    assert other.token != server.token                   # made per server, not fixed
+
+
+def _get(url: str, **headers: str) -> tuple[int, dict[str, str], bytes]:
+    """Status, headers and body of a GET (an HTTP error status too); opens no stream."""
+    req = urllib.request.Request(url, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return r.status, dict(r.headers), (r.read() if "mixed-replace" not in r.headers["Content-Type"] else b"")
+    except urllib.error.HTTPError as err:
+        return err.code, dict(err.headers), err.read()
+
+
+def test_beyond_loopback_every_endpoint_needs_the_token():
+    board = StatusBoard(["cam_a"]).attach(frames=NoiseFrames())
+    with ConsoleServer(board, ConsoleConfig(host="0.0.0.0", port=0)).start() as server:
+        token, port = server.token, server.address[1]
+        base = f"http://127.0.0.1:{port}/"
+        for path in ("", "status.json", "stream.mjpg", "frame.jpg", "index.html", "nothing-here"):
+            status, headers, body = _get(base + path)
+            assert status == 401 and headers["WWW-Authenticate"].startswith("Bearer"), (path, status)
+            assert body.startswith(b"console: a token is needed") and body.count(b"\n") == 1
+            assert token.encode() not in body
+            status, _, body = _get(base + path + "?token=wrong-token-1234")
+            assert status == 403 and body.startswith(b"console: wrong token") and token.encode() not in body
+
+        # In the URL: let in, and the cookie set for the page's own requests (which carry no query).
+        status, headers, page = _get(f"{base}?token={token}")
+        assert status == 200 and page == page_html()
+        cookie = headers["Set-Cookie"]
+        assert cookie.startswith(f"blobcap_console_{port}={token};") and "HttpOnly" in cookie
+        assert "SameSite=Strict" in cookie and "Path=/" in cookie and headers["Referrer-Policy"] == "no-referrer"
+        jar = f"blobcap_console_{port}={token}"
+        status, headers, body = _get(base + "status.json", Cookie=f"other=1; {jar}")
+        assert status == 200 and strict_json(body)["schema"] == 1 and "Set-Cookie" not in headers
+        # The stream, with the cookie as a browser's <img> sends it.
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+        conn.request("GET", "/stream.mjpg?t=123", headers={"Cookie": jar})
+        resp = conn.getresponse()
+        assert resp.status == 200 and len(read_parts(resp, 2)) == 2
+        conn.close()
+        # A script's header; a stale cookie beside a fresh link; the wrong cookie alone.
+        assert _get(base + "frame.jpg", Authorization=f"Bearer {token}")[0] == 200
+        assert _get(f"{base}status.json?token={token}", Cookie=f"blobcap_console_{port}=stale-token-0000")[0] == 200
+        assert _get(base + "status.json", Cookie=f"blobcap_console_{port}=stale-token-0000")[0] == 403
+        assert _get(base + "status.json", Cookie=f"blobcap_console_{port + 1}={token}")[0] == 401   # another console's
+
+
+def test_an_explicit_token_is_used_and_needed_on_loopback_too(monkeypatch):
+    board = StatusBoard()
+    with ConsoleServer(board, ConsoleConfig(port=0, token="fixed-token-1234")).start() as server:
+        assert server.token == "fixed-token-1234" and server.open_url.endswith("/?token=fixed-token-1234")
+        assert _get(server.url + "status.json")[0] == 401
+        assert _get(server.url + "status.json?token=fixed-token-1234")[0] == 200
+    assert "fixed-token" not in repr(ConsoleConfig(token="fixed-token-1234"))        # kept out of logs
+    for bad in ("short", "has space in it", "semi;colon-1234", "ünïcode-token-1234", ""):
+        with pytest.raises(ConfigError, match="console token must be") as err:
+            ConsoleConfig(token=bad)
+        assert bad not in str(err.value) or not bad
+    with pytest.raises(ConfigError, match="console token"):     # about the token, not the address
+        ConsoleConfig.parse("0.0.0.0:9000", token="bad")
+    # The deployments' way in: console_session's parameter, else the environment.
+    monkeypatch.setenv("BLOBCAP_CONSOLE_TOKEN", "from-the-environment")
+    with console_session(board, address="127.0.0.1:0", table=False) as session:
+        assert session.server.token == "from-the-environment" and session.url.endswith("?token=from-the-environment")
+    with console_session(board, address="127.0.0.1:0", table=False, token="from-the-caller-1") as session:
+        assert session.server.token == "from-the-caller-1"
+    monkeypatch.delenv("BLOBCAP_CONSOLE_TOKEN")
+    with console_session(board, address="127.0.0.1:0", table=False) as session:
+        assert session.server.token is None and session.url == session.server.url
+
+
+def test_check_token_is_pure_and_names_where_the_token_was():
+    t = "right-token-1234"
+    name = "blobcap_console_8080"
+    assert check_token(None, query="token=whatever") is Access.OPEN
+    assert check_token(t) is Access.MISSING
+    assert check_token(t, query="t=1&token=" + t) is Access.QUERY
+    assert check_token(t, cookie=f"{name}={t}", cookie_name=name) is Access.COOKIE
+    assert check_token(t, authorization=f"Bearer {t}") is Access.HEADER
+    assert check_token(t, authorization=f"Basic {t}") is Access.MISSING
+    assert check_token(t, query="token=nope") is Access.WRONG
+    assert check_token(t, query="token=%C3%BC") is Access.WRONG                     # non-ASCII: no TypeError
+    assert check_token(t, cookie="garbage;;==\x00", cookie_name=name) is Access.MISSING
+    assert check_token(t, query="token=nope", cookie=f"{name}={t}", cookie_name=name) is Access.COOKIE
+    assert not Access.WRONG.allowed and not Access.MISSING.allowed and Access.OPEN.allowed
 
 
 def test_console_address_parsing():

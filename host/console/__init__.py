@@ -9,7 +9,8 @@
 * `host.console.board`: `StatusBoard`, the pose sink the loop feeds and everything else reads
   (its `snapshot()` is the JSON of ``/status.json``; schema there).
 * `host.console.server`: `ConsoleServer`, the HTTP server (endpoints ``/``, ``/status.json``,
-  ``/stream.mjpg``, ``/frame.jpg``; contract there), standard library only.
+  ``/stream.mjpg``, ``/frame.jpg``; contract and access token there), standard library only.
+* `host.console.stream`: `Fanout`, the one thread serving every MJPEG client from one frame.
 * `host.console.terminal`: `format_table` and `TerminalStatus`, the in-place table.
 * `console_session`: what `blobcap-host run` and `demo` use: the server (unless turned off) and,
   on a terminal, the table, with the log lines routed above it.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 from collections.abc import Iterator
 from typing import Any, TextIO
@@ -28,10 +30,12 @@ from host.console.board import SCHEMA_VERSION, STAGES, StatusBoard
 from host.console.server import DEFAULT_ADDRESS, ConsoleConfig, ConsoleServer
 from host.console.terminal import TerminalStatus, format_table, terminal_stream
 
-__all__ = ["SCHEMA_VERSION", "STAGES", "DEFAULT_ADDRESS", "StatusBoard", "ConsoleConfig", "ConsoleServer",
+__all__ = ["SCHEMA_VERSION", "STAGES", "DEFAULT_ADDRESS", "TOKEN_ENV", "StatusBoard", "ConsoleConfig", "ConsoleServer",
            "TerminalStatus", "format_table", "terminal_stream", "Session", "console_session"]
 
 logger = logging.getLogger(__name__)
+
+TOKEN_ENV = "BLOBCAP_CONSOLE_TOKEN"
 
 
 class Session:
@@ -46,7 +50,8 @@ class Session:
 
     @property
     def url(self) -> str | None:
-        return None if self.server is None else self.server.url
+        """The URL for an operator to open (with ``?token=`` when one is needed), None when not served."""
+        return None if self.server is None else self.server.open_url
 
     def say(self, text: str) -> None:
         """A progress message: on the page's header, and printed (above the table if one is drawn)."""
@@ -58,9 +63,14 @@ class Session:
 
 @contextlib.contextmanager
 def console_session(board: StatusBoard, *, address: str | None = None, serve: bool = True, table: bool = True,
-                    config: ConsoleConfig | None = None) -> Iterator[Session]:
+                    config: ConsoleConfig | None = None, token: str | None = None) -> Iterator[Session]:
     """Serve the console for `board` at `address` (None: DEFAULT_ADDRESS) unless `serve` is off, and
     draw the terminal table when `table` and stderr or stdout is a terminal.
+
+    token: the console's access token (`host.console.server`); None: ``$BLOBCAP_CONSOLE_TOKEN``
+    when set (a deployment's fixed token, kept out of the command line and so out of ``ps``),
+    else none on loopback and a fresh one printed in the start line anywhere else. Ignored
+    with `config` (its own token holds).
 
     An explicit `address` that cannot be bound raises DeviceError (the operator asked for it); when
     the default port is taken (another host running, a test) the run goes on without the page and
@@ -68,7 +78,9 @@ def console_session(board: StatusBoard, *, address: str | None = None, serve: bo
     """
     server = None
     if serve:
-        cfg = config or ConsoleConfig.parse(address or DEFAULT_ADDRESS)
+        if token is None:
+            token = os.environ.get(TOKEN_ENV) or None
+        cfg = config or ConsoleConfig.parse(address or DEFAULT_ADDRESS, token=token)
         try:
             server = ConsoleServer(board, cfg).start()
         except DeviceError as exc:

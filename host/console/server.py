@@ -9,61 +9,81 @@ Endpoints (GET; anything else is 404, other methods 501):
 * ``/`` (and ``/index.html``): the page, one self-contained HTML file (no external URL: it works
   on a closed network). It polls ``status.json`` about 10 times a second and shows the view.
 * ``/status.json``: `StatusBoard.snapshot()` (schema in `host.console.board`) with the server's
-  counters added to ``video``: ``streams`` (MJPEG clients now), ``frames_sent`` and
-  ``frames_skipped`` (frames a client never got because it was slower than the renderer).
+  counters added to ``video``: ``streams`` (MJPEG clients now), ``max_streams``, ``frames_sent``,
+  ``frames_skipped`` (frames a client never got because it was slower than the renderer),
+  ``streams_refused`` (503s: full) and ``streams_dropped`` (stalled clients ended).
   At most 50 ms old (one snapshot serves every page polling meanwhile). ``Cache-Control: no-store``.
 * ``/stream.mjpg``: the live rendered view, ``multipart/x-mixed-replace; boundary=blobcapframe``,
   one ``image/jpeg`` part (with Content-Length) per new frame, at most `max_fps` a second per
   client. Each part is followed at once by the next boundary, because browsers show a part only
-  when its closing boundary has arrived.
+  when its closing boundary has arrived. At most `max_streams` clients at once; beyond that 503
+  (with ``Retry-After``).
 * ``/frame.jpg``: the latest frame alone (503 while there is none).
 
-Real-time rules (DESIGN.md section 5): the server only reads the board; it never holds a lock the
-fusion loop waits for longer than the board's few stores. Each client has its own thread (a
-`ThreadingHTTPServer`, daemon threads). An MJPEG client always gets the newest frame, so a slow
-one skips frames rather than queueing them (the stream's socket buffer is kept small for this,
-`ConsoleConfig.stream_buffer_bytes`); a client that takes no bytes for `send_timeout_s`
-(stalled, or gone without closing) is dropped. Nothing a browser does reaches the loop.
+Real-time rules: the server only reads the board; it never holds a lock the fusion loop waits
+for longer than the board's few stores. Requests are parsed on their own threads (a
+`ThreadingHTTPServer`, daemon threads); a stream's socket is then handed to one stream thread
+(`host.console.stream.Fanout`) that serves every stream from one shared copy of the newest frame,
+asking the frame provider once per `poll_s` however many watch. A slow client skips frames rather
+than queueing them (its socket buffer is kept small, `stream_buffer_bytes`); a client that takes
+no bytes for `send_timeout_s` (stalled, or gone without closing) is dropped. Nothing a browser
+does reaches the loop.
 
-Security: there is no authentication. The default address is loopback; binding any other
-address logs a one-line warning (`start`).
+Access: bound to loopback, the console is open (only this machine reaches it). Bound anywhere
+else it needs a token: `ConsoleConfig.token`, or one made at construction
+(`secrets.token_urlsafe`) and printed in the start line as ``http://HOST:PORT/?token=...``. The
+token is accepted in the query (``?token=``; the response then sets a cookie, so the page's own
+requests, which carry no query, are let in), in that cookie, or as ``Authorization: Bearer``.
+Missing: 401; wrong: 403; compared in constant time. An explicit token is required on loopback too.
+Plain HTTP: the token keeps out whoever can reach the port, not whoever can read the network.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hmac
 import ipaddress
 import json
 import logging
+import re
+import secrets
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import Enum
 from http import HTTPStatus
+from http.cookies import CookieError, SimpleCookie
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any
+from urllib.parse import parse_qs
 
 from hal.errors import ConfigError, DeviceError
+from host.console.stream import BOUNDARY, Fanout, FanoutConfig, opening_boundary
 
-__all__ = ["DEFAULT_ADDRESS", "BOUNDARY", "ConsoleConfig", "ConsoleServer", "page_html"]
+__all__ = ["DEFAULT_ADDRESS", "BOUNDARY", "ConsoleConfig", "ConsoleServer", "Access", "check_token", "page_html",
+           "is_loopback"]
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_ADDRESS = "127.0.0.1:8080"
-BOUNDARY = "blobcapframe"
 _STATUS_MAX_AGE_S = 0.05
+_TOKEN_RE = re.compile(r"[A-Za-z0-9_.~-]{8,256}")    # URL- and cookie-safe as is: no quoting anywhere
 
 
 @dataclass(frozen=True)
 class ConsoleConfig:
     """Where and how the console serves. host, port: the address (port 0: any free port).
-    max_fps: the most MJPEG frames a second per client. poll_s: how often a stream looks for a new
-    frame. send_timeout_s: a client that takes no bytes for this long is dropped.
+    max_fps: the most MJPEG frames a second per client. poll_s: how often the stream thread
+    looks for a new frame. send_timeout_s: a client that takes no bytes for this long is dropped.
     stream_buffer_bytes: the kernel send buffer of a stream's socket. Small on purpose: frames
-    queued there are frames the client will see late, so a client slower than the renderer should
-    block the writer (which then sends the newest frame) rather than fill a deep buffer with old
-    ones. On Linux TCP_NOTSENT_LOWAT also makes each send wait until the previous frame is on the wire."""
+    queued there are frames the client will see late, so a client slower than the renderer
+    should make the writer wait (which then sends the newest frame) rather than fill a deep
+    buffer with old ones. On Linux TCP_NOTSENT_LOWAT also holds each frame until the previous one
+    is on the wire. max_streams: MJPEG clients at once (503 beyond). token: the access token
+    (module docstring); None: none on loopback, a fresh one anywhere else. Not in the repr, so
+    logging a config does not leak it."""
 
     host: str = "127.0.0.1"
     port: int = 8080
@@ -71,6 +91,8 @@ class ConsoleConfig:
     poll_s: float = 0.01
     send_timeout_s: float = 10.0
     stream_buffer_bytes: int = 32 * 1024
+    max_streams: int = 64
+    token: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
@@ -83,6 +105,12 @@ class ConsoleConfig:
             raise ValueError(f"console send_timeout_s must be > 0, not {self.send_timeout_s!r}")
         if not 4096 <= self.stream_buffer_bytes <= 64 * 1024 * 1024:
             raise ValueError(f"console stream_buffer_bytes must be 4 KiB to 64 MiB, not {self.stream_buffer_bytes!r}")
+        if not isinstance(self.max_streams, int) or not 1 <= self.max_streams <= 4096:
+            raise ValueError(f"console max_streams must be 1-4096, not {self.max_streams!r}")
+        if self.token is not None and not (isinstance(self.token, str) and _TOKEN_RE.fullmatch(self.token)):
+            # The token itself is not echoed: the message may end up in a shared log.
+            raise ConfigError("console token must be 8-256 characters of A-Z a-z 0-9 - _ . ~ "
+                              "(e.g. python -c 'import secrets; print(secrets.token_urlsafe())')")
 
     @classmethod
     def parse(cls, address: str, **options: Any) -> "ConsoleConfig":
@@ -96,10 +124,20 @@ class ConsoleConfig:
             host, _, port = text.rpartition(":")
             host = host or "127.0.0.1"
         try:
-            return cls(host=host, port=int(port), **options)
+            port_number = int(port)
+        except ValueError:
+            port_number = -1
+        try:
+            return cls(host=host, port=port_number, **options)
+        except ConfigError:
+            raise                      # about an option (the token), not the address
         except ValueError:
             raise ConfigError(f"console address {address!r}: expected HOST:PORT, e.g. {DEFAULT_ADDRESS} "
                               "(port 0-65535)") from None
+
+    def fanout(self) -> FanoutConfig:
+        return FanoutConfig(max_fps=self.max_fps, poll_s=self.poll_s, send_timeout_s=self.send_timeout_s,
+                            stream_buffer_bytes=self.stream_buffer_bytes, max_streams=self.max_streams)
 
 
 def page_html() -> bytes:
@@ -114,10 +152,77 @@ def is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
+# -- access --------------------------------------------------------------------------------------------
+
+
+class Access(Enum):
+    """What `check_token` found. OPEN: no token needed; QUERY: right token in the URL (set the
+    cookie); COOKIE, HEADER: right token there; MISSING: none given (401); WRONG: a wrong one (403)."""
+
+    OPEN = "open"
+    QUERY = "query"
+    COOKIE = "cookie"
+    HEADER = "header"
+    MISSING = "missing"
+    WRONG = "wrong"
+
+    @property
+    def allowed(self) -> bool:
+        return self in (Access.OPEN, Access.QUERY, Access.COOKIE, Access.HEADER)
+
+
+def _same(given: str, token: str) -> bool:
+    # Bytes, so a non-ASCII guess compares (in constant time) instead of raising TypeError.
+    return hmac.compare_digest(given.encode("utf-8", "surrogateescape"), token.encode())
+
+
+def check_token(token: str | None, *, query: str = "", cookie: str | None = None, cookie_name: str = "",
+                authorization: str | None = None) -> Access:
+    """Whether a request may in (pure: the request's parts in, the verdict out). token: the
+    console's (None: open). query: the URL's query string. cookie: the Cookie header.
+    authorization: the Authorization header. Any place holding the right token lets it in; a
+    wrong one anywhere else does not matter (a stale cookie beside a fresh ?token= link)."""
+    if token is None:
+        return Access.OPEN
+    given: list[tuple[Access, str]] = [(Access.QUERY, v) for v in parse_qs(query).get("token", [])]
+    if cookie and cookie_name:
+        with contextlib.suppress(CookieError):
+            morsel = SimpleCookie(cookie).get(cookie_name)
+            if morsel is not None:
+                given.append((Access.COOKIE, morsel.value))
+    if authorization:
+        scheme, _, value = authorization.strip().partition(" ")
+        if scheme.lower() == "bearer":
+            given.append((Access.HEADER, value.strip()))
+    found = Access.MISSING
+    for where, value in given:
+        if _same(value, token):        # every candidate compared: the time says nothing about which
+            found = where if not found.allowed else found
+        elif found is Access.MISSING:
+            found = Access.WRONG
+    return found
+
+
 class _Server(ThreadingHTTPServer):
     daemon_threads = True            # a stuck client never keeps the process alive
     allow_reuse_address = True       # restart at once on the same port (TIME_WAIT)
+    # The listen backlog. socketserver's 5 made a burst of 50 connecting viewers lose SYNs and
+    # retry them a second or more later (13 of 50 served after 1 s): accept is fast, the queue must be deep.
+    request_queue_size = 256
     console: "ConsoleServer"
+
+    def server_bind(self) -> None:
+        super().server_bind()
+        self.handed_off: set[socket.socket] = set()
+        self.handed_off_lock = threading.Lock()
+
+    def shutdown_request(self, request: Any) -> None:
+        # A stream's socket belongs to the fan-out from its hand-off on: it closes it, not us.
+        with self.handed_off_lock:
+            if request in self.handed_off:
+                self.handed_off.discard(request)
+                return
+        super().shutdown_request(request)
 
     def handle_error(self, request: Any, client_address: Any) -> None:
         # A browser closing a stream is routine; say it quietly instead of a traceback on stderr.
@@ -132,9 +237,10 @@ class _Handler(BaseHTTPRequestHandler):
     server_version = "blobcap-console"
     protocol_version = "HTTP/1.1"    # keep-alive: the page's 10 polls a second reuse one connection
     server: _Server
+    _set_cookie: str | None = None
 
     def setup(self) -> None:
-        # Before the buffered files are made: bounds idle keep-alive connections and stalled streams.
+        # Before the buffered files are made: bounds idle keep-alive connections and slow requests.
         self.timeout = self.server.console.config.send_timeout_s
         super().setup()
 
@@ -143,8 +249,17 @@ class _Handler(BaseHTTPRequestHandler):
 
     def do_GET(self) -> None:  # noqa: N802 - the base class's name
         console = self.server.console
-        path = self.path.split("?", 1)[0]
+        path, _, query = self.path.partition("?")
         try:
+            access = check_token(console.token, query=query, cookie=self.headers.get("Cookie"),
+                                 cookie_name=console.cookie_name, authorization=self.headers.get("Authorization"))
+            self._set_cookie = None
+            if not access.allowed:
+                self._refuse(access)
+                return
+            if access is Access.QUERY:
+                # HttpOnly: no script needs it; SameSite=Strict: another site's page cannot use it.
+                self._set_cookie = f"{console.cookie_name}={console.token}; Path=/; HttpOnly; SameSite=Strict"
             if path in ("/", "/index.html"):
                 self._send(HTTPStatus.OK, "text/html; charset=utf-8", console.page)
             elif path == "/status.json":
@@ -164,66 +279,70 @@ class _Handler(BaseHTTPRequestHandler):
         except (ConnectionError, TimeoutError):   # the client left, or took nothing for send_timeout_s
             self.close_connection = True
 
-    def _send(self, status: HTTPStatus, content_type: str, body: bytes) -> None:
+    def _refuse(self, access: Access) -> None:
+        if access is Access.MISSING:
+            body = b"console: a token is needed: open the URL the host printed at start (...?token=...)\n"
+            self._send(HTTPStatus.UNAUTHORIZED, "text/plain; charset=utf-8", body,
+                       (("WWW-Authenticate", 'Bearer realm="blobcap-console"'),))
+        else:
+            self._send(HTTPStatus.FORBIDDEN, "text/plain; charset=utf-8",
+                       b"console: wrong token: open the URL the host printed at start (...?token=...)\n")
+
+    def _send(self, status: HTTPStatus, content_type: str, body: bytes,
+              extra: tuple[tuple[str, str], ...] = ()) -> None:
         self.send_response(status)
-        self.send_header("Content-Type", content_type)
+        for key, value in self._headers(content_type) + extra:
+            self.send_header(key, value)
         self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        if content_type.startswith("text/html"):
-            # The page needs nothing from elsewhere; the policy makes sure it never tries.
-            self.send_header("Content-Security-Policy", "default-src 'self'; img-src 'self' data: blob:; "
-                                                        "style-src 'unsafe-inline'; script-src 'unsafe-inline'")
         self.end_headers()
         if body:
             self.wfile.write(body)
 
+    def _headers(self, content_type: str) -> tuple[tuple[str, str], ...]:
+        out = [("Content-Type", content_type), ("Cache-Control", "no-store")]
+        if content_type.startswith("text/html"):
+            # The page needs nothing from elsewhere; the policy makes sure it never tries.
+            out.append(("Content-Security-Policy", "default-src 'self'; img-src 'self' data: blob:; "
+                                                   "style-src 'unsafe-inline'; script-src 'unsafe-inline'"))
+        if self._set_cookie is not None:
+            out += [("Set-Cookie", self._set_cookie), ("Referrer-Policy", "no-referrer")]
+        return tuple(out)
+
     def _stream(self, console: "ConsoleServer") -> None:
+        """Hand the socket to the fan-out with the response head; this thread is then done."""
         self.close_connection = True
-        with contextlib.suppress(OSError):
-            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, console.config.stream_buffer_bytes)
-        if hasattr(socket, "TCP_NOTSENT_LOWAT"):   # Linux: queue no frame behind one not yet on the wire
-            with contextlib.suppress(OSError):
-                self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, 4096)
-        self.send_response(HTTPStatus.OK)
-        self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
-        self.send_header("Cache-Control", "no-store")
-        self.send_header("Connection", "close")
-        self.end_headers()
-        self.wfile.write(f"--{BOUNDARY}\r\n".encode())
-        interval_s = 1.0 / console.config.max_fps
-        last: int | None = None
-        stopping = console.stopping
-        with console.stream_opened():
-            while not stopping.is_set():
-                frame = console.board.latest_frame()
-                if frame is None or frame[0] == last:
-                    stopping.wait(console.config.poll_s)
-                    continue
-                counter, jpeg = frame
-                t_sent = time.monotonic()
-                # Blocks only this client's thread; the socket timeout ends a stalled one.
-                self.wfile.write(b"Content-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg +
-                                 f"\r\n--{BOUNDARY}\r\n".encode())
-                console.count_frame(skipped=0 if last is None else max(0, counter - last - 1))
-                last = counter
-                stopping.wait(max(0.0, interval_s - (time.monotonic() - t_sent)))
+        lines = [f"{self.protocol_version} 200 OK", f"Server: {self.version_string()}",
+                 f"Date: {self.date_time_string()}", "Connection: close"]
+        lines += [f"{k}: {v}" for k, v in self._headers(f"multipart/x-mixed-replace; boundary={BOUNDARY}")]
+        head = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + opening_boundary()
+        handed = self.server.handed_off
+        with self.server.handed_off_lock:
+            handed.add(self.connection)
+        if console.fanout.adopt(self.connection, head, self.address_string()):
+            self.log_request(200)
+            return
+        with self.server.handed_off_lock:
+            handed.discard(self.connection)
+        limit = console.config.max_streams
+        self._send(HTTPStatus.SERVICE_UNAVAILABLE, "text/plain; charset=utf-8",
+                   f"console: {limit} streams already (max_streams); close a view, or serve more with "
+                   f"ConsoleConfig(max_streams=...)\n".encode(), (("Retry-After", "5"),))
 
 
 class ConsoleServer:
     """The console's HTTP server on a daemon thread (module docstring). `start()` binds and serves;
-    `close()` stops serving and ends the streams."""
+    `close()` stops serving and ends the streams. `token`: the access token (None: open)."""
 
     def __init__(self, board: Any, config: ConsoleConfig | None = None) -> None:
         self.board = board
         self.config = config or ConsoleConfig()
         self.page = page_html()
-        self.stopping = threading.Event()
+        self.token: str | None = self.config.token
+        if self.token is None and not is_loopback(self.config.host):
+            self.token = secrets.token_urlsafe(24)
+        self.fanout = Fanout(board.latest_frame, self.config.fanout())
         self._httpd: _Server | None = None
         self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()
-        self._streams = 0
-        self._frames_sent = 0
-        self._frames_skipped = 0
         self._status_lock = threading.Lock()
         self._status: tuple[float, bytes] | None = None
 
@@ -240,14 +359,16 @@ class ConsoleServer:
                               "choose another with --console HOST:PORT, or --no-console") from exc
         httpd.console = self
         self._httpd = httpd
-        self.stopping.clear()
+        self.fanout.start()
         self._thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
                                         name="blobcap-console", daemon=True)
         self._thread.start()
         if not is_loopback(self.address[0]):
-            logger.warning("console on %s is reachable from other machines and has no authentication: anyone who "
-                           "can reach it sees the capture", self.url)
-        logger.info("console: %s", self.url)
+            # A warning, so it shows whatever the log level: the operator needs this URL to get in.
+            logger.warning("console: %s (reachable from other machines, with this token only; plain HTTP: "
+                           "use it on a trusted network)", self.open_url)
+        else:
+            logger.info("console: %s", self.open_url)
         return self
 
     @property
@@ -259,16 +380,28 @@ class ConsoleServer:
 
     @property
     def url(self) -> str:
+        """The base URL (``http://HOST:PORT/``), without the token: join paths to it."""
         host, port = self.address
         shown = f"[{host}]" if ":" in host else host
         return f"http://{shown}:{port}/"
 
+    @property
+    def open_url(self) -> str:
+        """The URL to open: `url` with ``?token=`` when one is required."""
+        return self.url if self.token is None else f"{self.url}?token={self.token}"
+
+    @property
+    def cookie_name(self) -> str:
+        # Per port: cookies ignore the port, and two hosts on one machine must not overwrite each other's.
+        return f"blobcap_console_{self.address[1] if self._httpd is not None else self.config.port}"
+
     def status(self) -> dict[str, Any]:
         """The board's snapshot with the server's video counters."""
         snap = self.board.snapshot()
-        with self._lock:
-            snap.setdefault("video", {}).update(streams=self._streams, frames_sent=self._frames_sent,
-                                                frames_skipped=self._frames_skipped)
+        c = self.fanout.counters()
+        snap.setdefault("video", {}).update(streams=c.streams, max_streams=self.config.max_streams,
+                                            frames_sent=c.frames_sent, frames_skipped=c.frames_skipped,
+                                            streams_refused=c.refused, streams_dropped=c.dropped)
         return snap
 
     def status_json(self) -> bytes:
@@ -281,28 +414,13 @@ class ConsoleServer:
                 self._status = (now, body)
             return self._status[1]
 
-    @contextlib.contextmanager
-    def stream_opened(self):
-        with self._lock:
-            self._streams += 1
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._streams -= 1
-
-    def count_frame(self, skipped: int) -> None:
-        with self._lock:
-            self._frames_sent += 1
-            self._frames_skipped += skipped
-
     def close(self) -> None:
-        """Stop serving; open streams end within `poll_s` (a stalled one at its send timeout)."""
-        self.stopping.set()
+        """Stop serving and end the streams (their sockets closed, a stalled one's too)."""
         httpd, self._httpd = self._httpd, None
         if httpd is not None:
             httpd.shutdown()
             httpd.server_close()
+        self.fanout.close()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None

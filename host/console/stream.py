@@ -1,0 +1,266 @@
+# SPDX-License-Identifier: MIT
+"""The MJPEG fan-out: one thread serves every ``/stream.mjpg`` client from one shared frame.
+
+    fanout = Fanout(board.latest_frame, FanoutConfig(max_streams=64)).start()
+    fanout.adopt(sock, head)      # an HTTP handler hands over a socket after parsing its request
+    fanout.counters()             # streams, frames_sent, frames_skipped, refused, dropped
+    fanout.close()
+
+Why one thread and not one per client: the frame provider (the render worker's `latest_jpeg`)
+and the fusion loop share the GIL with the console. N client threads each polling the provider
+and waking per frame cost the loop N times what one does, and 50 browsers made the host's pose
+rate drop. Here the cost of a new frame is one provider call, one multipart part built (bytes
+shared by every client), then one non-blocking ``send`` per client that can take bytes: the
+producer is never waited for, and a client is never waited for either.
+
+Rules, each client on its own:
+
+* It always starts the newest frame: a client slower than the renderer finishes the part it is
+  in (a multipart part cannot be cut short) and then jumps to the latest, the frames it never got
+  counted in ``frames_skipped``. Nothing queues up per client beyond the part being written.
+* At most `max_fps` parts a second start for it.
+* A client that takes no byte for `send_timeout_s` while a part is pending (stalled, or gone
+  without closing) is dropped (``dropped``); one that closes is noticed by its socket reading EOF.
+* At most `max_streams` at once: `adopt` says no beyond that (the server answers 503).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import selectors
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+__all__ = ["BOUNDARY", "FanoutConfig", "Fanout", "mjpeg_part", "opening_boundary", "StreamCounters"]
+
+logger = logging.getLogger(__name__)
+
+BOUNDARY = "blobcapframe"
+
+
+def opening_boundary() -> bytes:
+    """What follows the response head: the first boundary (each part then ends with the next one)."""
+    return f"--{BOUNDARY}\r\n".encode()
+
+
+def mjpeg_part(jpeg: bytes) -> bytes:
+    """One ``image/jpeg`` part of the multipart body, followed at once by the next boundary:
+    browsers show a part only when its closing boundary has arrived."""
+    return (b"Content-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg +
+            f"\r\n--{BOUNDARY}\r\n".encode())
+
+
+@dataclass(frozen=True)
+class FanoutConfig:
+    """max_fps: the most parts a second per client. poll_s: how often the provider is asked for a
+    new frame (while a client is connected; never otherwise, so an unwatched renderer can idle).
+    send_timeout_s: a client with a part pending that takes no byte this long is dropped.
+    stream_buffer_bytes: each stream socket's kernel send buffer (small: frames queued there
+    are frames the client sees late). max_streams: clients at once."""
+
+    max_fps: float = 30.0
+    poll_s: float = 0.01
+    send_timeout_s: float = 10.0
+    stream_buffer_bytes: int = 32 * 1024
+    max_streams: int = 64
+
+
+@dataclass(frozen=True)
+class StreamCounters:
+    """streams: connected now. frames_sent: parts written whole. frames_skipped: newer frames a
+    client never got because it was slower than the renderer. refused: clients turned away (full).
+    dropped: clients ended for taking no bytes for send_timeout_s."""
+
+    streams: int = 0
+    frames_sent: int = 0
+    frames_skipped: int = 0
+    refused: int = 0
+    dropped: int = 0
+
+
+class _Client:
+    __slots__ = ("sock", "name", "pending", "is_frame", "last", "due", "progress")
+
+    def __init__(self, sock: socket.socket, name: str, head: bytes, now: float) -> None:
+        self.sock = sock
+        self.name = name
+        self.pending: memoryview | None = memoryview(head)   # the bytes still to write, or None: idle
+        self.is_frame = False         # whether `pending` is a frame's part (counted when written whole)
+        self.last: int | None = None  # the counter of the last frame started
+        self.due = now                # when the next part may start (max_fps)
+        self.progress = now           # when it last took bytes
+
+
+class Fanout:
+    """The stream thread (module docstring). frames: () -> (counter, JPEG bytes) | None, called
+    from this thread only. clock: monotonic seconds (passed in for tests)."""
+
+    def __init__(self, frames: Callable[[], tuple[int, bytes] | None], config: FanoutConfig | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.frames = frames
+        self.config = config or FanoutConfig()
+        self._clock = clock
+        self._lock = threading.Lock()         # guards _incoming, _count and the counters, never I/O
+        self._incoming: list[_Client] = []
+        self._count = 0                       # clients adopted and not yet ended (the bound's count)
+        self._sent = self._skipped = self._refused = self._dropped = 0
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- any thread ----------------------------------------------------------------------------------
+
+    def start(self) -> "Fanout":
+        self._stopping.clear()
+        self._thread = threading.Thread(target=self._run, name="blobcap-console-stream", daemon=True)
+        self._thread.start()
+        return self
+
+    def adopt(self, sock: socket.socket, head: bytes, name: str = "") -> bool:
+        """Take over `sock` (its request read) to stream to it, `head` (the response head and the
+        opening boundary) first. False, and `sock` left alone, when `max_streams` are streaming.
+        From here the fan-out owns the socket and closes it."""
+        with self._lock:
+            if self._count >= self.config.max_streams or self._stopping.is_set():
+                self._refused += 1
+                return False
+            self._count += 1
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.config.stream_buffer_bytes)
+        if hasattr(socket, "TCP_NOTSENT_LOWAT"):   # Linux: queue no frame behind one not yet on the wire
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, 4096)
+        sock.setblocking(False)
+        client = _Client(sock, name, head, self._clock())
+        with self._lock:
+            queued = not self._stopping.is_set()
+            if queued:
+                self._incoming.append(client)
+        if not queued:             # closed meanwhile: the thread has drained its list, end this one here
+            self._end(None, client, False)
+        self._wake.set()
+        return True
+
+    def counters(self) -> StreamCounters:
+        with self._lock:
+            return StreamCounters(self._count, self._sent, self._skipped, self._refused, self._dropped)
+
+    def close(self) -> None:
+        """End every stream (their sockets closed) and the thread."""
+        self._stopping.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+
+    # -- the stream thread -----------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        cfg = self.config
+        interval_s = 1.0 / cfg.max_fps
+        sel = selectors.DefaultSelector()
+        clients: dict[socket.socket, _Client] = {}
+        counter: int | None = None          # the newest frame's counter, and its part
+        part = b""
+        next_poll = 0.0
+        try:
+            while not self._stopping.is_set():
+                with self._lock:
+                    incoming, self._incoming = self._incoming, []
+                for c in incoming:
+                    clients[c.sock] = c
+                    sel.register(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
+                if not clients:
+                    # Nobody watching: no provider calls (the render worker idles when not asked).
+                    self._wake.wait(1.0)
+                    self._wake.clear()
+                    continue
+                now = self._clock()
+                if now >= next_poll:
+                    next_poll = now + cfg.poll_s
+                    frame = self.frames()
+                    if frame is not None and frame[0] != counter:
+                        counter, part = frame[0], mjpeg_part(frame[1])   # built once, shared by all
+                if counter is not None:
+                    for c in clients.values():
+                        if c.pending is None and c.last != counter and now >= c.due:
+                            skipped = 0 if c.last is None else max(0, counter - c.last - 1)
+                            c.pending, c.is_frame, c.last = memoryview(part), True, counter
+                            # At most max_fps on average, with one frame of slack: frames that come
+                            # unevenly (a 30 fps renderer a few ms early) are sent, not skipped.
+                            c.due = max(c.due, now - interval_s) + interval_s
+                            c.progress = now       # the send timeout counts from when there is something to take
+                            sel.modify(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
+                            if skipped:
+                                with self._lock:
+                                    self._skipped += skipped
+                ended: list[tuple[_Client, bool]] = []
+                for key, mask in sel.select(max(0.0, min(cfg.poll_s, next_poll - self._clock()))):
+                    c = key.data
+                    if mask & selectors.EVENT_READ and not self._read(c):
+                        ended.append((c, False))
+                    elif mask & selectors.EVENT_WRITE and c.pending is not None:
+                        if not self._write(c, self._clock()):
+                            ended.append((c, False))
+                        elif c.pending is None:
+                            sel.modify(c.sock, selectors.EVENT_READ, c)
+                now = self._clock()
+                for c in clients.values():
+                    if c.pending is not None and now - c.progress > cfg.send_timeout_s:
+                        ended.append((c, True))
+                for c, stalled in ended:
+                    if clients.pop(c.sock, None) is not None:
+                        self._end(sel, c, stalled)
+        except Exception:  # noqa: BLE001 - a bug here must end the streams, not hang them
+            logger.exception("console: the stream thread failed; streams ended, new ones refused")
+        finally:
+            with self._lock:
+                self._stopping.set()
+                incoming, self._incoming = self._incoming, []
+            for c in list(clients.values()) + incoming:
+                self._end(sel if c.sock in clients else None, c, False)
+            sel.close()
+
+    @staticmethod
+    def _read(c: _Client) -> bool:
+        """Whether the client is still there (it sends nothing after its request: EOF means gone)."""
+        try:
+            return bool(c.sock.recv(4096))
+        except (BlockingIOError, InterruptedError):
+            return True
+        except OSError:
+            return False
+
+    def _write(self, c: _Client, now: float) -> bool:
+        """Send what the socket takes now; False when the client is gone."""
+        assert c.pending is not None
+        try:
+            n = c.sock.send(c.pending)
+        except (BlockingIOError, InterruptedError):
+            return True
+        except OSError:
+            return False
+        if n:
+            c.progress = now
+            c.pending = c.pending[n:] if n < len(c.pending) else None
+            if c.pending is None and c.is_frame:
+                with self._lock:
+                    self._sent += 1
+        return True
+
+    def _end(self, sel: selectors.BaseSelector | None, c: _Client, stalled: bool) -> None:
+        if sel is not None:
+            with contextlib.suppress(KeyError, ValueError, OSError):
+                sel.unregister(c.sock)
+        with contextlib.suppress(OSError):
+            c.sock.close()
+        with self._lock:
+            self._count -= 1
+            self._dropped += stalled
+        if stalled:
+            logger.info("console: stream client %s took nothing for %g s; dropped", c.name or "?",
+                        self.config.send_timeout_s)
