@@ -36,6 +36,9 @@ app.add_typer(devices, name="devices")
 
 CameraOpt = Annotated[str, typer.Option("--camera", "-c", metavar="URL",
                                         help="Camera URL, e.g. 'sim://?camera=0' (see: devices list).")]
+KeyOpt = Annotated[Path | None, typer.Option(
+    "--key", metavar="FILE", help="The rig key (from: blobcap-host key new): sign every datagram to the host and "
+                                  "take only its signed answers. Needed when the host has one.")]
 FramesOpt = Annotated[int | None, typer.Option("--frames", "-n", min=0, metavar="N",
                                                   help="Stop after N frames (default: at the end or on Ctrl-C).")]
 
@@ -57,6 +60,7 @@ def record(
                                       "blobcap-host), so takes recorded on several PCs replay on one timeline.")] = None,
     camera_id: Annotated[int, typer.Option("--camera-id", min=0, max=65535, metavar="N",
                                            help="This camera's index in the rig (with --sync).")] = 0,
+    key: KeyOpt = None,
 ) -> None:
     """Record a camera to a take directory.
 
@@ -71,7 +75,7 @@ def record(
 
     stop = threading.Event()
     progress = _Progress(out)
-    with _synced(sync, camera_id) as clock_sync, open_camera(camera) as cam, _stop_on_ctrl_c(stop):
+    with _synced(sync, camera_id, key) as clock_sync, open_camera(camera) as cam, _stop_on_ctrl_c(stop):
         host_time = host_timeline = None
         if clock_sync is not None:
             host_time, host_timeline = clock_sync.to_host, clock_sync.host_timeline()
@@ -87,8 +91,23 @@ def record(
     typer.echo(f"recorded {info.frames} frames {info.size[0]}×{info.size[1]} to {out}{reason}", err=True)
 
 
+def signed(sender: Any, key: Path | None) -> Any:
+    """`sender`, signing with the rig key in file `key` (None: as it is). Raises ConfigError for a
+    key file that is missing, open to others or malformed (closing `sender`)."""
+    if key is None:
+        return sender
+    from hal import auth
+    from hal.link import SignedSender
+
+    try:
+        return SignedSender(sender, auth.load(key))
+    except BaseException:
+        sender.close()
+        raise
+
+
 @contextlib.contextmanager
-def _synced(url: str | None, camera_id: int) -> Iterator[Any]:
+def _synced(url: str | None, camera_id: int, key: Path | None = None) -> Iterator[Any]:
     """A running clock sync with the host at `url` (None: none), synced before it is handed out."""
     if url is None:
         yield None
@@ -97,7 +116,7 @@ def _synced(url: str | None, camera_id: int) -> Iterator[Any]:
     from hal.errors import DeviceError
     from hal.link import open_sender
 
-    with open_sender(url) as link, SyncClient(link, camera_id) as client:
+    with signed(open_sender(url), key) as link, SyncClient(link, camera_id) as client:
         if not client.wait_synced(timeout_s=5.0):
             raise DeviceError(f"--sync {url}: no clock-sync reply in 5 s; start blobcap-host there first (it "
                               f"answers clock sync on its --listen address), and let UDP from it reach this PC")
@@ -128,6 +147,7 @@ def run(
     stats_interval_s: Annotated[float | None, typer.Option(
         "--stats-interval", min=0.001, metavar="S", help="Seconds between stats lines [default: 5].")] = None,
     frames: FramesOpt = None,
+    key: KeyOpt = None,
 ) -> None:
     """Run the edge agent: capture, extract the six blobs, send one packet per frame to the host.
 
@@ -159,7 +179,7 @@ def run(
     cv2.setNumThreads(1)
     from hal.clocksync import SyncClient
 
-    with open_sender(config.host, clock=clock) as sender, contextlib.ExitStack() as closing:
+    with signed(open_sender(config.host, clock=clock), key) as sender, contextlib.ExitStack() as closing:
         # Clock sync: the host converts capture times with it, and a camera whose frames are
         # placed on the host's timeline (a shared sim start, a replay) maps instants through it.
         sync = SyncClient(sender, config.camera_id, clock=clock) if getattr(sender, "two_way", False) else None

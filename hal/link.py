@@ -32,6 +32,7 @@ datagram with the injected clock right after it arrives, so the host can measure
 from __future__ import annotations
 
 import collections
+import logging
 import select
 import socket
 import threading
@@ -46,7 +47,9 @@ if TYPE_CHECKING:
     from hal.auth import RigKey
 
 UDP_SEND = Scheme("udp", "HOST:PORT", {}, target_required=True, summary="send datagrams to HOST:PORT")
-UDP_RECV = Scheme("udp", "HOST:PORT", {"rcvbuf": Opt(int, 4 << 20, "socket receive buffer, bytes", min=4096)},
+UDP_RECV = Scheme("udp", "HOST:PORT", {"rcvbuf": Opt(int, 4 << 20, "socket receive buffer, bytes", min=4096),
+                                       "filter": Opt(bool, True, "drop datagrams that do not start like a blobcap "
+                                                                 "message in the kernel (Linux)")},
                   target_required=True, summary="receive datagrams on HOST:PORT (0.0.0.0 = every interface)")
 MEM = Scheme("mem", "NAME", {"depth": Opt(int, 1024, "datagrams kept before the oldest is dropped", min=1)},
              target_required=True, summary="an in-process queue, for tests")
@@ -134,15 +137,65 @@ class UdpSender:
         self.close()
 
 
+# A classic BPF program (Linux SO_ATTACH_FILTER) run by the kernel on every datagram before it is
+# queued to the socket: offset 0 is the UDP header, the payload starts at 8. It keeps what starts
+# with the blobcap magic and version and drops the rest, so a flood of junk never wakes the host.
+_SO_ATTACH_FILTER, _SO_MEMINFO, _SK_MEMINFO_DROPS = 26, 55, 8
+_BLOBCAP_FILTER = (
+    (0x20, 0, 0, 8),            # ld  word [8]        the magic
+    (0x15, 0, 3, 0x424C4243),   # jeq "BLBC"  else drop
+    (0x30, 0, 0, 12),           # ldb [12]            the version
+    (0x15, 0, 1, 1),            # jeq 1       else drop
+    (0x06, 0, 0, 0xFFFFFFFF),   # ret: keep it whole
+    (0x06, 0, 0, 0),            # ret: drop
+)
+
+
+def _attach_filter(sock: socket.socket, url: str) -> bool:
+    """Attach `_BLOBCAP_FILTER`; False (said once) where the kernel cannot (not Linux)."""
+    import ctypes
+    import struct as struct_
+
+    code = b"".join(struct_.pack("HBBI", *ins) for ins in _BLOBCAP_FILTER)
+    buf = ctypes.create_string_buffer(code, len(code))   # the kernel copies it during the call
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, struct_.pack("HL", len(_BLOBCAP_FILTER),
+                                                                          ctypes.addressof(buf)))
+    except (OSError, struct_.error) as exc:
+        logging.getLogger("hal.link").info("%s: no kernel filter (%s): every datagram reaches the host", url, exc)
+        return False
+    return True
+
+
+def _set_rcvbuf(sock: socket.socket, want: int, url: str) -> int:
+    """Ask for a `want`-byte receive buffer (a burst, or a flood of junk, waits there while the
+    host works through it) -> what the kernel gave. Root may exceed net.core.rmem_max
+    (SO_RCVBUFFORCE); anyone else is capped by it, which is said once."""
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    try:
+        if force is None:
+            raise PermissionError
+        sock.setsockopt(socket.SOL_SOCKET, force, want)
+    except PermissionError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, want)
+    got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2   # Linux reports twice the payload
+    if got < want:
+        logging.getLogger("hal.link").warning(
+            "%s: receive buffer %d KiB, asked %d KiB: bursts beyond it are lost; raise it with `sysctl -w "
+            "net.core.rmem_max=%d`", url, got >> 10, want >> 10, want)
+    return got
+
+
 class UdpReceiver:
-    def __init__(self, url: str, host: str, port: int, rcvbuf: int, clock: Clock) -> None:
+    def __init__(self, url: str, host: str, port: int, rcvbuf: int, clock: Clock, filter: bool = True) -> None:
         self.url = url
         self.clock = clock
         self.stats = LinkStats()
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            self.rcvbuf_bytes = _set_rcvbuf(self._sock, rcvbuf, url)
+            self.filtered = filter and _attach_filter(self._sock, url)
             self._sock.bind((host, port))
         except OSError as exc:
             self._sock.close()
@@ -153,6 +206,18 @@ class UdpReceiver:
     @property
     def address(self) -> tuple[str, int]:
         return self._sock.getsockname()[:2]
+
+    @property
+    def kernel_dropped(self) -> int | None:
+        """Datagrams the kernel dropped for this socket: refused by the filter (not blobcap) or
+        the receive buffer full (the host fell behind). None where the kernel does not say."""
+        import struct as struct_
+
+        try:
+            info = self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 9 * 4)
+            return struct_.unpack_from("9I", info)[_SK_MEMINFO_DROPS]
+        except (OSError, struct_.error):
+            return None
 
     def recv(self, timeout_s: float) -> tuple[bytes, int] | None:
         """The next datagram and its arrival time (ns, the receiver's clock), or None on timeout."""
@@ -387,7 +452,7 @@ def open_receiver(url: str, clock: Clock | None = None) -> DatagramReceiver:
     if parsed.scheme == "mem":
         return MemReceiver(url, _mem_queue(parsed.target, parsed["depth"]), clock)
     host, port = _host_port(url, parsed.target)
-    return UdpReceiver(url, host, port, parsed["rcvbuf"], clock)
+    return UdpReceiver(url, host, port, parsed["rcvbuf"], clock, parsed["filter"])
 
 
 class SignedSender:

@@ -35,6 +35,9 @@ from host.robot_cli import DryRunOpt, RobotOpt, RobotProfileOpt, RobotTorqueOffO
 app = make_app("blobcap host: fuse the cameras' blobs into one body, render it, relay it.")
 app.add_typer(devices, name="devices")
 app.add_typer(robot_app, name="robot")
+key_app = typer.Typer(help="The rig key: what the host and the edges sign their datagrams with.",
+                      no_args_is_help=True, add_completion=False, rich_markup_mode=None)
+app.add_typer(key_app, name="key")
 
 logger = logging.getLogger("blobcap-host")
 
@@ -61,6 +64,12 @@ RecordingArg = Annotated[Path, typer.Argument(metavar="DIR", help="A recording: 
 FramesOpt = Annotated[int | None, typer.Option(
     "--frames", "-n", min=1, metavar="N", help="Stop after the first N frames: the poses of N frame periods of "
                                                 "capture time from the first.")]
+KeyOpt = Annotated[Path | None, typer.Option(
+    "--key", metavar="FILE", help="The rig key (make one: blobcap-host key new FILE; give every edge a copy): only "
+                                  "datagrams signed with it are let in, and the answers are signed.")]
+InsecureOpt = Annotated[bool, typer.Option(
+    "--insecure", help="Listen beyond loopback without a rig key: anyone on the network can then move the avatar "
+                       "and the robot.")]
 RenderOpt = Annotated[bool, typer.Option("--render/--no-render", help="Draw the live view (the avatar kicking the "
                                                                       "ball) in a render process, for the console.")]
 
@@ -181,6 +190,8 @@ def run(
     robot_profile: RobotProfileOpt = None,
     dry_run: DryRunOpt = False,
     robot_torque_off: RobotTorqueOffOpt = False,
+    key: KeyOpt = None,
+    insecure: InsecureOpt = False,
 ) -> None:
     """Receive blob packets, group the views of each instant, fuse them, solve the body.
 
@@ -194,8 +205,11 @@ def run(
     datagram for `replay`; --bvh / --csv / --video write the poses as they come. --robot URL
     --robot-profile FILE relays the pose to a servo robot (host.robot_link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
+    --key FILE lets in only what the rig's edges signed (their --key); without one the host
+    listens only on loopback, unless --insecure.
     """
     from hal.calibration import Rig
+    from host.receiver import listen_key
     from hal.clock import SystemClock
     from host.console import StatusBoard, console_session
     from host.export import ExportPaths, exporting
@@ -208,13 +222,14 @@ def run(
     from host.robot_link import relaying
 
     relay_cfg = relay_config(robot, robot_profile, dry_run, robot_torque_off)
+    rig_key = listen_key(listen, key, insecure)
     rig_model = Rig.load(rig)
     config = _host_config(fusion, height, fps, compare=False)   # live: only the estimator that drives the body
     clock, stop = SystemClock(), threading.Event()
     latencies: list[int] = []
     board = StatusBoard(rig_model.names)
     pipeline = Pipeline(rig_model, config)
-    with Receiver.open(listen, camera_ids_of(rig_model), config.receiver, clock) as receiver, \
+    with Receiver.open(listen, camera_ids_of(rig_model), config.receiver, clock, key=rig_key) as receiver, \
             stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
             console_session(board, address=console, serve=not no_console, table=table) as session, \
             relaying(relay_cfg, clock=clock, board=board, say=session.say) as relay, \
@@ -223,7 +238,8 @@ def run(
             recording(record, receiver, rig_model, config, clock=clock), \
             exporting(ExportPaths(bvh=bvh, csv=csv, video=video), config, rig_model) as export_sinks:
         board.attach(stats=receiver.stats)
-        logger.info("listening on %s for %d cameras (%s)", listen, len(rig_model), ", ".join(rig_model.names))
+        logger.info("listening on %s for %d cameras (%s); %s", listen, len(rig_model), ", ".join(rig_model.names),
+                    f"rig key {key} (id {rig_key.key_id})" if rig_key else "no rig key: unauthenticated")
         view_sinks = [view.submit] if view is not None else []
         feedback = EdgeFeedback(rig_model, receiver.send_to_camera, receiver.sync_epoch)
         stats = run_loop(receiver, pipeline, clock=clock, frames=frames, until_end=until_end, stop=stop,
@@ -237,6 +253,23 @@ def run(
         logger.info("%s", format_relay(relay.summary()))
     if signal.SIGINT in caught:
         raise typer.Exit(130)
+
+
+@key_app.command("new")
+def key_new(
+    path: Annotated[Path, typer.Argument(metavar="FILE", help="The key file to write (mode 0600).")],
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing key (every edge then needs the new "
+                                                        "one).")] = False,
+) -> None:
+    """Make a new rig key: 32 random bytes, readable by you only.
+
+    Give it to the host (run --key FILE) and copy it to every edge PC (blobcap-edge run --key
+    FILE), e.g. with scp, keeping its mode 0600. Datagrams not signed with it are refused.
+    """
+    from hal import auth
+
+    made = auth.make(path, overwrite=force)
+    typer.echo(f"rig key {path}: id {made.key_id}; give it to the host (--key) and copy it to every edge")
 
 
 def _summarize(stats, latencies_ns, rstats, report: Path | None, extra: dict | None = None) -> None:

@@ -29,6 +29,7 @@ this process in any case, see `host.edges`).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
@@ -44,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hal import tomlw
+from hal import auth, tomlw
 from hal.calibration import Rig, arc_rig, view_deg
 from hal.clock import Clock, SystemClock
 from hal.errors import ConfigError
@@ -169,8 +170,9 @@ def deployed_edge_configs(rig: Rig, work: Path) -> list[Path]:
 
 
 def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int, t0_ns: int,
-                  hosts: Sequence[str] | None = None) -> list[EdgeStep]:
-    """The edges' run commands; `hosts`: the address each edge sends to (default loopback)."""
+                  hosts: Sequence[str] | None = None, key: Path | None = None) -> list[EdgeStep]:
+    """The edges' run commands; `hosts`: the address each edge sends to (default loopback);
+    `key`: the rig key file they sign with."""
     w, h = config.processing_size
     configs = edge_configs(Rig.load(rig_path), work)
     hosts = list(hosts) if hosts is not None else ["127.0.0.1"] * n
@@ -179,7 +181,8 @@ def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: 
                       sim_url(config, rig_path, i, t0_ns=t0_ns, **phase),
                       "--camera-id", str(i), "--host", f"udp://{hosts[i]}:{port}",
                       "--background", str(work / f"background_{i}.npz"), "--colours", str(work / f"colours_{i}.toml"),
-                      "--processing-size", f"{w}x{h}", "--stats-interval", "5"),
+                      "--processing-size", f"{w}x{h}", "--stats-interval", "5",
+                      *(("--key", str(key)) if key is not None else ())),
                      work / f"edge_{i}.log", f"camera {i}: blobcap-edge run")
             for i in range(n)]
 
@@ -244,6 +247,42 @@ def score(poses: Sequence[PoseFrame], truth_at: Callable[[np.ndarray], tuple[np.
 
 
 # -- the run -------------------------------------------------------------------------------------
+
+
+class _Supervisor:
+    """What the demo does when an edge process dies mid-run (killed, crashed): say so in one line,
+    go on with the views left, and start it again after `backoff_s` (at most `max_restarts`
+    times per camera), as a camera PC's service manager would; the host takes it back when
+    its packets come (a new edge start: `host.receiver`)."""
+
+    def __init__(self, edges: EdgeProcesses, say: Callable[[str], None], backoff_s: float = 1.0,
+                 max_restarts: int = 3) -> None:
+        self.edges, self.say = edges, say
+        self.backoff_ns, self.max_restarts = round(backoff_s * 1e9), max_restarts
+        self.exits: list[Any] = []
+        self.restarted: list[tuple[int, int]] = []
+        self._due: dict[int, int] = {}
+
+    def tick(self, now_ns: int) -> None:
+        for e in self.edges.exits(now_ns):
+            self.exits.append(e)
+            again = sum(1 for k, _ in self.restarted if k == e.index) < self.max_restarts
+            how = f"a signal ({-e.code})" if e.code < 0 else f"exit {e.code}"
+            self.say(f"camera {e.index}: its edge process ended ({how}): going on with the other views"
+                     + (f"; starting it again in {self.backoff_ns / 1e9:g} s" if again else "") + f" ({e.tail})")
+            if again:
+                self._due[e.index] = now_ns + self.backoff_ns
+        for k, due in list(self._due.items()):
+            if now_ns >= due:
+                del self._due[k]
+                self.edges.restart(k)
+                self.restarted.append((k, now_ns))
+                self.say(f"camera {k}: its edge process started again")
+
+    def report(self, t0_ns: int) -> list[dict[str, Any]]:
+        return [{"camera": e.index, "exit": e.code, "at_s": (e.t_ns - t0_ns) / 1e9,
+                 "restarted_at_s": next(((t - t0_ns) / 1e9 for k, t in self.restarted if k == e.index and t >= e.t_ns),
+                                        None)} for e in self.exits]
 
 
 def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, t0_ns: int,
@@ -341,11 +380,14 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         run_steps(second)
         world = World.from_url(sim_url(config, rig_path, 0))
         host_config = config.host
+        # A key per run: the demo's edges and host speak authenticated, as a deployed rig does.
+        key_path = work / "rig.key"
+        rig_key = auth.make(key_path, overwrite=True)
         poses: list[PoseFrame] = []
         with relaying(config.robot, clock=clock, board=board, say=say) as relay, \
                 rendering(config.render, BodyDims.from_height(host_config.height_m), rig, board=board) as view, \
                 Receiver.open("udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", camera_ids_of(rig),
-                              host_config.receiver, clock) as receiver, \
+                              host_config.receiver, clock, key=rig_key) as receiver, \
                 recording(config.record, receiver, rig, host_config, clock=clock), \
                 exporting(config.export, host_config, rig) as export_sinks, \
                 (Namespaces(n) if config.isolate else contextlib.nullcontext(None)) as pcs, \
@@ -355,7 +397,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             t0_ns = clock.now_ns() + round(startup_s * 1e9)
             hosts = [pc.host_ip for pc in pcs] if pcs else None
             true_offsets = [-pc.monotonic_offset_ns for pc in pcs] if pcs else [0] * n
-            steps = run_steps_for(config, rig_path, n, work, port, t0_ns, hosts)
+            steps = run_steps_for(config, rig_path, n, work, port, t0_ns, hosts, key=key_path)
             for i, step in enumerate(steps):
                 edges.start(step, pcs[i] if pcs else None)
             sampler = _ClockSampler(receiver, clock, true_offsets).start()
@@ -374,8 +416,9 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                 if pose.t_capture_ns < end_ns:
                     poses.append(pose)
 
+            supervisor = _Supervisor(edges, say)
+
             def watch() -> str:
-                edges.check()
                 return receiver.stats().summary()
 
             feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch)
@@ -385,8 +428,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                 board.attach(stats=receiver.stats)
                 live_sinks.append(board.on_pose)
             run(receiver, pipeline, clock=clock, stop=stop, until_ns=end_ns + round(0.5e9),
-                sinks=live_sinks, status=watch)
-            edges.check() if not stop.is_set() else None
+                sinks=live_sinks, status=watch, tick=supervisor.tick)
+            supervisor.tick(clock.now_ns())
             rstats = receiver.stats()
             clock_figures = sampler.stop()
             codes = edges.close()
@@ -403,8 +446,13 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             "isolate": config.isolate, "phases": config.phases, "clock": clock_figures,
             "packets": {"received": sum(c.received for c in cams), "lost": sum(c.lost for c in cams),
                         "malformed": rstats.malformed, "late": sum(c.late for c in cams),
-                        "bad_time": sum(c.bad_time for c in cams)},
-            "edge_exit_codes": codes, "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
+                        "bad_time": sum(c.bad_time for c in cams), "deaths": sum(c.deaths for c in cams),
+                        "auth_failed": sum(rstats.auth_failed.values()),
+                        "stale_epoch": sum(c.stale_epoch for c in cams), "datagrams": rstats.datagrams,
+                        "key_id": rig_key.key_id},
+            "edge_exit_codes": codes, "edge_exits": supervisor.report(t0_ns),
+            "views_per_pose": {str(k): v for k, v in sorted(collections.Counter(len(p.cameras) for p in poses).items())},
+            "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
             "feedback": feedback.summary(),
         })
         return DemoResult(report, poses)
@@ -433,7 +481,16 @@ def format_report(report: dict[str, Any]) -> str:
     lines.append("IK joints (no target: measures the swivel and pan assumptions), median / p95 mm: " + ", ".join(
         f"{k} {v['median']:.0f}/{v['p95']:.0f}" for k, v in report["joint_error_mm"].items()))
     p = report["packets"]
-    lines.append(f"packets: {p['received']} received, {p['lost']} lost, {p['malformed']} malformed, {p['late']} late")
+    lines.append(f"packets: {p['received']} received, {p['lost']} lost, {p['malformed']} malformed, {p['late']} late"
+                 + (f"; signed with the run's rig key (id {p['key_id']}), {p.get('auth_failed', 0)} refused"
+                    if p.get("key_id") else ""))
+    exits = report.get("edge_exits") or []
+    if exits:
+        lines.append("edges lost mid-run: " + "; ".join(
+            f"camera {e['camera']} at {e['at_s']:.1f} s (exit {e['exit']})"
+            + (f", back at {e['restarted_at_s']:.1f} s" if e.get("restarted_at_s") is not None else ", not restarted")
+            for e in exits) + "; views per pose: " + ", ".join(
+            f"{k}: {v}" for k, v in sorted(report.get("views_per_pose", {}).items(), reverse=True)))
     clock = report.get("clock") or {}
     if clock:
         lines.append("clock sync, host − edge offset estimated vs true (error at 2 s after the first exchange / "

@@ -86,24 +86,66 @@ def run_steps(steps: Sequence[EdgeStep], *, parallel: int = 2, timeout_s: float 
             future.result()
 
 
+@dataclass(frozen=True)
+class EdgeExit:
+    """An edge child that ended on its own: which (its index in start order), its exit code (a
+    negative one: the signal that killed it), when (the caller's clock), and its log's tail."""
+
+    index: int
+    what: str
+    code: int
+    t_ns: int
+    tail: str
+
+
 class EdgeProcesses:
-    """Long-running `blobcap-edge run` children, stopped (and reaped) on close, whatever happens."""
+    """Long-running `blobcap-edge run` children, stopped (and reaped) on close, whatever happens.
+
+    A child that dies is not the end of the run: `exits` reports it once, and `restart` starts
+    its step again (as systemd's Restart=on-failure would on a camera PC), so a rig loses that
+    view for a while instead of the run."""
 
     def __init__(self) -> None:
         self.procs: list[tuple[subprocess.Popen, EdgeStep]] = []
+        self._isolated: list[Any] = []
+        self._reported: set[int] = set()
+        self.restarts = 0
 
     def start(self, step: EdgeStep, isolated: Any = None) -> subprocess.Popen:
         """Start `step`; with `isolated` (a `hal.netns.Isolated`), inside that simulated PC's
         network and time namespaces."""
-        log = open(step.log, "w")
+        proc = self._spawn(step, isolated, "w")
+        self.procs.append((proc, step))
+        self._isolated.append(isolated)
+        return proc
+
+    def _spawn(self, step: EdgeStep, isolated: Any, mode: str) -> subprocess.Popen:
+        log = open(step.log, mode)
         kwargs = isolated.popen_kwargs(_die_with_parent) if isolated is not None else {"preexec_fn": _die_with_parent}
         try:
             proc = subprocess.Popen([*edge_command(), *step.args], stdout=log, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, **kwargs)
         finally:
             log.close()  # the child holds its own copy
-        self.procs.append((proc, step))
         return proc
+
+    def exits(self, now_ns: int) -> list[EdgeExit]:
+        """The children that have ended since the last call (each reported once per run of it)."""
+        out = []
+        for k, (proc, step) in enumerate(self.procs):
+            rc = proc.poll()
+            if rc is not None and id(proc) not in self._reported:
+                self._reported.add(id(proc))
+                out.append(EdgeExit(k, step.what, rc, now_ns, tail(step.log, 3)))
+        return out
+
+    def restart(self, index: int) -> None:
+        """Start child `index`'s step again (its log appended to), if it has ended."""
+        proc, step = self.procs[index]
+        if proc.poll() is None:
+            return
+        self.procs[index] = (self._spawn(step, self._isolated[index], "a"), step)
+        self.restarts += 1
 
     def check(self, ending: bool = False) -> None:
         """Raise DeviceError if a child has exited on its own; with `ending` (children that end

@@ -236,12 +236,15 @@ class LoopStats:
 
 def run(receiver, pipeline: Pipeline, *, clock: Clock, poses: int | None = None, frames: int | None = None,
         until_end: bool = False, stop: threading.Event | None = None, until_ns: int | None = None,
-        sinks: Sequence[Callable[[PoseFrame], None]] = (), status: Callable[[], str] | None = None) -> LoopStats:
+        sinks: Sequence[Callable[[PoseFrame], None]] = (), status: Callable[[], str] | None = None,
+        tick: Callable[[int], None] | None = None) -> LoopStats:
     """Receive, group, fuse, solve; hand each pose to `sinks`. Ends after `poses` poses; after
     the first `frames` frames (the poses whose capture instant lies within `frames` frame periods
     of the first pose's: a lost or split instant does not change where that is); once every
     camera has sent its end of stream (`until_end`, its last groups processed first); at
-    `until_ns`; or when `stop` is set. A stats line is logged every `stats_interval_s`."""
+    `until_ns`; or when `stop` is set. A stats line is logged every `stats_interval_s`. `tick`,
+    if given, is called with the time between receives (at least every 50 ms): a supervisor's
+    hook (the demo restarts edges that died there); it must not block."""
     stats = LoopStats()
     stop = stop or threading.Event()
     interval_ns = round(pipeline.config.stats_interval_s * 1e9)
@@ -273,6 +276,8 @@ def run(receiver, pipeline: Pipeline, *, clock: Clock, poses: int | None = None,
             if poses is not None and stats.poses >= poses:
                 stop.set()
                 break
+        if tick is not None:
+            tick(clock.now_ns())
         if until_end and not stop.is_set() and receiver.all_ended():
             logger.info("every camera's stream has ended")
             break

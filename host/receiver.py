@@ -105,7 +105,7 @@ from hal.link import open_receiver
 from hal.wire import FLAG_DAMAGED_FRAME, FLAG_FRAMES_LOST, BlobPacket, decode_message
 
 __all__ = ["REASONS", "Group", "CameraStats", "ReceiverStats", "Assembler", "ReceiverConfig", "Receiver",
-           "ReceiverTap", "camera_ids_of"]
+           "ReceiverTap", "camera_ids_of", "listen_key", "is_loopback"]
 
 logger = logging.getLogger(__name__)
 
@@ -114,6 +114,7 @@ REASONS = ("complete", "overtaken", "deadline", "flushed", "overflow")
 _RATE_WINDOW_NS = 1_000_000_000   # packets/s over the last second
 _MAX_KEYS = 64                    # distinct unknown ids / bad sources remembered (the rest pooled)
 _OTHER = "other"
+_DRAIN = 255                      # datagrams handled per poll when they queue up
 MAX_GAP = 1 << 16                 # a larger forward jump of the counter is not loss (36 min at 30 fps)
 WARN_EVERY_NS = 5_000_000_000     # one warning line per camera/source per cause this often
 
@@ -256,6 +257,7 @@ class ReceiverStats:
     malformed_by_source: Mapping[str, int]
     datagrams: int = 0
     handoff_dropped: int = 0
+    kernel_dropped: int | None = None
     auth_failed: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
     auth_failed_by_source: Mapping[str, int] = field(default_factory=lambda: MappingProxyType({}))
 
@@ -286,7 +288,8 @@ class ReceiverStats:
                             ("unknown camera", sum(self.unknown_cameras.values())),
                             ("auth failed", sum(self.auth_failed.values())),
                             ("stale epoch", sum(c.stale_epoch for c in self.cameras)),
-                            ("hand-off dropped", self.handoff_dropped)):
+                            ("hand-off dropped", self.handoff_dropped),
+                            ("dropped by the kernel (not blobcap, or buffer full)", self.kernel_dropped or 0)):
             if value:
                 parts.append(f"{name} {value}")
         dead = [c.camera_id for c in self.cameras if not c.alive and not c.ended]
@@ -1103,6 +1106,13 @@ class Receiver:
             if got is None:
                 return self.poll(self.clock.now_ns())
             out = self.handle(*got)
+            # Drain what has queued up before the next poll: under a flood the time goes into
+            # rejecting datagrams, not into polling between each two of them.
+            for _ in range(_DRAIN):
+                got = self._recv(0.0)
+                if got is None:
+                    break
+                out += self.handle(*got)
             if out or self.clock.now_ns() >= t_end:
                 return out
 
@@ -1187,7 +1197,8 @@ class Receiver:
             datagrams = self._datagrams
         with self._cond:
             dropped = self._dropped
-        return replace(s, datagrams=datagrams, handoff_dropped=dropped)
+        return replace(s, datagrams=datagrams, handoff_dropped=dropped,
+                       kernel_dropped=getattr(self.link, "kernel_dropped", None))
 
     def close(self) -> None:
         self.stop()
@@ -1198,6 +1209,42 @@ class Receiver:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def is_loopback(url: str) -> bool:
+    """Whether a receiver URL listens only on this machine (127.0.0.0/8, ::1, localhost, mem://)."""
+    import ipaddress
+
+    from hal.url import split
+
+    scheme, target, _ = split(url)
+    if scheme == "mem":
+        return True
+    host = target.rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def listen_key(url: str, key_path: Any, insecure: bool) -> auth.RigKey | None:
+    """The rig key a host listening on `url` uses: loaded from `key_path`; None without one,
+    which is allowed on loopback, or anywhere with `insecure` (logged as a warning). Raises
+    ConfigError for a listener beyond loopback with neither, or a bad key file."""
+    from hal.errors import ConfigError
+
+    if key_path is not None:
+        return auth.load(key_path)
+    if is_loopback(url):
+        return None
+    if not insecure:
+        raise ConfigError(f"--listen {url}: beyond loopback the host needs the rig key, or anyone on the network "
+                          f"can move the avatar and the robot; make one with `blobcap-host key new rig.key`, give "
+                          f"it with --key rig.key (and to every edge), or say --insecure")
+    logger.warning("listening on %s without a rig key (--insecure): any sender on the network is believed", url)
+    return None
 
 
 def camera_ids_of(rig: Sequence[Any] | Any) -> tuple[int, ...]:

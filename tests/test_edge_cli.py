@@ -105,7 +105,9 @@ def receive(rx, n: int, proc: subprocess.Popen, timeout_s: float = 60) -> list[t
 def check_packets(got: list[tuple[wire.BlobPacket, int]], camera_id: int) -> None:
     packets = [p for p, _ in got]
     counters, seqs = [p.counter for p in packets], [p.seq for p in packets]
-    assert all(b > a for a, b in zip(counters, counters[1:])) and counters[0] == 0
+    # The edge start's epoch above, the packets from 0 below (hal.wire).
+    assert all(b > a for a, b in zip(counters, counters[1:])) and counters[0] & 0xFFFFFFFF == 0
+    assert len({c >> 32 for c in counters}) == 1 and counters[0] >> 32 > 0
     assert all(b > a for a, b in zip(seqs, seqs[1:]))
     for p, t_received_ns in got:
         assert p.camera_id == camera_id and (p.width, p.height) == (640, 480)

@@ -138,7 +138,7 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
                 break
             for p in synthetic_packets(rig, k, clock.now_ns(), world):
                 tx.send(encode(p))
-            tx.send(b"garbage that is not a packet")
+            tx.send(b"BLBC\x01 garbage that is not a packet")   # past the kernel filter: counted as malformed
             time.sleep(1 / 30)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err

@@ -15,7 +15,7 @@ from hal.link import open_receiver, open_sender
 
 def test_udp_loopback_delivers_datagrams_with_arrival_times():
     clock = FakeClock(5_000)
-    with open_receiver("udp://127.0.0.1:0", clock=clock) as rx:
+    with open_receiver("udp://127.0.0.1:0?filter=0", clock=clock) as rx:   # raw bytes: no blobcap filter
         host, port = rx.address
         with open_sender(f"udp://127.0.0.1:{port}") as tx:
             for i in range(20):
@@ -29,7 +29,7 @@ def test_udp_loopback_delivers_datagrams_with_arrival_times():
 
 def test_recv_from_names_the_sender():
     clock = FakeClock(7)
-    with open_receiver("udp://127.0.0.1:0", clock=clock) as rx, open_sender(f"udp://127.0.0.1:{rx.address[1]}") as tx:
+    with open_receiver("udp://127.0.0.1:0?filter=0", clock=clock) as rx, open_sender(f"udp://127.0.0.1:{rx.address[1]}") as tx:
         tx.send(b"hello")
         data, t_ns, source = rx.recv_from(timeout_s=1.0)
         assert (data, t_ns) == (b"hello", 7)
@@ -98,7 +98,7 @@ def test_port_in_use_says_so():
 
 def test_udp_is_two_way_the_host_answers_the_sender_it_heard():
     host_clock, edge_clock = FakeClock(1_000), FakeClock(2_000)
-    with open_receiver("udp://127.0.0.1:0", clock=host_clock) as rx, \
+    with open_receiver("udp://127.0.0.1:0?filter=0", clock=host_clock) as rx, \
             open_sender(f"udp://127.0.0.1:{rx.address[1]}", clock=edge_clock) as tx, \
             open_sender(f"udp://127.0.0.1:{rx.address[1]}") as other:
         assert tx.two_way
@@ -159,3 +159,16 @@ def test_file_link_to_an_unwritable_place_is_one_clear_error(tmp_path):
 
     with pytest.raises(ConfigError, match="cannot write"):
         open_sender(f"file://{tmp_path}/no/such/dir/x.bclog")
+
+
+def test_the_kernel_filter_keeps_blobcap_messages_and_drops_the_rest_counting_them():
+    with open_receiver("udp://127.0.0.1:0") as rx, open_sender(f"udp://127.0.0.1:{rx.address[1]}") as tx:
+        assert rx.filtered
+        junk = [b"", b"x", b"garbage" * 50, b"BLBC\x02other version", b"BLB"]
+        for data in junk:
+            tx.send(data)
+        tx.send(b"BLBC\x01 starts like a message")   # kept: decoding is the host's job
+        got = rx.recv_from(5.0)
+        assert got is not None and got[0] == b"BLBC\x01 starts like a message"
+        assert rx.recv_from(0.0) is None
+        assert rx.kernel_dropped == len(junk)

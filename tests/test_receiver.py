@@ -420,7 +420,7 @@ def test_receiver_over_udp_survives_garbage_and_counts_it():
                 cam0.send(b"")                                          # empty
                 sent += 2
             if i == 2:
-                stranger.send(os.urandom(100))                          # random bytes from nobody known
+                stranger.send(os.urandom(100).replace(b"BLBC", b"xxxx"))  # random bytes: the kernel's filter drops them
                 stranger.send(b"BLBC" + bytes(60))                      # right magic, wrong everything
                 bad_crc = bytearray(data)
                 bad_crc[60] ^= 0xFF
@@ -435,10 +435,12 @@ def test_receiver_over_udp_survives_garbage_and_counts_it():
             sock.close()
     assert [g.complete for g in groups] == [True, True, True]
     assert [g.packets[0].seq for g in groups] == [0, 1, 2]
-    assert s.datagrams == sent
-    assert s.malformed == 5
-    assert s.camera(0).malformed == 2                       # its socket's bad datagrams are its own
-    assert sum(s.malformed_by_source.values()) == 3         # the stranger's, by "host:port"
+    # The random bytes, the empty datagram and the one of version 0 never start like a blobcap
+    # message: the socket's kernel filter drops them (counted there), the rest are counted here.
+    assert s.datagrams == sent - 3 and s.kernel_dropped == 3
+    assert s.malformed == 2
+    assert s.camera(0).malformed == 1                       # its socket's bad datagrams are its own
+    assert sum(s.malformed_by_source.values()) == 1         # the stranger's, by "host:port"
     (src,) = s.malformed_by_source
     assert src.startswith("127.0.0.1:")
     assert s.unknown_cameras == {9: 1}

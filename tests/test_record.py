@@ -273,7 +273,7 @@ def _live_run(directory: Path, rig, world, seconds: float = 2.5):
                             continue
                         tx.send(encode(p))
                     if k % 15 == 7:
-                        tx.send(b"\x00junk that is not a blob packet")
+                        tx.send(b"BLBC\x01junk that is not a blob packet")   # past the kernel filter
 
         sender = threading.Thread(target=send)
         sender.start()
