@@ -48,6 +48,7 @@ import contextlib
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -219,7 +220,7 @@ def load_background(path: str | os.PathLike) -> BackgroundModel:
         raise ConfigError(f"{what}: not found; build one from frames of the empty scene first") from None
     except IsADirectoryError:
         raise ConfigError(f"{what}: is a directory, not a background model (.npz)") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
         raise ConfigError(f"{what}: not a readable .npz file ({_short(exc)}); rebuild it from the empty scene") from None
     try:
         if not isinstance(npz, np.lib.npyio.NpzFile):
@@ -240,7 +241,11 @@ def load_background(path: str | os.PathLike) -> BackgroundModel:
             camera = str(npz["camera"])
     except ConfigError:
         raise
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, TypeError) as exc:
+    # What a cut or flipped zip raises when a member is read: zipfile's CRC check, zlib's inflate,
+    # numpy's .npy header parser; TypeError/ValueError/OverflowError: int() of an array that is
+    # not one finite number.
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError,
+            TypeError, OverflowError) as exc:
         raise ConfigError(f"{what}: corrupt ({_short(exc)}); rebuild it from the empty scene") from None
     if mean.shape != (h, w, 3) or spread.shape != (h, w, 3):
         raise ConfigError(f"{what}: arrays {mean.shape} / {spread.shape} do not match its size {w}×{h}")

@@ -29,6 +29,7 @@ types and bad values raise `ConfigError` naming the key and the file, on one lin
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,12 +46,23 @@ DEFAULT_PROCESSING_SIZE = (320, 240)
 _MAX_PX = 65535  # the wire's image size fields are uint16
 
 
+# ASCII digits only, and few: str.isdigit() also passes "²" (which int() refuses) and 5000-digit
+# numbers (beyond int()'s limit for strings); either was a ValueError traceback, not this line.
+_SIZE_TEXT = re.compile(r"\s*([0-9]{1,9})\s*x\s*([0-9]{1,9})\s*", re.ASCII)
+
+
 def parse_size(text: str, name: str = "size") -> tuple[int, int]:
     """``"320x240"`` (or ``320×240``) -> (320, 240). Raises ConfigError naming `name`."""
-    w, sep, h = str(text).lower().replace("×", "x").partition("x")
-    if not sep or not w.strip().isdigit() or not h.strip().isdigit():
-        raise ConfigError(f"{name} = {text!r} is not WIDTHxHEIGHT in pixels, e.g. 320x240")
-    return _size(name, (int(w), int(h)))
+    m = _SIZE_TEXT.fullmatch(str(text).lower().replace("×", "x"))
+    if m is None:
+        raise ConfigError(f"{name} = {_shown(text)} is not WIDTHxHEIGHT in pixels, e.g. 320x240")
+    return _size(name, (int(m[1]), int(m[2])))
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    """`value`'s repr cut to fit an error line (a file may hold a 5000-digit number)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _size(name: str, value: Any) -> tuple[int, int]:
@@ -58,7 +70,7 @@ def _size(name: str, value: Any) -> tuple[int, int]:
         return parse_size(value, name)
     if (not isinstance(value, (list, tuple)) or len(value) != 2
             or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-        raise ConfigError(f"{name} = {value!r} is not [WIDTH, HEIGHT] in pixels, e.g. [320, 240]")
+        raise ConfigError(f"{name} = {_shown(value)} is not [WIDTH, HEIGHT] in pixels, e.g. [320, 240]")
     w, h = value
     if not (1 <= w <= _MAX_PX and 1 <= h <= _MAX_PX):
         raise ConfigError(f"{name} = {list(value)} is out of range: width and height must be 1..{_MAX_PX} px")
@@ -165,6 +177,19 @@ def _tracker(table: Any, source: str) -> TrackerConfig:
         raise ConfigError(f"edge config {source}: [tracker]: {exc}") from exc
 
 
+def _file_path(key: str, text: str, source: str) -> Path:
+    """A model file's path as the config wrote it, ``~`` expanded. Path.expanduser raises
+    RuntimeError for an unknown ``~user``, and a NUL byte fails only later, when the agent opens
+    the file: both are the config's fault, so both are said here, naming the key."""
+    if "\0" in text:
+        raise ConfigError(f"edge config {source}: {key} = {text!r} holds a NUL byte; give a file path")
+    try:
+        return Path(text).expanduser()
+    except RuntimeError:
+        raise ConfigError(f"edge config {source}: {key} = {text!r}: no such user's home directory; "
+                          f"give a full path") from None
+
+
 def load_config(path: str | Path) -> EdgeConfig:
     """Read an edge config TOML (see the module docstring). Raises ConfigError naming the file."""
     p = Path(path)
@@ -178,7 +203,7 @@ def load_config(path: str | Path) -> EdgeConfig:
         values["tracker"] = _tracker(values["tracker"], source)
     for key in ("background", "colours"):
         if isinstance(values.get(key), str) and values[key]:
-            values[key] = p.parent / Path(values[key]).expanduser()
+            values[key] = p.parent / _file_path(key, values[key], source)
     try:
         return EdgeConfig(**values)
     except HalError as exc:

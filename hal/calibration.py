@@ -27,6 +27,7 @@ zero-padded keys (``cam_00``, ``cam_01``, ...) because anipose sorts table names
 from __future__ import annotations
 
 import math
+import numbers
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -57,10 +58,30 @@ class TableForm:
 _CAMERA_KEYS = {"matrix", "distortions", "rotation", "translation"}
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    """`value`'s repr, on one line and short enough to sit in a one-line error."""
+    text = " ".join(repr(value.tolist() if isinstance(value, np.ndarray) else value).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _numbers(value: Any, what: str, expected: str) -> np.ndarray:
+    """`value` as a float64 array, or ValueError "`what` must be `expected`, got ...". A file can
+    hold anything where numbers belong (a string, a table, a ragged or nested list, true, an
+    integer beyond 64 bits), and numpy's own errors for those neither name the key nor say what
+    was wanted."""
+    try:
+        raw = np.asarray(value) if not isinstance(value, Mapping) else None
+    except (TypeError, ValueError, OverflowError):   # ragged lists
+        raw = None
+    if raw is None or raw.dtype.kind not in "iuf":
+        raise ValueError(f"{what} must be {expected}, got {_shown(value)}")
+    return raw.astype(np.float64, copy=False)
+
+
 def _vec(value: Any, n: int, what: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    arr = _numbers(value, what, f"{n} finite numbers").reshape(-1)
     if arr.size != n or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} must be {n} finite numbers, got {value!r}")
+        raise ValueError(f"{what} must be {n} finite numbers, got {_shown(value)}")
     return arr
 
 
@@ -85,13 +106,17 @@ class CameraModel:
     form: TableForm | None = None
 
     def __post_init__(self) -> None:
-        K = np.asarray(self.matrix, dtype=np.float64)
+        K = _numbers(self.matrix, f"camera {self.name!r}: matrix", "a 3×3 camera matrix")
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"camera {self.name!r}: matrix must be a 3×3 camera matrix with fx, fy > 0")
-        dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        dist = _numbers(self.dist, f"camera {self.name!r}: distortions", "a list of numbers").reshape(-1)
         if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
             raise ValueError(f"camera {self.name!r}: distortions must have 4, 5, 8, 12 or 14 values")
-        w, h = (int(round(float(s))) for s in self.size)
+        size = tuple(self.size) if isinstance(self.size, (tuple, list, np.ndarray)) else ()
+        if (len(size) != 2 or not all(isinstance(s, numbers.Real) and not isinstance(s, bool)
+                                      and math.isfinite(s) for s in size)):
+            raise ValueError(f"camera {self.name!r}: size must be [width, height] in pixels, got {_shown(self.size)}")
+        w, h = (int(round(float(s))) for s in size)
         if w <= 0 or h <= 0:
             raise ValueError(f"camera {self.name!r}: size must be [width, height] > 0")
         object.__setattr__(self, "matrix", K)
@@ -222,13 +247,13 @@ class CameraModel:
         for required in ("size", "matrix", "rotation", "translation"):
             if required not in table:
                 raise ValueError(f"camera [{key}] has no {required!r} key")
-        rotation = np.asarray(table["rotation"], dtype=np.float64)
+        rotation = _numbers(table["rotation"], f"camera [{key}]: 'rotation'", "a Rodrigues vector or a 3×3 matrix")
         raw_matrix = None
         if rotation.shape == (3, 3):
             if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
                 raise ValueError(f"camera [{key}]: 'rotation' is a 3×3 matrix but not a rotation")
             rvec = cv2.Rodrigues(rotation)[0].reshape(3)
-            raw_matrix = tuple(tuple(float(x) for x in row) for row in table["rotation"])
+            raw_matrix = tuple(tuple(float(x) for x in row) for row in rotation)
         elif rotation.size == 3:
             rvec = rotation.reshape(3)
         else:
@@ -290,7 +315,8 @@ class Rig:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"rig file {source}: not valid TOML ({exc}); fix the file or re-export it") from exc
+            raise ConfigError(f"rig file {source}: not valid TOML ({' '.join(str(exc).split())}); "
+                              f"fix the file or re-export it") from exc
         return cls.from_dict(data, source)
 
     @classmethod
@@ -301,6 +327,9 @@ class Rig:
             text = p.read_text(encoding="utf-8")
         except FileNotFoundError:
             raise ConfigError(f"rig file {p}: not found; give the path of a calibration TOML") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"rig file {p}: not UTF-8 text, so not a calibration TOML; "
+                              f"fix the file or re-export it") from None
         except OSError as exc:
             raise ConfigError(f"rig file {p}: cannot read it ({exc.strerror})") from exc
         return cls.loads(text, str(p))

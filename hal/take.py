@@ -53,10 +53,13 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import logging
+import math
 import os
 import shutil
 import threading
 import tomllib
+import zipfile
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,7 +74,8 @@ from hal.calibration import Rig
 from hal.camera._convert import as_bgr
 from hal.clock import clock_id
 from hal.errors import ConfigError, DeviceError, EndOfStream
-from hal.sim.truth import Truth
+from hal.sim.truth import JOINT_NAMES, Truth
+from hal.wire import BLOB_NAMES
 
 __all__ = ["TakeInfo", "TakeWriter", "Take", "record", "is_take", "open_video", "MANIFEST", "TAKE_FORMAT"]
 
@@ -89,6 +93,9 @@ FORMATS = ("png", "mjpg")
 # Everything a take consists of; --force removes exactly these, never other files.
 _TAKE_ENTRIES = (MANIFEST, TIMESTAMPS, FRAMES_DIR, FRAMES_AVI, RIG, TRUTH, LABELS_DIR)
 _TRUTH_KEYS = ("t_s", "camera", "blob_centres_m", "joints_m", "visible_px", "own_px", "centroid_px")
+# Each truth array's shape after the frame axis (Truth.as_record of one frame).
+_TRUTH_SHAPES = {"t_s": (), "camera": (), "blob_centres_m": (len(BLOB_NAMES), 3), "joints_m": (len(JOINT_NAMES), 3),
+                 "visible_px": (len(BLOB_NAMES),), "own_px": (len(BLOB_NAMES),), "centroid_px": (len(BLOB_NAMES), 2)}
 _MJPG_QUALITY = 95
 # Frames are stored PNGs by default (level 0, no filter): a 640×480 frame encodes in ~1.6 ms and
 # decodes in ~1.3 ms, against ~30 and ~10 ms at level 1 (a camera's sensor noise leaves little to
@@ -153,22 +160,44 @@ class TakeInfo:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str) -> "TakeInfo":
+        """The manifest's values, each checked for its type and range: int() and bool() would
+        take ``width = inf`` (OverflowError), ``width = -1`` or ``closed = "false"`` (true)."""
         version = data.get("take_format")
         if version != TAKE_FORMAT:
-            raise ConfigError(f"take {source}: take_format {version!r} is not {TAKE_FORMAT}; "
+            raise ConfigError(f"take {source}: take_format {_shown(version)} is not {TAKE_FORMAT}; "
                               f"record it again with this blobcap ({hal.__version__})")
-        try:
-            index = data.get("camera_index")
-            return cls(camera=str(data["camera"]), size=(int(data["width"]), int(data["height"])),
-                       fps=float(data["fps"]), frames=int(data["frames"]), format=str(data["format"]),
-                       closed=bool(data["closed"]), ended=str(data.get("ended", "")),
-                       created=str(data.get("created", "")), blobcap=str(data.get("blobcap", "")),
-                       camera_index=None if index is None else int(index), truth=bool(data.get("truth", False)),
-                       labels=bool(data.get("labels", False)), timeline=str(data.get("timeline", "")))
-        except KeyError as exc:
-            raise ConfigError(f"take {source}: {MANIFEST} has no {exc.args[0]!r} key") from None
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"take {source}: bad {MANIFEST}: {exc}") from None
+        for key in ("camera", "width", "height", "fps", "frames", "format", "closed"):
+            if key not in data:
+                raise ConfigError(f"take {source}: {MANIFEST} has no {key!r} key")
+
+        def bad(key: str, want: str) -> ConfigError:
+            return ConfigError(f"take {source}: {MANIFEST} {key} = {_shown(data[key])} is not {want}; "
+                               f"fix {MANIFEST} or record the take again")
+
+        def integer(key: str, lo: int) -> int:
+            v = data[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise bad(key, f"an integer >= {lo}")
+            return v
+
+        def flag(key: str) -> bool:
+            if not isinstance(data.get(key, False), bool):
+                raise bad(key, "true or false")
+            return data.get(key, False)
+
+        fps = data["fps"]
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
+            raise bad("fps", "a frame rate above 0")
+        if not isinstance(data["format"], str) or data["format"] not in FORMATS:
+            raise bad("format", " or ".join(repr(f) for f in FORMATS))
+        if not isinstance(data["camera"], str):
+            raise bad("camera", "a camera URL")
+        index = data.get("camera_index")
+        return cls(camera=data["camera"], size=(integer("width", 1), integer("height", 1)), fps=float(fps),
+                   frames=integer("frames", 0), format=data["format"], closed=flag("closed"),
+                   ended=str(data.get("ended", "")), created=str(data.get("created", "")),
+                   blobcap=str(data.get("blobcap", "")), camera_index=None if index is None else integer("camera_index", 0),
+                   truth=flag("truth"), labels=flag("labels"), timeline=str(data.get("timeline", "")))
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -414,14 +443,23 @@ def record(camera: Any, out: str | Path, frames: int | None = None, *, lossless:
     return writer.info
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    """`value`'s repr (or an exception's message) on one line, short enough for an error line."""
+    text = " ".join((str(value) if isinstance(value, BaseException) else repr(value)).split())
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+_INT64 = (-(2 ** 63), 2 ** 63 - 1)
+
+
 def _read_timestamps(path: Path, source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     try:
         with open(path, encoding="ascii", newline="") as f:
             rows = list(csv.reader(f))
     except FileNotFoundError:
         raise ConfigError(f"take {source}: no {TIMESTAMPS}; it is not a complete take") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"take {source}: cannot read {TIMESTAMPS} ({exc})") from exc
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:   # csv.Error: a NUL byte, a huge field
+        raise ConfigError(f"take {source}: cannot read {TIMESTAMPS} ({_shown(exc, 120)})") from exc
     header = [c.strip() for c in rows[0]] if rows else []
     if header not in (["seq", "t_capture_ns"], ["seq", "t_capture_ns", "t_host_ns"]):
         raise ConfigError(f"take {source}: {TIMESTAMPS} does not start with the header seq,t_capture_ns "
@@ -431,8 +469,8 @@ def _read_timestamps(path: Path, source: str) -> tuple[np.ndarray, np.ndarray, n
     for n, row in enumerate(rows[1:], start=2):
         try:
             numbers = tuple(int(c) for c in row)
-            if len(numbers) != width:
-                raise ValueError
+            if len(numbers) != width or not all(_INT64[0] <= v <= _INT64[1] for v in numbers):
+                raise ValueError   # the columns are int64 ns
         except ValueError:
             if n == len(rows):  # a torn last row: the recorder died while writing it
                 logger.warning("take %s: ignoring the torn last row of %s", source, TIMESTAMPS)
@@ -441,6 +479,35 @@ def _read_timestamps(path: Path, source: str) -> tuple[np.ndarray, np.ndarray, n
         values.append(numbers)
     table = np.asarray(values, dtype=np.int64).reshape(-1, width)
     return table[:, 0].copy(), table[:, 1].copy(), table[:, 2].copy() if width == 3 else None
+
+
+def _read_truth(path: Path, source: str) -> dict[str, np.ndarray]:
+    """truth.npz's arrays, checked against `_TRUTH_SHAPES` now, so that a damaged file is one
+    error at open and not an IndexError from `Take.truth` in the middle of a replay."""
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            if not isinstance(npz, np.lib.npyio.NpzFile):
+                raise ConfigError(f"take {source}: {TRUTH} holds a bare array, not a take's ground truth; "
+                                  f"record the take again")
+            missing = [k for k in _TRUTH_KEYS if k not in npz.files]
+            if missing:
+                raise ConfigError(f"take {source}: {TRUTH} has no {', '.join(missing)}; record the take again")
+            truth = {k: npz[k] for k in _TRUTH_KEYS}
+    except ConfigError:
+        raise
+    # What a cut or flipped zip raises, from zipfile, zlib and numpy's .npy header parser.
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
+        raise ConfigError(f"take {source}: cannot read {TRUTH} ({_shown(exc, 120)}); record the take again") from None
+    for key, tail in _TRUTH_SHAPES.items():
+        a = truth[key]
+        if a.ndim != 1 + len(tail) or a.shape[1:] != tail or a.dtype.kind not in "iuf":
+            want = ", ".join(["N", *map(str, tail)])
+            raise ConfigError(f"take {source}: {TRUTH} {key} is {a.dtype} {a.shape}, not ({want}) numbers; "
+                              f"record the take again")
+    if len({len(a) for a in truth.values()}) != 1:
+        raise ConfigError(f"take {source}: {TRUTH} arrays of different lengths "
+                          f"({', '.join(f'{k} {len(a)}' for k, a in truth.items())}); record the take again")
+    return truth
 
 
 class Take:
@@ -470,11 +537,7 @@ class Take:
         self.rig = Rig.load(self.path / RIG) if (self.path / RIG).is_file() else None
         self._truth: dict[str, np.ndarray] | None = None
         if (self.path / TRUTH).is_file():
-            try:
-                with np.load(self.path / TRUTH) as npz:
-                    self._truth = {k: npz[k] for k in _TRUTH_KEYS}
-            except (OSError, KeyError, ValueError) as exc:
-                raise ConfigError(f"take {source}: cannot read {TRUTH} ({exc})") from exc
+            self._truth = _read_truth(self.path / TRUTH, source)
 
     def __len__(self) -> int:
         return len(self.seq)

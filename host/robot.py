@@ -428,7 +428,7 @@ class RobotProfile:
 
     def __post_init__(self) -> None:
         _text(self, "name")
-        if self.protocol not in PROTOCOLS:
+        if not isinstance(self.protocol, str) or self.protocol not in PROTOCOLS:   # a list is not hashable
             raise _bad("protocol", f"must be one of {', '.join(PROTOCOLS)}, not {self.protocol!r}")
         _integer(self, "baudrate", 300, 20_000_000)
         if not 1 <= _number(self, "rate_hz") <= 500:
@@ -573,15 +573,18 @@ def load_profile(path: str | Path) -> RobotProfile:
     """Read a robot profile TOML. ConfigError (one line naming the file and the key) if invalid."""
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"robot profile {p}: not found; deploy/robots/ has examples") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"robot profile {p}: not UTF-8 text, so not a profile TOML; deploy/robots/ has "
+                          f"examples") from None
     except OSError as exc:
         raise ConfigError(f"robot profile {p}: cannot read it ({exc.strerror})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"robot profile {p}: not valid TOML ({exc})") from None
+        raise ConfigError(f"robot profile {p}: not valid TOML ({' '.join(str(exc).split())})") from None
     return profile_from_mapping(data, str(p))
 
 
