@@ -47,8 +47,12 @@ FusionOpt = Annotated[str, typer.Option("--fusion", metavar="paper|lsq",
 ReportOpt = Annotated[Path | None, typer.Option("--report", metavar="FILE", help="Write the run's figures as JSON.")]
 ConsoleOpt = Annotated[str | None, typer.Option(
     "--console", metavar="HOST:PORT", help="Serve the live console (view, cameras, latency, blobs) here [default: "
-                                           "127.0.0.1:8080]. It has no authentication: an address other than "
-                                           "loopback lets anyone who reaches it watch.")]
+                                           "127.0.0.1:8080]. Beyond loopback it asks for a token (printed at start "
+                                           "in the URL to open; --console-token sets it).")]
+ConsoleTokenOpt = Annotated[str | None, typer.Option(
+    "--console-token", envvar="BLOBCAP_CONSOLE_TOKEN", metavar="TOKEN",
+    help="The console's access token (8+ of A-Z a-z 0-9 - _ . ~) [default: none on loopback, a fresh one printed at "
+         "start elsewhere].")]
 NoConsoleOpt = Annotated[bool, typer.Option("--no-console", help="Serve no console page.")]
 TableOpt = Annotated[bool, typer.Option("--table/--no-table", help="On a terminal, a status table refreshed in "
                                                                    "place instead of the periodic log line.")]
@@ -111,6 +115,7 @@ def demo(
     workdir: Annotated[Path | None, typer.Option(
         "--workdir", metavar="DIR", help="Keep set-up files and edge logs here [default: a temporary folder].")] = None,
     console: ConsoleOpt = None,
+    console_token: ConsoleTokenOpt = None,
     no_console: NoConsoleOpt = False,
     table: TableOpt = True,
     record: RecordOpt = None,
@@ -121,6 +126,10 @@ def demo(
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
     dry_run: DryRunOpt = False,
+    impair: Annotated[str | None, typer.Option(
+        "--impair", metavar="SPEC", help="Rehearse a bad network: the edges send through an impairment relay, e.g. "
+                                         "loss=0.1,duplicate=0.05,reorder=0.05,delay_ms=2,jitter_ms=1,corrupt=0.01 "
+                                         "(hal.impair).")] = None,
     isolate: Annotated[bool, typer.Option(
         "--isolate", help="Rehearse a rig of several PCs: each edge in its own network namespace (a veth pair to "
                           "this host) and time namespace (a CLOCK_MONOTONIC hours away), synced in band. Needs "
@@ -142,6 +151,7 @@ def demo(
     simulated PC (network and time namespaces) and reports the clock offsets the host estimated
     against the true ones.
     """
+    from hal.impair import parse_spec
     from host.console import StatusBoard, console_session
     from host.demo import DemoConfig, format_report, run_demo, write_report
     from host.export import ExportPaths, require_video
@@ -152,11 +162,12 @@ def demo(
     config = DemoConfig(cameras=cameras, motion=motion, seconds=seconds, rig=rig, workdir=workdir,
                         host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras)), record=record,
                         export=ExportPaths(bvh=bvh, csv=csv, video=video), render=WorkerConfig() if render else None,
-                        robot=relay_config(robot, robot_profile, dry_run), isolate=isolate, phases=phases)
+                        robot=relay_config(robot, robot_profile, dry_run), isolate=isolate, phases=phases,
+                        impair=parse_spec(impair) if impair is not None else None)
     stop = threading.Event()
     board = StatusBoard()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
-            console_session(board, address=console, serve=not no_console, table=table) as session:
+            console_session(board, address=console, serve=not no_console, table=table, token=console_token) as session:
         result = run_demo(config, stop=stop, progress=session.say, board=board)
     typer.echo(format_report(result.report))
     if report is not None:
@@ -179,6 +190,7 @@ def run(
     height: Annotated[float, typer.Option("--height", metavar="M", help="The subject's height, metres.")] = 1.75,
     fps: Annotated[float, typer.Option("--fps", help="The cameras' frame rate (the grouping period).")] = 30.0,
     console: ConsoleOpt = None,
+    console_token: ConsoleTokenOpt = None,
     no_console: NoConsoleOpt = False,
     table: TableOpt = True,
     record: RecordOpt = None,
@@ -231,7 +243,8 @@ def run(
     pipeline = Pipeline(rig_model, config)
     with Receiver.open(listen, camera_ids_of(rig_model), config.receiver, clock, key=rig_key) as receiver, \
             stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
-            console_session(board, address=console, serve=not no_console, table=table) as session, \
+            console_session(board, address=console, serve=not no_console, table=table,
+                            token=console_token) as session, \
             relaying(relay_cfg, clock=clock, board=board, say=session.say) as relay, \
             rendering(WorkerConfig() if render and session.server is not None else None, pipeline.dims, rig_model,
                       board=board) as view, \
@@ -451,11 +464,41 @@ def bench(
     rigs: Annotated[str, typer.Option("--rigs", metavar="arc,ring", help="With --suite: the rigs.")] = "arc,ring",
     max_seconds: Annotated[float | None, typer.Option("--max-seconds", min=1.0, metavar="S",
                                                       help="With --suite: cut every clip to S seconds.")] = None,
+    flood: Annotated[str | None, typer.Option(
+        "--flood", metavar="garbage|forged", help="Instead: the demo while one sender floods the host's port at "
+                                                  "--flood-rate datagrams/s for 5 s: pose rate before, during, "
+                                                  "after, cameras declared dead.")] = None,
+    flood_rate: Annotated[int, typer.Option("--flood-rate", min=1, metavar="N")] = 50_000,
+    impair: Annotated[bool, typer.Option(
+        "--impair", help="Instead: the demo through an impairment relay (none; 10 % loss; 30 % loss + 5 % duplicates "
+                         "+ 5 % reordered; 1 % corrupted): pose rate, hands' error, latency, each against none "
+                         "(--seconds each).")] = False,
+    auth: Annotated[bool, typer.Option("--auth", help="Instead: µs per packet to sign and to verify with the rig "
+                                                      "key.")] = False,
 ) -> None:
     """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs).
 
     With --render: the live view's cost, frame time and what it adds to each pose's latency.
     With --isolate or --phases: whole demo runs compared (a few minutes)."""
+    say = lambda text: typer.echo(text, err=True)  # noqa: E731
+    if flood is not None:
+        from host import flood_bench
+
+        r = flood_bench.flood(rate=flood_rate, kind=flood, say=say)
+        typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else flood_bench.format_flood(r))
+        return
+    if impair:
+        from host import impair_bench
+
+        r = impair_bench.impair(seconds=seconds, say=say)
+        typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else impair_bench.format_table(r))
+        return
+    if auth:
+        from host import flood_bench
+
+        r = flood_bench.auth_cost()
+        typer.echo(json.dumps(r, sort_keys=True) if as_json else flood_bench.format_auth(r))
+        return
     if suite:
         from host import suite as motion_suite
 
@@ -475,7 +518,6 @@ def bench(
     if isolate or phases:
         from host import demo_bench
 
-        say = lambda text: typer.echo(text, err=True)  # noqa: E731
         result = {**(demo_bench.isolate(seconds, say=say) if isolate else {}),
                   **(demo_bench.phases(seconds, say=say) if phases else {})}
         typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else demo_bench.format_table(result))

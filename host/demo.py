@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hal import auth, tomlw
+from hal.impair import ImpairConfig, RelayProcess
 from hal.calibration import Rig, arc_rig, view_deg
 from hal.clock import Clock, SystemClock
 from hal.errors import ConfigError
@@ -83,7 +84,9 @@ class DemoConfig:
     poses to a robot (`host.robot_link.relaying`; port "sim" starts the profile's simulated robot).
     isolate: run each edge in its own network and time namespace (`hal.netns`; needs root).
     phases: per-camera capture phase for the sim cameras (``sim://?phase=``): "0" triggered,
-    "random" free-running, or a fraction of the period."""
+    "random" free-running, or a fraction of the period. impair: a lossy network between the
+    edges and the host (`hal.impair`: loss, duplicates, reordering, delay, corruption; not with
+    isolate), None: straight there."""
 
     cameras: int = 4
     motion: str = "exercise"
@@ -103,6 +106,7 @@ class DemoConfig:
     robot: RelayConfig | None = None
     isolate: bool = False
     phases: str = "0"
+    impair: ImpairConfig | None = None
 
     def __post_init__(self) -> None:
         if self.rig is None and not 1 <= self.cameras <= 16:
@@ -111,6 +115,8 @@ class DemoConfig:
             raise ValueError(f"seconds must be > 0, not {self.seconds}")
         if not 1 <= self.fps <= 240:
             raise ValueError(f"fps must be 1 to 240, not {self.fps}")
+        if self.impair is not None and self.isolate:
+            raise ValueError("impair and isolate do not go together: the relay listens on this machine's loopback")
 
 
 @dataclass
@@ -391,8 +397,11 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                 recording(config.record, receiver, rig, host_config, clock=clock), \
                 exporting(config.export, host_config, rig) as export_sinks, \
                 (Namespaces(n) if config.isolate else contextlib.nullcontext(None)) as pcs, \
+                (RelayProcess(f"udp://127.0.0.1:{receiver.address[1]}", config.impair) if config.impair
+                 else contextlib.nullcontext(None)) as relay_net, \
                 EdgeProcesses() as edges:
-            port = receiver.address[1]
+            # The edges send to the impairment relay when there is one, which forwards to the host.
+            port = relay_net.port if relay_net is not None else receiver.address[1]
             startup_s = config.startup_s if config.startup_s is not None else 2.0 + 0.75 * n
             t0_ns = clock.now_ns() + round(startup_s * 1e9)
             hosts = [pc.host_ip for pc in pcs] if pcs else None
@@ -404,7 +413,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             _wait_ready(steps, edges, clock, t0_ns, stop, receiver)
             where = (f"each on its own simulated PC (network and time namespaces; clocks "
                      f"{', '.join(f'{o / 3.6e12:+.2f} h' for o in true_offsets)} from this one)" if pcs
-                     else f"→ udp://127.0.0.1:{port}")
+                     else f"→ udp://127.0.0.1:{port}" + (f" (through an impairment relay: {config.impair.describe()}"
+                                                         f" → :{receiver.address[1]})" if relay_net else ""))
             say(f"live: {n} edge processes on sim:// {where}, {config.motion}, {config.seconds:g} s from t0")
             # Live, only the driving estimator runs, as in `blobcap-host run`: the side-by-side
             # estimators and camera subsets are fused afterwards from the same groups (the same
@@ -433,6 +443,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             rstats = receiver.stats()
             clock_figures = sampler.stop()
             codes = edges.close()
+            impaired = relay_net.stop() if relay_net is not None else None
             render_state = view.state() if view is not None else None
             robot_live = relay.summary() if relay is not None else None   # while it still follows
         if relay is not None:   # parked now: the whole state history
@@ -451,6 +462,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
                         "stale_epoch": sum(c.stale_epoch for c in cams), "datagrams": rstats.datagrams,
                         "key_id": rig_key.key_id},
             "edge_exit_codes": codes, "edge_exits": supervisor.report(t0_ns),
+            "impairment": None if config.impair is None else {"config": config.impair.describe(), "relay": impaired},
             "views_per_pose": {str(k): v for k, v in sorted(collections.Counter(len(p.cameras) for p in poses).items())},
             "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
             "feedback": feedback.summary(),

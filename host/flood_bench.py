@@ -126,3 +126,40 @@ def format_flood(r: dict[str, Any]) -> str:
             f"(during/before {r['ratio_during_before']:.2f}); cameras declared dead {r['deaths']}; "
             f"datagrams at the host {r['datagrams_at_host']} (refused by the key {r['auth_failed']}, malformed "
             f"{r['malformed']}); blob packets received {r['received']}, lost {r['lost']}")
+
+
+def auth_cost(n: int = 20_000, repeats: int = 5) -> dict[str, Any]:
+    """µs per blob packet (six blobs, 268 bytes signed) to sign and to verify with the rig key,
+    and to refuse a forged one: medians of `repeats` runs of `n`."""
+    import statistics
+
+    key = auth.RigKey(bytes(range(32)), "bench key")
+    blobs = tuple(wire.Blob(b, wire.Status.TRACKED, 100.0 + b, 80.0, 300, 300, 4.0, 0.0, 4.0) for b in range(6))
+    plain = wire.encode(wire.BlobPacket(1, 7, (12345 << 32) | 7, 10**12, 10**12 + 5_000_000, 10**12 + 5_100_000,
+                                        640, 480, blobs))
+    signed = wire.sign(plain, key)
+    forged = signed[:-1] + bytes([signed[-1] ^ 1])
+
+    def timed(fn) -> float:
+        runs = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            for _ in range(n):
+                fn()
+            runs.append((time.perf_counter() - t) / n * 1e6)
+        return statistics.median(runs)
+
+    def refuse() -> None:
+        try:
+            wire.verify(forged, key)
+        except wire.AuthError:
+            pass
+
+    return {"sign_us": timed(lambda: wire.sign(plain, key)), "verify_us": timed(lambda: wire.verify(signed, key)),
+            "refuse_forged_us": timed(refuse), "decode_us": timed(lambda: wire.decode(signed)),
+            "bytes": len(signed)}
+
+
+def format_auth(r: dict[str, Any]) -> str:
+    return (f"rig key, per blob packet ({r['bytes']} bytes signed), median µs: sign {r['sign_us']:.2f}, verify "
+            f"{r['verify_us']:.2f}, refuse a forged one {r['refuse_forged_us']:.2f} (decoding it: {r['decode_us']:.2f})")

@@ -1,0 +1,53 @@
+# SPDX-License-Identifier: MIT
+"""Faults cost views, not the run: an edge killed mid-demo is reported, restarted and used
+again, and the demo writes its report."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import pytest
+
+import host.edges as edges_mod
+from host.demo import DemoConfig, format_report, run_demo
+
+
+@pytest.mark.slow
+def test_an_edge_killed_mid_demo_costs_its_view_for_a_while_not_the_run(tmp_path, monkeypatch):
+    started: list = []
+    real_start = edges_mod.EdgeProcesses.start
+
+    def start(self, step, isolated=None):
+        proc = real_start(self, step, isolated)
+        started.append(proc)
+        return proc
+
+    monkeypatch.setattr(edges_mod.EdgeProcesses, "start", start)
+    killed = threading.Event()
+    poses_at_kill: list[int] = []
+    seen: list = []
+
+    def sink(pose):
+        seen.append(pose)
+        # Kill camera 1's edge once the run has made 30 poses with all three views: SIGKILL, as
+        # a crash or the OOM killer would, not a polite stop.
+        if not killed.is_set() and sum(len(p.cameras) == 3 for p in seen) >= 30:
+            killed.set()
+            poses_at_kill.append(len(seen))
+            os.kill(started[1].pid, signal.SIGKILL)
+
+    result = run_demo(DemoConfig(cameras=3, seconds=7, render=None, workdir=tmp_path / "work"), sinks=[sink])
+    r = result.report
+    assert killed.is_set()
+    (exit_,) = r["edge_exits"]
+    assert exit_["camera"] == 1 and exit_["exit"] == -signal.SIGKILL and exit_["restarted_at_s"] is not None
+    views = {int(k): v for k, v in r["views_per_pose"].items()}
+    assert views.get(2, 0) > 0 and views.get(3, 0) > 30
+    # After the restart camera 1 is in the groups again (a new edge start the host let in).
+    late = [p for p in seen[poses_at_kill[0]:] if 1 in p.cameras]
+    assert late, "camera 1 never came back after its restart"
+    assert r["frames"] >= 150 and r["error_mm"]["head"]["median"] < 30
+    text = format_report(r)
+    assert "edges lost mid-run: camera 1" in text and "back at" in text
