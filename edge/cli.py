@@ -168,7 +168,7 @@ def run(
     # Sizes stay "WxH" text here: EdgeConfig parses them (and names them when they are bad).
     config = override(load_config(config_file) if config_file else EdgeConfig(), camera=camera, camera_id=camera_id,
                       host=host, background=background, colours=colours, processing_size=processing_size,
-                      calibrated_size=calibrated_size, stats_interval_s=stats_interval_s).require()
+                      calibrated_size=calibrated_size, stats_interval_s=stats_interval_s, key=key).require()
     background_model = _load(load_background, config.background,
                              f"blobcap-edge background capture --camera '{config.camera}' --out {config.background}")
     colour_model = _load(load_colours, config.colours, f"blobcap-edge colours learn ... --out {config.colours}")
@@ -179,7 +179,7 @@ def run(
     cv2.setNumThreads(1)
     from hal.clocksync import SyncClient
 
-    with signed(open_sender(config.host, clock=clock), key) as sender, contextlib.ExitStack() as closing:
+    with signed(open_sender(config.host, clock=clock), config.key) as sender, contextlib.ExitStack() as closing:
         # Clock sync: the host converts capture times with it, and a camera whose frames are
         # placed on the host's timeline (a shared sim start, a replay) maps instants through it.
         sync = SyncClient(sender, config.camera_id, clock=clock) if getattr(sender, "two_way", False) else None

@@ -9,6 +9,7 @@ One file per camera PC (``deploy/edge/edge-cam0.toml`` is the example; the syste
     host = "udp://192.168.1.10:5005"       # where the blob packets go (file://PATH: into a packet log)
     background = "cam0-background.npz"     # `blobcap-edge background capture` wrote it
     colours = "colours.toml"               # `blobcap-edge colours learn` wrote it
+    key = "rig.key"                        # the rig key (`blobcap-host key new`; mode 0600)
     processing_size = [320, 240]           # px, what 2DPM works at (the paper: 320×240)
     # calibrated_size = [640, 480]         # px of the blob centroids; default: the camera's frame size
     stats_interval_s = 5.0                 # a stats line this often
@@ -89,7 +90,8 @@ class EdgeConfig:
 
     camera: camera URL (which device). camera_id: the camera's index in the rig, sent in every
     packet (0..65535). host: link URL the packets go to (``udp://HOST:PORT``; ``mem://NAME`` in
-    tests). background, colours: model files. processing_size: what 2DPM works at.
+    tests). background, colours: model files. key: the rig key file the agent signs with (None:
+    unsigned, which a host with a key refuses). processing_size: what 2DPM works at.
     calibrated_size: the image size the rig calibration refers to, i.e. the pixel frame of the
     centroids on the wire; None = the camera's frame size. stats_interval_s: how often a stats line
     is logged. reopen_initial_s, reopen_max_s: a failed camera is reopened after reopen_initial_s,
@@ -104,6 +106,7 @@ class EdgeConfig:
     host: str = ""
     background: Path | None = None
     colours: Path | None = None
+    key: Path | None = None
     processing_size: tuple[int, int] = DEFAULT_PROCESSING_SIZE
     calibrated_size: tuple[int, int] | None = None
     stats_interval_s: float = 5.0
@@ -127,7 +130,7 @@ class EdgeConfig:
         if self.camera_id is not None and (isinstance(self.camera_id, bool) or not isinstance(self.camera_id, int)
                                            or not 0 <= self.camera_id <= 65535):
             raise ConfigError(f"camera_id = {self.camera_id!r} is not an integer 0..65535 (the camera's index in the rig)")
-        for name in ("background", "colours"):
+        for name in ("background", "colours", "key"):
             value = getattr(self, name)
             if value is not None:
                 if not isinstance(value, (str, Path)) or not str(value):
@@ -201,7 +204,7 @@ def load_config(path: str | Path) -> EdgeConfig:
     values = dict(data)
     if "tracker" in values:
         values["tracker"] = _tracker(values["tracker"], source)
-    for key in ("background", "colours"):
+    for key in ("background", "colours", "key"):
         if isinstance(values.get(key), str) and values[key]:
             values[key] = p.parent / _file_path(key, values[key], source)
     try:

@@ -119,17 +119,21 @@ def check_packets(got: list[tuple[wire.BlobPacket, int]], camera_id: int) -> Non
     assert len(found) >= 3 * len(packets), "the agent found almost no blobs in the simulated studio"
 
 
-def test_the_agent_process_sends_blob_packets_over_udp(models, receiver):
+def test_the_agent_process_sends_blob_packets_over_udp(models, receiver, tmp_path):
+    from hal import auth
+
     bg, colours = models
     port = receiver.address[1]
-    # The sim deploy example, with the host and models of this test given as options (options win).
+    key = auth.make(tmp_path / "rig.key")
+    # The sim deploy example, with the host, models and key of this test given as options (options win).
     proc = start_edge("run", "--config", str(REPO / "deploy/edge/edge-sim0.toml"), "--camera-id", "3",
                       "--host", f"udp://127.0.0.1:{port}", "--background", str(bg), "--colours", str(colours),
-                      "--frames", "15")
+                      "--frames", "15", "--key", str(tmp_path / "rig.key"))
     got = receive(receiver, 15, proc)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     check_packets(got, camera_id=3)
+    assert all(p.key_id == key.key_id and len(p.auth_tag) == auth.TAG_SIZE for p, _ in got)   # signed
     assert out == ""
     assert "camera 3 sim://?camera=0&motion=exercise: done: 15 frames in " in err
     assert "Traceback" not in err
@@ -196,7 +200,7 @@ def test_config_errors_are_one_line(tmp_path, models):
     assert result.returncode == 1
     assert result.stderr.strip().splitlines() == [
         f"blobcap-edge: error: edge config {bad}: unknown key 'stats_intervall_s'; known: camera, camera_id, host, "
-        f"background, colours, processing_size, calibrated_size, stats_interval_s, reopen_initial_s, reopen_max_s, "
+        f"background, colours, key, processing_size, calibrated_size, stats_interval_s, reopen_initial_s, reopen_max_s, "
         f"tracker"]
     result = blobcap_edge("run", "--camera", CAMERA)
     assert result.returncode == 1 and len(result.stderr.strip().splitlines()) == 1
