@@ -203,7 +203,8 @@ class CameraStats:
     edge lost frames before, or the frame was damaged. latency_ms: median arrival minus capture
     (host clock) over recent packets. silent_s: since the last packet (None: never heard).
     offset_ns: the clock offset now (host − edge). clock: the edge's clock model (state 0: none
-    reported; then this camera's capture times are taken as host times). sync_requests: clock-sync
+    reported; then this camera's capture times are taken as host times). deaths: times it went
+    silent for dead_after after it had been heard (not counting one never heard yet). sync_requests: clock-sync
     requests answered. ended: the edge said its stream ended. stale_epoch: authentic packets of
     an earlier edge start (a replay), dropped. counter_jumps: forward counter gaps beyond MAX_GAP
     (not counted as loss).
@@ -333,6 +334,7 @@ class _Camera:
         self.arrivals: collections.deque[int] = collections.deque(maxlen=1024)
         self.latencies: collections.deque[int] = collections.deque(maxlen=64)
         self.latency_ns: int | None = None   # median of the last few: when its next frame is due
+        self.margin_ns: int | None = None    # how long past that to wait for it (adaptive deadline)
         self.counts = dict.fromkeys(("received", "lost", "reordered", "duplicates", "late", "superseded",
                                      "bad_time", "malformed", "restarts", "deaths", "edge_lost_frames",
                                      "damaged_frames", "stale_epoch", "counter_jumps"), 0)
@@ -427,9 +429,14 @@ class Assembler:
     timeline_gather_ns, timeline_lead_ns: how long the host waits for the rig's cameras to ask
     for a replay timeline, and how far ahead it starts it (module docstring). start_grace_ns: how
     long an edge that syncs but sends no frames yet counts as starting (alive).
+    adaptive_deadline: wait for each missing camera only as long as its own arrivals vary (three
+    times the spread p90 − p50 of its recent latencies plus 1 ms, at least `min_margin_ns`, at
+    most `deadline_ns`) past its expected arrival, instead of `deadline_ns` for every camera: a
+    lost view then costs the group a few ms, not half a period.
     """
 
     def __init__(self, camera_ids: Iterable[int], period_ns: int, *, deadline_ns: int | None = None,
+                 adaptive_deadline: bool = False, min_margin_ns: int = 2_000_000,
                  dead_after_ns: int = 1_000_000_000, offsets_ns: Mapping[int, int] | None = None,
                  emit_overtaken: bool = True, max_open: int = 16, counter_window: int = 1024,
                  max_clock_error_ns: int | None = 1_000_000_000, t_start_ns: int | None = None,
@@ -458,6 +465,8 @@ class Assembler:
         self.camera_ids = tuple(ids)
         self.period_ns = int(period_ns)
         self.deadline_ns = deadline_ns
+        self.adaptive_deadline = bool(adaptive_deadline)
+        self.min_margin_ns = int(min_margin_ns)
         self.dead_after_ns = int(dead_after_ns)
         self.emit_overtaken = bool(emit_overtaken)
         self.max_open = int(max_open)
@@ -613,6 +622,10 @@ class Assembler:
         cam.latencies.append(now - t_cap)
         recent = sorted(itertools.islice(reversed(cam.latencies), 15))
         cam.latency_ns = recent[len(recent) // 2]
+        if self.adaptive_deadline and len(cam.latencies) >= 8:
+            every = sorted(cam.latencies)
+            spread = every[(9 * (len(every) - 1)) // 10] - every[len(every) // 2]
+            cam.margin_ns = min(self.deadline_ns, max(self.min_margin_ns, 3 * spread + 1_000_000))
         if cam.newest_capture_ns is None or packet.t_capture_ns > cam.newest_capture_ns:
             cam.newest_capture_ns = packet.t_capture_ns
         self._place(cam, packet, now, t_cap, out)
@@ -711,15 +724,19 @@ class Assembler:
 
     def _deadline_ns(self, g: _Open, missing: Sequence[int]) -> int:
         """When `g` stops waiting for its `missing` cameras (module docstring): the latest expected
-        arrival of their frames for its instant, plus `deadline_ns`."""
+        arrival of their frames for its instant (no earlier than its first packet), plus
+        `deadline_ns`, or, with `adaptive_deadline`, plus each camera's own margin."""
         first_latency = g.t_first_received_ns - g.t_first_capture_ns
-        latest = g.t_first_received_ns
+        latest = g.t_first_received_ns + (0 if self.adaptive_deadline else self.deadline_ns)
         for c in missing:
             cam = self._cams[c]
             newest = cam.newest_host_ns()
             due = g.t_ref_ns if newest is None else newest + round((g.t_ref_ns - newest) / self.period_ns) * self.period_ns
-            latest = max(latest, due + (cam.latency_ns if cam.latency_ns is not None else first_latency))
-        return latest + self.deadline_ns
+            expected = max(g.t_first_received_ns,
+                           due + (cam.latency_ns if cam.latency_ns is not None else first_latency))
+            margin = cam.margin_ns if self.adaptive_deadline and cam.margin_ns is not None else self.deadline_ns
+            latest = max(latest, expected + margin)
+        return latest
 
     def alive(self) -> tuple[int, ...]:
         return tuple(c for c in self.camera_ids if self._cams[c].alive)
@@ -741,7 +758,9 @@ class Assembler:
                 cam.alive = False   # said goodbye: neither waited for nor a death
             elif cam.alive and now - ref > self.dead_after_ns:
                 cam.alive = False
-                cam.counts["deaths"] += 1
+                # A death is a camera that was heard (frames, or an edge syncing) and went silent;
+                # one never heard yet is still starting, not dead.
+                cam.counts["deaths"] += cam.last_seen_ns is not None or cam.first_sync_ns is not None
                 if cam.last_seen_ns is None and cam.first_sync_ns is not None:
                     logger.warning("camera %d: its edge syncs its clock but has sent no frames in %.0f s: not "
                                    "waited for (is its camera failing? see that edge's log)", cam.id,
@@ -909,6 +928,8 @@ def _rate(arrivals: Sequence[int], now: int) -> float:
 class ReceiverConfig:
     """How the host receives. fps: the cameras' frame rate (the grouping period is 1/fps).
     deadline_ms: a group's longest wait after its first packet (None: half a period).
+    adaptive_deadline: wait for a missing view only as long as that camera's arrivals vary
+    (`Assembler`), at most deadline_ms.
     dead_after_s: silence before a camera is not waited for. max_clock_error_s: capture times
     farther than this from arrival are dropped (None: never). emit_overtaken, max_open_groups:
     see `Assembler`. handoff_depth: groups kept for a slow consumer in threaded mode (the oldest
@@ -918,6 +939,7 @@ class ReceiverConfig:
 
     fps: float = 30.0
     deadline_ms: float | None = None
+    adaptive_deadline: bool = True
     dead_after_s: float = 1.0
     max_clock_error_s: float | None = 1.0
     emit_overtaken: bool = True
@@ -952,6 +974,7 @@ class ReceiverConfig:
         clock_error = None if self.max_clock_error_s is None else round(self.max_clock_error_s * 1e9)
         return Assembler(camera_ids, self.period_ns,
                          deadline_ns=None if self.deadline_ms is None else round(self.deadline_ms * 1e6),
+                         adaptive_deadline=self.adaptive_deadline,
                          dead_after_ns=round(self.dead_after_s * 1e9), offsets_ns=offsets_ns,
                          emit_overtaken=self.emit_overtaken, max_open=self.max_open_groups,
                          max_clock_error_ns=clock_error, t_start_ns=t_start_ns,

@@ -700,3 +700,36 @@ def test_an_edge_that_syncs_before_its_first_frame_is_waited_for_so_the_first_in
             d.frames([k], cams=(0, 1))
     assert "syncs its clock but has sent no frames" in caplog.text
     assert not asm.stats().camera(2).alive and d.groups[-1].reason == "complete"
+
+
+def test_the_adaptive_deadline_waits_for_a_lost_view_only_as_long_as_that_camera_varies():
+    """Steady arrivals: a missing view is given up 2 ms after it was due, not half a period.
+    Jittery arrivals (±4 ms): the wait grows with the spread, never beyond half a period."""
+    fixed = Driver(Assembler(CAMS, P, emit_overtaken=False))
+    adaptive = Driver(Assembler(CAMS, P, emit_overtaken=False, adaptive_deadline=True))
+    for d in (fixed, adaptive):
+        d.frames(range(20), skip={(2, 15)})
+    got = {}
+    for name, d in (("fixed", fixed), ("adaptive", adaptive)):
+        (g,) = [g for g in d.groups if g.packets[0].seq == 15]
+        assert g.reason == "deadline" and g.missing == (2,)
+        got[name] = g
+    g = got["fixed"]
+    assert g.t_emitted_ns == g.t_first_received_ns + HALF
+    g = got["adaptive"]
+    due = max(g.t_first_received_ns, arrival(pkt(2, 15)))     # camera 2's frame was due then
+    assert g.t_emitted_ns == max(max(g.t_received_ns.values()), due + 2_000_000)   # its floor: a steady camera
+    assert g.t_emitted_ns < got["fixed"].t_emitted_ns - 10_000_000
+
+    rng = __import__("random").Random(3)
+    jitter = {(c, k): rng.randint(-4_000_000, 4_000_000) for c in CAMS for k in range(40)}
+    d = Driver(Assembler(CAMS, P, emit_overtaken=False, adaptive_deadline=True))
+    todo = sorted((arrival(pkt(c, k)) + LATENCY + jitter[c, k], c, k) for k in range(40) for c in CAMS if (c, k) != (2, 30))
+    for t, c, k in todo:
+        d.push(pkt(c, k), t)
+    d.until(T0 + 45 * P)
+    (g,) = [g for g in d.groups if g.packets[0].seq == 30]
+    assert g.missing == (2,)
+    margin = d.asm._cams[2].margin_ns
+    assert 2_000_000 < margin <= HALF
+    assert sum(1 for g in d.groups if g.complete) >= 38      # the jitter itself loses no view
