@@ -209,3 +209,43 @@ def test_over_real_udp_only_the_signed_edge_gets_through():
                 handled += 1
         s = r.stats()
         assert s.auth_failed == {"unsigned": 10} and s.camera(0).received == 10
+
+
+def test_a_flood_of_junk_and_forgeries_is_refused_cheaply_and_the_cameras_stay_alive():
+    """Through the real socket and receiver thread: junk the kernel filter drops, forgeries the
+    key refuses, and the camera's packets among them, every one of which gets through."""
+    import random
+    import time as time_
+
+    from hal.clock import SystemClock
+
+    clock = SystemClock()
+    rng = random.Random(5)
+    with Receiver.open("udp://127.0.0.1:0", (0,), clock=clock, key=KEY) as r:
+        r.start()
+        port = r.address[1]
+        with SignedSender(open_sender(f"udp://127.0.0.1:{port}"), KEY) as edge, \
+                open_sender(f"udp://127.0.0.1:{port}") as attacker:
+            forged = bytearray(wire.sign(wire.encode(legit(0, 0)), KEY))
+            forged[-1] ^= 1
+            sent = 0
+            for burst in range(20):
+                t = clock.now_ns()
+                p = wire.BlobPacket(**{**legit(0, burst).__dict__, "t_capture_ns": t})
+                for _ in range(150):
+                    attacker.send(rng.randbytes(rng.randint(1, 900)).replace(b"BLBC", b"blbc"))
+                    attacker.send(bytes(forged))
+                edge.send(wire.encode(p))
+                sent += 301
+                # Wait (not sleep) until the receiver has seen this burst's forgeries, so a small
+                # socket buffer on another machine is never what is being measured.
+                deadline = time_.monotonic() + 30
+                while sum(r.stats().auth_failed.values()) < 150 * (burst + 1) and time_.monotonic() < deadline:
+                    time_.sleep(0.001)
+            deadline = time_.monotonic() + 30
+            while r.stats().camera(0).received < 20 and time_.monotonic() < deadline:
+                time_.sleep(0.001)
+        s = r.stats()
+    assert s.auth_failed == {"bad tag": 3000}
+    assert s.kernel_dropped >= 3000 and s.malformed == 0          # junk never reached Python
+    assert s.camera(0).received == 20 and s.camera(0).deaths == 0 and s.camera(0).lost == 0
