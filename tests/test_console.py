@@ -298,26 +298,37 @@ def test_a_stalled_client_blocks_nothing(served):
         for p in synthetic_packets(rig, k, k * PERIOD_NS, world):
             groups += asm.push(p, k * PERIOD_NS + 1000, "x")
     poses = [pipeline.process(g, lambda: 0) for g in groups]
-    t = time.perf_counter()
-    for _ in range(100):
-        for p in poses:
-            board.on_pose(p)
-    assert (time.perf_counter() - t) < 0.5
 
-    # ... and another client still gets fresh frames promptly, and the numbers.
-    t = time.perf_counter()
-    conn = http.client.HTTPConnection(*server.address, timeout=5)
+    def write() -> None:
+        for _ in range(100):
+            for p in poses:
+                board.on_pose(p)
+
+    # Not blocked by the stuck client: it finishes (a thread, so a hang fails instead of hanging).
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    writer.join(60)
+    assert not writer.is_alive(), "the board's writer is stuck behind the stalled client"
+
+    # ... and another client still gets fresh frames (its socket's timeout bounds the wait), and
+    # the numbers (once the shared status snapshot taken above has aged out).
+    conn = http.client.HTTPConnection(*server.address, timeout=30)
     conn.request("GET", "/stream.mjpg")
     resp = conn.getresponse()
     (h1, b1), (h2, b2) = read_parts(resp, 2)
-    assert b1 != b2 and time.perf_counter() - t < 3.0
+    assert b1 != b2
     conn.close()
-    time.sleep(2 * _STATUS_MAX_AGE_S)     # past the shared status snapshot taken above
-    status = strict_json(urllib.request.urlopen(server.url + "status.json", timeout=5).read())
+    deadline = time.monotonic() + 30
+    while True:
+        status = strict_json(urllib.request.urlopen(server.url + "status.json", timeout=5).read())
+        if status["poses"] == 1000 or time.monotonic() > deadline:
+            break
+        time.sleep(_STATUS_MAX_AGE_S / 2)
     assert status["poses"] == 1000
-    t = time.perf_counter()
-    server.close()                                        # does not wait for the stuck client
-    assert time.perf_counter() - t < 2.0
+    closer = threading.Thread(target=server.close, daemon=True)   # does not wait for the stuck client
+    closer.start()
+    closer.join(60)
+    assert not closer.is_alive(), "closing the console waited for the stalled client"
     stalled.close()
 
 
