@@ -232,6 +232,7 @@ class LoopStats:
     poses: int = 0
     groups_incomplete: int = 0
     sink_errors: int = 0
+    views: dict[int, int] = field(default_factory=dict)   # poses by how many cameras they were fused from
 
 
 def run(receiver, pipeline: Pipeline, *, clock: Clock, poses: int | None = None, frames: int | None = None,
@@ -266,6 +267,7 @@ def run(receiver, pipeline: Pipeline, *, clock: Clock, poses: int | None = None,
             pose = pipeline.process(group, clock.now_ns)
             stats.poses += 1
             stats.groups_incomplete += not group.complete
+            stats.views[len(group.packets)] = stats.views.get(len(group.packets), 0) + 1
             latencies.append(pose.latency_ns)
             for sink in sinks:
                 try:
@@ -300,7 +302,12 @@ def run_summary(stats: LoopStats, latencies_ns: Sequence[int], rstats: ReceiverS
                                                  "p99": float(np.percentile(lat, 99))},
             "packets": {"received": sum(c.received for c in cams), "lost": sum(c.lost for c in cams),
                         "malformed": rstats.malformed, "late": sum(c.late for c in cams),
-                        "bad_time": sum(c.bad_time for c in cams)},
+                        "bad_time": sum(c.bad_time for c in cams), "auth_failed": dict(rstats.auth_failed),
+                        "kernel_dropped": rstats.kernel_dropped,
+                        "stale_epoch": sum(c.stale_epoch for c in cams)},
+            "cameras": {str(c.camera_id): {"received": c.received, "lost": c.lost, "deaths": c.deaths,
+                                           "restarts": c.restarts, "alive": c.alive} for c in cams},
+            "views_per_pose": {str(k): v for k, v in sorted(stats.views.items())},
             "clock": clock_report(rstats)}
 
 

@@ -242,3 +242,59 @@ def test_the_loop_ends_when_every_stream_has_ended_and_frames_count_frame_period
         poses = []
         run(receiver, Pipeline(rig, HostConfig(compare=False)), clock=clock, frames=8, sinks=[poses.append])
     assert [p.seq for p in poses] == [0, 1, 2, 5, 6, 7]          # the first 8 frame periods, not 8 poses
+
+
+def test_run_goes_on_without_a_dead_edge_and_takes_it_back_when_it_restarts(tmp_path, scene):
+    """`blobcap-host run --key`: camera 0's edge goes silent (killed) for 1.5 s, the host fuses
+    the other views meanwhile, and its restarted process (a newer epoch) is used again."""
+    import threading
+
+    from hal import auth
+    from hal.link import SignedSender
+    from tests.console_helpers import synthetic_packets
+
+    rig, world = scene
+    rig_path = tmp_path / "rig.toml"
+    rig.dump(rig_path)
+    key = auth.make(tmp_path / "rig.key")
+    port = free_udp_port()
+    report = tmp_path / "run.json"
+    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
+                             f"udp://127.0.0.1:{port}", "--key", str(tmp_path / "rig.key"), "--report", str(report),
+                             "--no-console"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    listening = threading.Event()
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if "listening on" in line:
+                listening.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    assert listening.wait(120), "".join(lines)
+    clock = SystemClock()
+    epochs = {0: 0x100, 1: 0x100, 2: 0x100, 3: 0x100}
+    with SignedSender(open_sender(f"udp://127.0.0.1:{port}"), key) as tx:
+        for k in range(150):
+            if proc.poll() is not None:
+                break
+            for p in synthetic_packets(rig, k, clock.now_ns(), world):
+                c = p.camera_id
+                if c == 0 and 30 <= k < 75:          # killed: nothing from camera 0 for 1.5 s
+                    continue
+                if c == 0 and k == 75:
+                    epochs[0] = 0x200                 # its restart: a new edge start
+                tx.send(encode(dataclasses.replace(p, counter=(epochs[c] << 32) | k)))
+            time.sleep(1 / 30)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    reader.join(10)
+    data = json.loads(report.read_text())
+    cam0 = data["cameras"]["0"]
+    assert cam0["deaths"] == 1 and cam0["restarts"] == 1 and cam0["alive"], "".join(lines)
+    views = {int(k): v for k, v in data["views_per_pose"].items()}
+    n = len(rig)
+    assert views.get(n, 0) >= 60 and views.get(n - 1, 0) >= 20          # all views, and the others alone
+    assert data["packets"]["auth_failed"] == {} and "Traceback" not in "".join(lines)
