@@ -10,7 +10,8 @@ Two layers:
   `hal.wire.decode`, counts the bad ones and feeds the Assembler. Either call `next_groups(timeout_s)`
   from the loop, or `start()` a thread and `get(timeout_s)` groups from a bounded hand-off (oldest
   dropped and counted when fusion falls behind: DESIGN.md section 5, nothing blocks fusion).
-  An optional `ReceiverTap` sees every datagram `handle` gets (raw bytes, before decoding) and
+  An optional `ReceiverTap` sees every datagram `handle` lets past the rig key (raw bytes,
+  before decoding) and
   every `poll` between datagrams, in order: `host.record` logs them so a replay repeats the
   grouping exactly.
 
@@ -984,7 +985,8 @@ class ReceiverConfig:
 
 class ReceiverTap(Protocol):
     """Sees what drives a Receiver's assembler, in order (called under the receiver's lock, so it
-    must only buffer: `host.record.Recorder`). datagram: every datagram `handle` gets, raw, with
+    must only buffer: `host.record.Recorder`). datagram: every datagram `handle` lets past the rig
+    key (a recording then replays without the key what was let in live), raw, with
     its arrival stamp and source. tick: every `poll` between datagrams, with its time."""
 
     def datagram(self, data: bytes, t_received_ns: int, source: str) -> None: ...
