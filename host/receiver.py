@@ -11,9 +11,8 @@ Two layers:
   from the loop, or `start()` a thread and `get(timeout_s)` groups from a bounded hand-off (oldest
   dropped and counted when fusion falls behind: DESIGN.md section 5, nothing blocks fusion).
   An optional `ReceiverTap` sees every datagram `handle` lets past the rig key (raw bytes,
-  before decoding) and
-  every `poll` between datagrams, in order: `host.record` logs them so a replay repeats the
-  grouping exactly.
+  before decoding) and every `poll` between datagrams, in order: `host.record` logs them so a
+  replay repeats the grouping exactly.
 
 Grouping rule (DESIGN.md section 5, hal.md section 3.3):
 
