@@ -234,87 +234,96 @@ class Relay:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import json
+    import signal
+
     ap = argparse.ArgumentParser(prog="python -m hal.impair", description=__doc__.split("\n\n")[0])
     ap.add_argument("--listen", required=True, metavar="URL", help="where the edges send: udp://HOST:PORT")
     ap.add_argument("--to", required=True, metavar="URL", help="the host: udp://HOST:PORT")
     for name in ("loss", "duplicate", "reorder", "corrupt"):
         ap.add_argument(f"--{name}", type=float, default=0.0, metavar="P", help=f"{name} probability per datagram")
-    for name in ("delay-ms", "jitter-ms", "reorder-ms"):
+    for name in ("delay-ms", "jitter-ms", "reorder-ms", "duplicate-gap-ms"):
         ap.add_argument(f"--{name}", type=float, default=getattr(ImpairConfig, name.replace("-", "_")), metavar="MS")
     ap.add_argument("--no-replies", action="store_true", help="leave the host -> edge direction unimpaired")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", action="store_true", help="say the port and, at the end, the counts as JSON lines "
+                                                      "on stdout")
     args = ap.parse_args(argv)
     try:
         config = ImpairConfig(loss=args.loss, duplicate=args.duplicate, reorder=args.reorder, corrupt=args.corrupt,
                               delay_ms=args.delay_ms, jitter_ms=args.jitter_ms, reorder_ms=args.reorder_ms,
-                              replies=not args.no_replies, seed=args.seed)
+                              duplicate_gap_ms=args.duplicate_gap_ms, replies=not args.no_replies, seed=args.seed)
         relay = Relay(args.listen, args.to, config)
     except (ConfigError, BadURL) as exc:
         print(f"impair: {exc}", file=sys.stderr)
         return 1
-    print(f"impair: {args.listen} -> {args.to}: {config.describe()}", file=sys.stderr, flush=True)
+    signal.signal(signal.SIGTERM, lambda *_: relay._stop.set())
+    signal.signal(signal.SIGINT, lambda *_: relay._stop.set())
+    host, port = relay.address
+    if args.json:
+        print(json.dumps({"port": port}), flush=True)
+    print(f"impair: udp://{host}:{port} -> {args.to}: {config.describe()}", file=sys.stderr, flush=True)
     try:
         relay.run()
-    except KeyboardInterrupt:
-        pass
     finally:
+        if args.json:
+            print(json.dumps({"counts": relay.counts}), flush=True)
         print(f"impair: {relay.counts}", file=sys.stderr)
         relay.stop()
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
-def _serve(to: str, config: ImpairConfig, conn) -> None:   # the relay process's body
-    try:
-        relay = Relay("udp://127.0.0.1:0", to, config)
-    except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
-        conn.send(("error", str(exc)))
-        return
-    conn.send(("ok", relay.address[1]))
-    stopper = threading.Thread(target=lambda: (conn.recv(), relay._stop.set()), daemon=True)
-    stopper.start()
-    relay.run()
-    conn.send(("counts", relay.counts))
-
-
 class RelayProcess:
-    """A `Relay` in a process of its own (a network's impairment should not take the host's
-    interpreter lock): `port` is where to send, `stop()` returns its counts."""
+    """A `Relay` in a process of its own (``python -m hal.impair``: a network's impairment should
+    not take the host's interpreter lock): `port` is where to send, `stop()` returns its counts.
+    A plain child process, started and stopped like the edges, that says its port on its first
+    line; nothing of it outlives `stop()`."""
 
     def __init__(self, to: str, config: ImpairConfig) -> None:
-        import multiprocessing
+        import json
+        import subprocess
 
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(to, config, child), daemon=True)
-        self._proc.start()
-        if not self._conn.poll(30.0):
+        args = [sys.executable, "-m", "hal.impair", "--listen", "udp://127.0.0.1:0", "--to", to, "--json",
+                "--loss", str(config.loss), "--duplicate", str(config.duplicate), "--reorder", str(config.reorder),
+                "--corrupt", str(config.corrupt), "--delay-ms", str(config.delay_ms),
+                "--jitter-ms", str(config.jitter_ms), "--reorder-ms", str(config.reorder_ms),
+                "--duplicate-gap-ms", str(config.duplicate_gap_ms), "--seed", str(config.seed),
+                *(() if config.replies else ("--no-replies",))]
+        self._json = json
+        self._proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True)
+        line = self._proc.stdout.readline()   # its first line: where it listens (or nothing: it failed)
+        try:
+            self.port = int(json.loads(line)["port"])
+        except (ValueError, KeyError, TypeError):
             self._proc.kill()
-            raise ConfigError("impair: the relay process did not start within 30 s")
-        kind, value = self._conn.recv()
-        if kind != "ok":
-            self._proc.join(5.0)
-            raise ConfigError(f"impair: {value}")
-        self.port = int(value)
+            _, err = self._proc.communicate()
+            raise ConfigError(f"impair: the relay did not start ({' '.join(err.split()) or 'no output'})") from None
 
     def stop(self) -> dict[str, int]:
-        counts: dict[str, int] = {}
+        import signal
+        import subprocess
+
+        if self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGINT)
         try:
-            self._conn.send("stop")
-            if self._conn.poll(5.0):
-                _, counts = self._conn.recv()
-        except (OSError, EOFError):
-            pass
-        self._proc.join(5.0)
-        if self._proc.is_alive():
+            out, _ = self._proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
             self._proc.kill()
-        return counts
+            out, _ = self._proc.communicate()
+        for line in reversed(out.splitlines()):
+            try:
+                return dict(self._json.loads(line)["counts"])
+            except (ValueError, KeyError, TypeError):
+                continue
+        return {}
 
     def __enter__(self) -> "RelayProcess":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
