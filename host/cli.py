@@ -74,12 +74,16 @@ KeyOpt = Annotated[Path | None, typer.Option(
 InsecureOpt = Annotated[bool, typer.Option(
     "--insecure", help="Listen beyond loopback without a rig key: anyone on the network can then move the avatar "
                        "and the robot.")]
+AdaptiveDeadlineOpt = Annotated[bool, typer.Option(
+    "--adaptive-deadline", help="Wait for a missing view only as long as that camera's recent arrivals varied, not half "
+                                "a frame period: less latency on a lossy network, but views a busy PC delays beyond "
+                                "that are lost (see the README's 'The rig key, floods and faults').")]
 RenderOpt = Annotated[bool, typer.Option("--render/--no-render", help="Draw the live view (the avatar kicking the "
                                                                       "ball) in a render process, for the console.")]
 
 
 def _host_config(fusion: str, height_m: float, fps: float, subsets: tuple[tuple[int, ...], ...] = (),
-                 compare: bool = True):
+                 compare: bool = True, adaptive_deadline: bool = False):
     from hal.errors import ConfigError
     from host.fusion import FusionConfig
     from host.loop import HostConfig
@@ -87,7 +91,7 @@ def _host_config(fusion: str, height_m: float, fps: float, subsets: tuple[tuple[
 
     try:
         return HostConfig(fusion=FusionConfig(method=fusion), height_m=height_m, subsets=subsets, compare=compare,
-                          receiver=ReceiverConfig(fps=fps))
+                          receiver=ReceiverConfig(fps=fps, adaptive_deadline=adaptive_deadline))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
@@ -126,6 +130,7 @@ def demo(
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
     dry_run: DryRunOpt = False,
+    adaptive_deadline: AdaptiveDeadlineOpt = False,
     impair: Annotated[str | None, typer.Option(
         "--impair", metavar="SPEC", help="Rehearse a bad network: the edges send through an impairment relay, e.g. "
                                          "loss=0.1,duplicate=0.05,reorder=0.05,delay_ms=2,jitter_ms=1,corrupt=0.01 "
@@ -160,7 +165,8 @@ def demo(
     if video is not None:
         require_video()   # now, not after the set-up steps
     config = DemoConfig(cameras=cameras, motion=motion, seconds=seconds, rig=rig, workdir=workdir,
-                        host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras)), record=record,
+                        host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras),
+                                          adaptive_deadline=adaptive_deadline), record=record,
                         export=ExportPaths(bvh=bvh, csv=csv, video=video), render=WorkerConfig() if render else None,
                         robot=relay_config(robot, robot_profile, dry_run), isolate=isolate, phases=phases,
                         impair=parse_spec(impair) if impair is not None else None)
@@ -204,6 +210,7 @@ def run(
     robot_torque_off: RobotTorqueOffOpt = False,
     key: KeyOpt = None,
     insecure: InsecureOpt = False,
+    adaptive_deadline: AdaptiveDeadlineOpt = False,
 ) -> None:
     """Receive blob packets, group the views of each instant, fuse them, solve the body.
 
@@ -236,7 +243,8 @@ def run(
     relay_cfg = relay_config(robot, robot_profile, dry_run, robot_torque_off)
     rig_key = listen_key(listen, key, insecure)
     rig_model = Rig.load(rig)
-    config = _host_config(fusion, height, fps, compare=False)   # live: only the estimator that drives the body
+    config = _host_config(fusion, height, fps, compare=False,    # live: only the estimator that drives the body
+                          adaptive_deadline=adaptive_deadline)
     clock, stop = SystemClock(), threading.Event()
     latencies: list[int] = []
     board = StatusBoard(rig_model.names)

@@ -3,7 +3,8 @@
 
 Each row is a real `host.demo.run_demo` (edge processes, signed UDP, the live host) whose edges
 send through a `hal.impair` relay (its own process) with the row's impairment: none; 10 % loss;
-30 % loss with 5 % duplicates and 5 % reordered; 1 % corrupted (which the rig key refuses).
+30 % loss with 5 % duplicates and 5 % reordered; 1 % corrupted (which the rig key refuses); and
+the two loss rows again with the adaptive deadline (`ReceiverConfig.adaptive_deadline`).
 Printed per row: poses per second and its ratio to the unimpaired row, the hands' median 3-D
 error and its ratio, and the latency capture → solved (p50 / p99), which rises under loss by
 however long the host waits for a view that never comes.
@@ -16,12 +17,16 @@ from typing import Any, Callable
 
 from hal.impair import ImpairConfig
 from host.demo import DemoConfig, run_demo
+from host.loop import HostConfig
+from host.receiver import ReceiverConfig
 
-ROWS: tuple[tuple[str, ImpairConfig | None], ...] = (
-    ("none", None),
-    ("loss 10 %", ImpairConfig(loss=0.10)),
-    ("loss 30 %, dup 5 %, reorder 5 %", ImpairConfig(loss=0.30, duplicate=0.05, reorder=0.05)),
-    ("corrupt 1 %", ImpairConfig(corrupt=0.01)),
+ROWS: tuple[tuple[str, ImpairConfig | None, bool], ...] = (
+    ("none", None, False),
+    ("loss 10 %", ImpairConfig(loss=0.10), False),
+    ("loss 30 %, dup 5 %, reorder 5 %", ImpairConfig(loss=0.30, duplicate=0.05, reorder=0.05), False),
+    ("corrupt 1 %", ImpairConfig(corrupt=0.01), False),
+    ("loss 10 %, adaptive deadline", ImpairConfig(loss=0.10), True),
+    ("loss 30 %, dup, reorder, adaptive", ImpairConfig(loss=0.30, duplicate=0.05, reorder=0.05), True),
 )
 
 
@@ -37,9 +42,11 @@ def _row(report: dict[str, Any]) -> dict[str, Any]:
 def impair(seconds: float = 20.0, cameras: int = 4, rows=ROWS, say: Callable[[str], None] = lambda _: None
            ) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for name, config in rows:
+    for name, config, adaptive in rows:
         say(f"impairment: {name}, {seconds:g} s demo ...")
-        out[name] = _row(run_demo(DemoConfig(cameras=cameras, seconds=seconds, render=None, impair=config)).report)
+        host = HostConfig(receiver=ReceiverConfig(adaptive_deadline=adaptive))
+        out[name] = _row(run_demo(DemoConfig(cameras=cameras, seconds=seconds, render=None, impair=config,
+                                             host=host)).report)
     base = out[rows[0][0]]
     for name, r in out.items():
         r["pose_rate_ratio"] = r["poses"] / base["poses"] if base["poses"] else float("nan")

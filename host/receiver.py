@@ -430,9 +430,11 @@ class Assembler:
     for a replay timeline, and how far ahead it starts it (module docstring). start_grace_ns: how
     long an edge that syncs but sends no frames yet counts as starting (alive).
     adaptive_deadline: wait for each missing camera only as long as its own arrivals vary (three
-    times the spread p90 − p50 of its recent latencies plus 1 ms, at least `min_margin_ns`, at
+    times the spread p90 − p50 of its last 64 latencies plus 1 ms; at least `min_margin_ns`, at
     most `deadline_ns`) past its expected arrival, instead of `deadline_ns` for every camera: a
-    lost view then costs the group a few ms, not half a period.
+    lost view then costs the group a few ms, not half a period. Off by default: a frame that a
+    busy PC delays past that margin (a spike above the camera's usual spread) loses its view,
+    which the fixed half period would have waited for.
     """
 
     def __init__(self, camera_ids: Iterable[int], period_ns: int, *, deadline_ns: int | None = None,
@@ -929,7 +931,7 @@ class ReceiverConfig:
     """How the host receives. fps: the cameras' frame rate (the grouping period is 1/fps).
     deadline_ms: a group's longest wait after its first packet (None: half a period).
     adaptive_deadline: wait for a missing view only as long as that camera's arrivals vary
-    (`Assembler`), at most deadline_ms.
+    (`Assembler`), at most deadline_ms; off by default (a busy PC's late frames lose their view).
     dead_after_s: silence before a camera is not waited for. max_clock_error_s: capture times
     farther than this from arrival are dropped (None: never). emit_overtaken, max_open_groups:
     see `Assembler`. handoff_depth: groups kept for a slow consumer in threaded mode (the oldest
@@ -939,7 +941,7 @@ class ReceiverConfig:
 
     fps: float = 30.0
     deadline_ms: float | None = None
-    adaptive_deadline: bool = True
+    adaptive_deadline: bool = False
     dead_after_s: float = 1.0
     max_clock_error_s: float | None = 1.0
     emit_overtaken: bool = True
