@@ -483,6 +483,9 @@ def bench(
                          "(--seconds each).")] = False,
     auth: Annotated[bool, typer.Option("--auth", help="Instead: µs per packet to sign and to verify with the rig "
                                                       "key.")] = False,
+    oracle: Annotated[bool, typer.Option(
+        "--oracle", help="Instead: the elbows' and knees' error on every suite clip from perfect blobs and the true "
+                         "heading, with the model's proportions and with the performer's own (a few seconds).")] = False,
 ) -> None:
     """Time the host's per-frame work: fusion plus IK for 6 blobs from N cameras (median µs).
 
@@ -500,6 +503,12 @@ def bench(
 
         r = impair_bench.impair(seconds=seconds, say=say)
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else impair_bench.format_table(r))
+        return
+    if oracle:
+        from host import oracle as oracle_study
+
+        rows = oracle_study.study(clips=[c.strip() for c in clips.split(",")] if clips else None, say=say)
+        typer.echo(json.dumps(rows, sort_keys=True) if as_json else oracle_study.format_table(rows))
         return
     if auth:
         from host import flood_bench

@@ -1,0 +1,117 @@
+# SPDX-License-Identifier: MIT
+"""`blobcap-host bench --oracle`: how close the elbows and knees can come from six blobs at all.
+
+Per clip of the motion suite (`host.suite.CLIPS`; the CMU and karate clips from the shared data
+folder, skipped where it is absent), the IK (`host.ik.solve`, learned swivel) is given what no
+camera can do better than: the simulator's own blob centres, and the performer's true heading
+(from its hips and shoulders). It is solved twice:
+
+* ``model``: with the body model's proportions for the performer's stature
+  (`BodyDims.from_height`), as the live host does;
+* ``true dims``: with the performer's own bone lengths, shoulder and hip widths and trunk
+  offsets, measured from the simulator's skeleton (medians over the clip), as a tape measure
+  on the subject would give them.
+
+Printed: elbow and knee error median / p95 (mm) of both. What is left in the second row is the
+swivel itself (where the elbow is for a given hand and shoulder is the performer's choice) and a
+trunk that bends, which a six-blob body cannot see; issue 11's target (≤ 40 / 80 mm) sits below
+it on most real clips. No rendering: a few seconds per clip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from host.body import JOINT_NAMES as BODY_JOINTS
+from host.body import BodyDims
+from host.ik import IKConfig, solve
+
+JOINTS = ("left_elbow", "right_elbow", "left_knee", "right_knee")
+
+
+def true_heading_rad(joints_m: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """K: the performer's facing from its skeleton (hips and shoulders: the body's right is +x at
+    heading 0, `host.ik`'s convention)."""
+    j = {n: joints_m[:, names.index(n)] for n in ("left_hip", "right_hip", "left_shoulder", "right_shoulder")}
+    right = j["right_hip"] - j["left_hip"] + j["right_shoulder"] - j["left_shoulder"]
+    return np.arctan2(right[:, 1], right[:, 0])
+
+
+def measured_dims(blobs_m: np.ndarray, joints_m: np.ndarray, names: Sequence[str], height_m: float) -> BodyDims:
+    """The model's dims with the performer's own proportions (medians over the frames)."""
+    j = {n: joints_m[:, names.index(n)] for n in names}
+
+    def med(a: np.ndarray) -> float:
+        return float(np.median(a))
+
+    def dist(a: str, b: str) -> np.ndarray:
+        return np.linalg.norm(j[a] - j[b], axis=1)
+
+    shoulders = (j["left_shoulder"] + j["right_shoulder"]) / 2
+    hips = (j["left_hip"] + j["right_hip"]) / 2
+    axis = shoulders - hips
+    axis /= np.linalg.norm(axis, axis=1)[:, None]
+    torso = blobs_m[:, 5]
+    return dataclasses.replace(
+        BodyDims.from_height(height_m),
+        shoulder_half_width_m=med(dist("left_shoulder", "right_shoulder")) / 2,
+        hip_half_width_m=med(dist("left_hip", "right_hip")) / 2,
+        upper_arm_m=med(dist("left_shoulder", "left_elbow")), forearm_m=med(dist("left_elbow", "left_wrist")),
+        hand_m=med(np.linalg.norm(j["left_wrist"] - blobs_m[:, 1], axis=1)),
+        thigh_m=med(dist("left_hip", "left_knee")), shin_m=med(dist("left_knee", "left_ankle")),
+        torso_up_m=med(((shoulders - torso) * axis).sum(1)), torso_down_m=med(((torso - hips) * axis).sum(1)))
+
+
+def _errors(blobs_m, joints_m, names, heading, dims) -> dict[str, dict[str, float]]:
+    config = IKConfig(swivel="learned")
+    got = {n: [] for n in JOINTS}
+    for k in range(len(blobs_m)):
+        ik = solve(blobs_m[k], dims, config, heading_rad=float(heading[k]))
+        for n in JOINTS:
+            got[n].append(np.linalg.norm(ik.joints_m[BODY_JOINTS.index(n)] - joints_m[k, names.index(n)]) * 1000)
+    return {n: {"median": float(np.median(e)), "p95": float(np.percentile(e, 95))} for n, e in got.items()}
+
+
+def study(*, clips: Sequence[str] | None = None, data: Path | None = None, step_s: float = 0.1,
+          say: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
+    from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
+    from hal.sim.world import SimConfig, World
+    from host.suite import CLIPS, _clip_seconds
+    from host.swivel import default_data_dir
+
+    data = Path(data) if data is not None else default_data_dir()
+    rows: dict[str, Any] = {}
+    for clip in CLIPS:
+        if clips is not None and clip.name not in clips:
+            continue
+        if clip.is_file and not (data / clip.motion).is_file():
+            say(f"oracle: {clip.name}: {data / clip.motion} is not there, skipped")
+            continue
+        say(f"oracle: {clip.name} ...")
+        world = World(SimConfig(motion=str(data / clip.motion) if clip.is_file else clip.motion))
+        times = np.arange(0.0, _clip_seconds(clip, data, None), step_s)
+        blobs, joints = world.truth_3d_at(times)
+        heading = true_heading_rad(joints, SIM_JOINTS)
+        height = float(world.body.height_m)
+        rows[clip.name] = {
+            "frames": len(times),
+            "model": _errors(blobs, joints, SIM_JOINTS, heading, BodyDims.from_height(height)),
+            "true dims": _errors(blobs, joints, SIM_JOINTS, heading, measured_dims(blobs, joints, SIM_JOINTS, height))}
+    return rows
+
+
+def format_table(rows: dict[str, Any]) -> str:
+    def pair(r: dict, a: str, b: str) -> str:
+        return f"{r[a]['median']:.0f}/{r[a]['p95']:.0f} {r[b]['median']:.0f}/{r[b]['p95']:.0f}"
+
+    lines = ["perfect blobs, true heading; elbows L R and knees L R, median/p95 mm",
+             f"{'clip':<14}{'model: elbows':>18}{'knees':>16}{'true dims: elbows':>22}{'knees':>16}"]
+    for name, r in rows.items():
+        m, t = r["model"], r["true dims"]
+        lines.append(f"{name:<14}{pair(m, 'left_elbow', 'right_elbow'):>18}{pair(m, 'left_knee', 'right_knee'):>16}"
+                     f"{pair(t, 'left_elbow', 'right_elbow'):>22}{pair(t, 'left_knee', 'right_knee'):>16}")
+    return "\n".join(lines)
