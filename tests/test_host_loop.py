@@ -130,9 +130,10 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
                              f"udp://127.0.0.1:{port}", "--frames", "30", "--report", str(report)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    errors, listening, reader = _stderr_lines(proc, "listening on")
     clock = SystemClock()
     with open_sender(f"udp://127.0.0.1:{port}") as tx:
-        time.sleep(1.5)                                        # the host imports and binds
+        assert listening.wait(120), "".join(errors)            # the host has imported and bound
         for k in range(60):
             if proc.poll() is not None:
                 break
@@ -140,7 +141,9 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
                 tx.send(encode(p))
             tx.send(b"BLBC\x01 garbage that is not a packet")   # past the kernel filter: counted as malformed
             time.sleep(1 / 30)
-    out, err = proc.communicate(timeout=30)
+    proc.wait(timeout=60)
+    reader.join(30)                                            # every line the host wrote
+    err = "".join(errors)
     assert proc.returncode == 0, err
     data = json.loads(report.read_text())
     # --frames 30: the poses of the first 30 frame periods (a sender paced by a busy machine's
@@ -149,6 +152,27 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     assert data["packets"]["malformed"] >= 1 and data["packets"]["received"] >= 100
     assert data["latency_ms"]["p50"] < 100
     assert "listening on" in err and "Traceback" not in err
+
+
+def _stderr_lines(proc: subprocess.Popen, marker: str):
+    """Collect `proc`'s stderr lines on a thread (returned, to join once `proc` ended); the event
+    is set once a line holds `marker` (readiness said by the process itself, not guessed with a
+    sleep)."""
+    import threading
+
+    lines: list[str] = []
+    seen = threading.Event()
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if marker in line:
+                seen.set()
+        seen.set()   # it ended: let the waiter see the lines instead of timing out
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    return lines, seen, reader
 
 
 def test_bench_prints_one_json_object():
@@ -247,8 +271,6 @@ def test_the_loop_ends_when_every_stream_has_ended_and_frames_count_frame_period
 def test_run_goes_on_without_a_dead_edge_and_takes_it_back_when_it_restarts(tmp_path, scene):
     """`blobcap-host run --key`: camera 0's edge goes silent (killed) for 1.5 s, the host fuses
     the other views meanwhile, and its restarted process (a newer epoch) is used again."""
-    import threading
-
     from hal import auth
     from hal.link import SignedSender
     from tests.console_helpers import synthetic_packets
@@ -262,17 +284,7 @@ def test_run_goes_on_without_a_dead_edge_and_takes_it_back_when_it_restarts(tmp_
     proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
                              f"udp://127.0.0.1:{port}", "--key", str(tmp_path / "rig.key"), "--report", str(report),
                              "--no-console"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
-    listening = threading.Event()
-    lines: list[str] = []
-
-    def read() -> None:
-        for line in proc.stderr:
-            lines.append(line)
-            if "listening on" in line:
-                listening.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    lines, listening, reader = _stderr_lines(proc, "listening on")
     assert listening.wait(120), "".join(lines)
     clock = SystemClock()
     epochs = {0: 0x100, 1: 0x100, 2: 0x100, 3: 0x100}
@@ -290,7 +302,7 @@ def test_run_goes_on_without_a_dead_edge_and_takes_it_back_when_it_restarts(tmp_
             time.sleep(1 / 30)
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=60)
-    reader.join(10)
+    reader.join(30)
     data = json.loads(report.read_text())
     cam0 = data["cameras"]["0"]
     assert cam0["deaths"] == 1 and cam0["restarts"] == 1 and cam0["alive"], "".join(lines)
