@@ -20,6 +20,7 @@ the pose rate, accuracy and latency through it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import heapq
 import itertools
 import random
@@ -246,13 +247,16 @@ def main(argv: list[str] | None = None) -> int:
         ap.add_argument(f"--{name}", type=float, default=getattr(ImpairConfig, name.replace("-", "_")), metavar="MS")
     ap.add_argument("--no-replies", action="store_true", help="leave the host -> edge direction unimpaired")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--spec", metavar="SPEC", help="all settings at once, as `parse_spec` reads them "
+                                                  "(loss=0.1,duplicate=0.05,...); replaces the options above")
     ap.add_argument("--json", action="store_true", help="say the port and, at the end, the counts as JSON lines "
                                                       "on stdout")
     args = ap.parse_args(argv)
     try:
-        config = ImpairConfig(loss=args.loss, duplicate=args.duplicate, reorder=args.reorder, corrupt=args.corrupt,
-                              delay_ms=args.delay_ms, jitter_ms=args.jitter_ms, reorder_ms=args.reorder_ms,
-                              duplicate_gap_ms=args.duplicate_gap_ms, replies=not args.no_replies, seed=args.seed)
+        config = parse_spec(args.spec) if args.spec is not None else ImpairConfig(
+            loss=args.loss, duplicate=args.duplicate, reorder=args.reorder, corrupt=args.corrupt,
+            delay_ms=args.delay_ms, jitter_ms=args.jitter_ms, reorder_ms=args.reorder_ms,
+            duplicate_gap_ms=args.duplicate_gap_ms, replies=not args.no_replies, seed=args.seed)
         relay = Relay(args.listen, args.to, config)
     except (ConfigError, BadURL) as exc:
         print(f"impair: {exc}", file=sys.stderr)
@@ -283,12 +287,9 @@ class RelayProcess:
         import json
         import subprocess
 
+        spec = ",".join(f"{k}={v}" for k, v in dataclasses.asdict(config).items())   # parse_spec reads it back
         args = [sys.executable, "-m", "hal.impair", "--listen", "udp://127.0.0.1:0", "--to", to, "--json",
-                "--loss", str(config.loss), "--duplicate", str(config.duplicate), "--reorder", str(config.reorder),
-                "--corrupt", str(config.corrupt), "--delay-ms", str(config.delay_ms),
-                "--jitter-ms", str(config.jitter_ms), "--reorder-ms", str(config.reorder_ms),
-                "--duplicate-gap-ms", str(config.duplicate_gap_ms), "--seed", str(config.seed),
-                *(() if config.replies else ("--no-replies",))]
+                "--spec", spec]
         self._json = json
         self._proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, text=True)

@@ -35,6 +35,7 @@ import collections
 import logging
 import select
 import socket
+import struct
 import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -154,14 +155,13 @@ _BLOBCAP_FILTER = (
 def _attach_filter(sock: socket.socket, url: str) -> bool:
     """Attach `_BLOBCAP_FILTER`; False (said once) where the kernel cannot (not Linux)."""
     import ctypes
-    import struct as struct_
 
-    code = b"".join(struct_.pack("HBBI", *ins) for ins in _BLOBCAP_FILTER)
+    code = b"".join(struct.pack("HBBI", *ins) for ins in _BLOBCAP_FILTER)
     buf = ctypes.create_string_buffer(code, len(code))   # the kernel copies it during the call
     try:
-        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, struct_.pack("HL", len(_BLOBCAP_FILTER),
-                                                                          ctypes.addressof(buf)))
-    except (OSError, struct_.error) as exc:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, struct.pack("HL", len(_BLOBCAP_FILTER),
+                                                                         ctypes.addressof(buf)))
+    except (OSError, struct.error) as exc:
         logging.getLogger("hal.link").info("%s: no kernel filter (%s): every datagram reaches the host", url, exc)
         return False
     return True
@@ -211,12 +211,10 @@ class UdpReceiver:
     def kernel_dropped(self) -> int | None:
         """Datagrams the kernel dropped for this socket: refused by the filter (not blobcap) or
         the receive buffer full (the host fell behind). None where the kernel does not say."""
-        import struct as struct_
-
         try:
             info = self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 9 * 4)
-            return struct_.unpack_from("9I", info)[_SK_MEMINFO_DROPS]
-        except (OSError, struct_.error):
+            return struct.unpack_from("9I", info)[_SK_MEMINFO_DROPS]
+        except (OSError, struct.error):
             return None
 
     def recv(self, timeout_s: float) -> tuple[bytes, int] | None:

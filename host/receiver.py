@@ -119,6 +119,15 @@ MAX_GAP = 1 << 16                 # a larger forward jump of the counter is not 
 WARN_EVERY_NS = 5_000_000_000     # one warning line per camera/source per cause this often
 
 
+def _count_capped(table: dict, key: Any, pooled: Any) -> Any:
+    """Count one more for `key` in `table`, pooling new keys under `pooled` once `_MAX_KEYS` are
+    held (a flood of new ids or addresses must not grow it without bound) -> the key counted."""
+    if key not in table and len(table) >= _MAX_KEYS:
+        key = pooled
+    table[key] = table.get(key, 0) + 1
+    return key
+
+
 class _Warnings:
     """Rate-limited logging: one line per key every `every_ns`, the next line saying how many
     were held back. Time is the caller's (arrival stamps), so replays log alike."""
@@ -129,15 +138,12 @@ class _Warnings:
         self._held: dict[Any, int] = {}
 
     def __call__(self, key: Any, now_ns: int, level: int, message: str, *args: Any) -> None:
+        if key not in self._last and len(self._last) >= 4 * _MAX_KEYS:
+            key = _OTHER   # a flood of new keys must not grow this without bound
         last = self._last.get(key)
         if last is not None and now_ns - last < self.every_ns:
             self._held[key] = self._held.get(key, 0) + 1
             return
-        if len(self._last) >= 4 * _MAX_KEYS and key not in self._last:
-            key = _OTHER   # a flood of new keys must not grow this without bound
-            if self._last.get(key) is not None and now_ns - self._last[key] < self.every_ns:
-                self._held[key] = self._held.get(key, 0) + 1
-                return
         held = self._held.pop(key, 0)
         self._last[key] = now_ns
         if held:
@@ -345,6 +351,12 @@ class _Camera:
         if len(self.seen_order) > self.window:
             self.seen.discard(self.seen_order.popleft())
 
+    def _forget_counters(self, last: int | None) -> None:
+        """A restarted sender: its counter window starts again (from `last`)."""
+        self.seen.clear()
+        self.seen_order.clear()
+        self.last_counter = last
+
     def sequence(self, packet: BlobPacket, warn: "_Warnings", now_ns: int) -> bool:
         """Account for the packet's counter; False for a duplicate, a replay or an earlier edge
         start's packet (to be dropped). Called only for authentic, timely packets."""
@@ -360,9 +372,7 @@ class _Camera:
             n["restarts"] += 1
             warn((self.id, "restart"), now_ns, logging.INFO, "camera %d: a new edge start (epoch %08x after %08x)",
                  self.id, epoch, self.epoch)
-            self.seen.clear()
-            self.seen_order.clear()
-            self.last_counter = None
+            self._forget_counters(None)
         self.epoch = epoch
         if self.last_counter is None or c > self.last_counter:
             if self.last_counter is not None:
@@ -381,9 +391,7 @@ class _Camera:
             n["restarts"] += 1
             warn((self.id, "restart"), now_ns, logging.INFO, "camera %d: packet counter restarted (%d after %d): "
                  "the edge restarted", self.id, c, self.last_counter)
-            self.seen.clear()
-            self.seen_order.clear()
-            self.last_counter = c
+            self._forget_counters(c)
         elif c in self.seen:
             n["duplicates"] += 1
             return False
@@ -588,10 +596,9 @@ class Assembler:
         now = self._now_ns
         cam = self._cams.get(packet.camera_id)
         if cam is None:
-            key = packet.camera_id if (packet.camera_id in self._unknown or len(self._unknown) < _MAX_KEYS) else -1
+            key = _count_capped(self._unknown, packet.camera_id, -1)
             self._warn(("unknown", key), now, logging.WARNING, "packets from camera id %d, which is not in the rig "
                        "(%s): dropped", packet.camera_id, ", ".join(map(str, self.camera_ids)))
-            self._unknown[key] = self._unknown.get(key, 0) + 1
             return out
         n = cam.counts
         t_cap = cam.clock.to_host(packet.t_capture_ns)
@@ -694,15 +701,13 @@ class Assembler:
         if cid is not None:
             self._cams[cid].counts["malformed"] += 1
             return
-        key = source if (source in self._bad_sources or len(self._bad_sources) < _MAX_KEYS) else _OTHER
-        self._bad_sources[key] = self._bad_sources.get(key, 0) + 1
+        _count_capped(self._bad_sources, source, _OTHER)
 
     def note_auth_failed(self, source: str, cause: str, t_received_ns: int) -> None:
         """Count a datagram the rig key refused, per cause and per source address. Touches no
         camera: a forgery under a camera's id must not move that camera's figures."""
         self._auth_failed[cause] = self._auth_failed.get(cause, 0) + 1
-        key = source if (source in self._auth_sources or len(self._auth_sources) < _MAX_KEYS) else _OTHER
-        self._auth_sources[key] = self._auth_sources.get(key, 0) + 1
+        key = _count_capped(self._auth_sources, source, _OTHER)
         self._warn(("auth", key, cause), t_received_ns, logging.WARNING,
                    "datagram from %s refused by the rig key (%s)", source, cause)
 
