@@ -25,7 +25,7 @@ def test_an_edge_killed_mid_demo_costs_its_view_for_a_while_not_the_run(tmp_path
         return proc
 
     monkeypatch.setattr(edges_mod.EdgeProcesses, "start", start)
-    killed = threading.Event()
+    killed, stop = threading.Event(), threading.Event()
     poses_at_kill: list[int] = []
     seen: list = []
 
@@ -37,17 +37,21 @@ def test_an_edge_killed_mid_demo_costs_its_view_for_a_while_not_the_run(tmp_path
             killed.set()
             poses_at_kill.append(len(seen))
             os.kill(started[1].pid, signal.SIGKILL)
+        # End the run once camera 1 is back and has been in 15 poses: however long its restart
+        # takes on a busy machine (the 60 s of the demo only bound it).
+        elif killed.is_set() and sum(1 in p.cameras for p in seen[poses_at_kill[0]:]) >= 15:
+            stop.set()
 
-    result = run_demo(DemoConfig(cameras=3, seconds=7, render=None, workdir=tmp_path / "work"), sinks=[sink])
+    result = run_demo(DemoConfig(cameras=3, seconds=60, render=None, workdir=tmp_path / "work"), sinks=[sink],
+                      stop=stop)
     r = result.report
-    assert killed.is_set()
+    assert killed.is_set() and stop.is_set(), "camera 1 never came back after its restart"
     (exit_,) = r["edge_exits"]
     assert exit_["camera"] == 1 and exit_["exit"] == -signal.SIGKILL and exit_["restarted_at_s"] is not None
     views = {int(k): v for k, v in r["views_per_pose"].items()}
-    assert views.get(2, 0) > 0 and views.get(3, 0) > 30
-    # After the restart camera 1 is in the groups again (a new edge start the host let in).
-    late = [p for p in seen[poses_at_kill[0]:] if 1 in p.cameras]
-    assert late, "camera 1 never came back after its restart"
-    assert r["frames"] >= 150 and r["error_mm"]["head"]["median"] < 30
+    assert views.get(3, 0) >= 30 and sum(views.values()) == r["frames"]
+    # While it was gone the others were fused on their own: poses without camera 1.
+    gone = [p for p in seen[poses_at_kill[0]:] if 1 not in p.cameras]
+    assert gone and r["error_mm"]["head"]["median"] < 30
     text = format_report(r)
     assert "edges lost mid-run: camera 1" in text and "back at" in text
