@@ -2,7 +2,7 @@
 """The packet log: every datagram the host received, with its arrival time, append-only.
 
 One module for both directions (DESIGN.md §2), pinned by a golden-bytes fixture
-(``tests/fixtures/packet_log_v1.hex``). `host.record` puts a log beside the rig and the host
+(``tests/fixtures/packet_log_v1.hex``). `host.recording.record` puts a log beside the rig and the host
 settings to make a recording; an edge agent writes one through the ``file://`` link
 (`hal.link`) when it processes a take offline for `blobcap-host process`. This module knows
 only the bytes (it lives in `hal` because both sides write it).
@@ -50,7 +50,7 @@ other damage raises `WireError` saying at which byte offset; a log never half-pa
 Writing (`PacketLogWriter`) is buffered and clock-driven: `append_*` only encodes into memory
 (no system call, so the real-time loop never waits on the disk), `flush` writes what is buffered
 (and fsyncs), and `flush_if_due(now_ns)` does that once `flush_interval_ns` has passed since the
-last flush. Whoever owns the writer calls `flush_if_due` often enough (`host.record` does it
+last flush. Whoever owns the writer calls `flush_if_due` often enough (`host.recording.record` does it
 from a thread every 50 ms), so a crash loses at most the last `flush_interval_ns` of records
 plus one write. The buffer is bounded (`max_buffer_bytes`): when the disk cannot keep up,
 records are dropped and counted, never the capture stalled.

@@ -9,13 +9,13 @@
     blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--video ...]
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE [--dry-run]]
-    blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot_cli)
+    blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot.cli)
     blobcap-host bench [--json] [--render | --process | --isolate | --phases] | swivel [--json] | devices list
 
-Each command is an adapter over one library call (`host.demo.run_demo`, `host.loop.run`,
-`host.record.replay`, `host.process.process`, `host.bench.run`, `host.swivel.run_study`); known errors become one line
-and exit code 1 in `hal.cli.run_app`. Recording is `host.record.recording` around the receiver,
-exports are `host.export.exporting`'s pose sinks.
+Each command is an adapter over one library call (`host.demo.run.run_demo`, `host.loop.run`,
+`host.recording.record.replay`, `host.recording.process.process`, `host.bench.pipeline.run`, `host.bench.swivel.run_study`); known errors become one line
+and exit code 1 in `hal.cli.run_app`. Recording is `host.recording.record.recording` around the receiver,
+exports are `host.recording.export.exporting`'s pose sinks.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Annotated
 import typer
 
 from hal.cli import devices, make_app, run_app, stop_on_signals
-from host.robot_cli import DryRunOpt, RobotOpt, RobotProfileOpt, RobotTorqueOffOpt, relay_config, robot_app
+from host.robot.cli import DryRunOpt, RobotOpt, RobotProfileOpt, RobotTorqueOffOpt, relay_config, robot_app
 
 app = make_app("blobcap host: fuse the cameras' blobs into one body, render it, relay it.")
 app.add_typer(devices, name="devices")
@@ -157,10 +157,10 @@ def demo(
     against the true ones.
     """
     from hal.impair import parse_spec
-    from host.console import StatusBoard, console_session
-    from host.demo import DemoConfig, format_report, run_demo, write_report
-    from host.export import ExportPaths, require_video
-    from host.render_worker import WorkerConfig
+    from host.space.console import StatusBoard, console_session
+    from host.demo.run import DemoConfig, format_report, run_demo, write_report
+    from host.recording.export import ExportPaths, require_video
+    from host.space.worker import WorkerConfig
 
     if video is not None:
         require_video()   # now, not after the set-up steps
@@ -222,7 +222,7 @@ def run(
     meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
     is served); on a terminal a status table refreshes below the log. --record DIR logs every
     datagram for `replay`; --bvh / --csv / --video write the poses as they come. --robot URL
-    --robot-profile FILE relays the pose to a servo robot (host.robot_link: limits, watchdog,
+    --robot-profile FILE relays the pose to a servo robot (host.robot.link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     --key FILE lets in only what the rig's edges signed (their --key); without one the host
     listens only on loopback, unless --insecure.
@@ -230,15 +230,15 @@ def run(
     from hal.calibration import Rig
     from host.receiver import listen_key
     from hal.clock import SystemClock
-    from host.console import StatusBoard, console_session
-    from host.export import ExportPaths, exporting
+    from host.space.console import StatusBoard, console_session
+    from host.recording.export import ExportPaths, exporting
     from host.feedback import EdgeFeedback
     from host.loop import Pipeline
     from host.loop import run as run_loop
     from host.receiver import Receiver, camera_ids_of
-    from host.record import recording
-    from host.render_worker import WorkerConfig, rendering
-    from host.robot_link import relaying
+    from host.recording.record import recording
+    from host.space.worker import WorkerConfig, rendering
+    from host.robot.link import relaying
 
     relay_cfg = relay_config(robot, robot_profile, dry_run, robot_torque_off)
     rig_key = listen_key(listen, key, insecure)
@@ -269,7 +269,7 @@ def run(
         rstats = receiver.stats()
     _summarize(stats, latencies, rstats, report, None if relay is None else {"robot": relay.summary()})
     if relay is not None:
-        from host.robot_link import format_relay
+        from host.robot.link import format_relay
 
         logger.info("%s", format_relay(relay.summary()))
     if signal.SIGINT in caught:
@@ -324,9 +324,9 @@ def replay(
     same poses (bit-identical). Prints the summary `run` prints (its latency is capture → arrival
     or deadline: the replay's clock is the log's, without processing time); --bvh / --csv /
     --video export the poses."""
-    from host.export import ExportPaths, exporting
-    from host.record import RATES, Recording
-    from host.record import replay as replay_recording
+    from host.recording.export import ExportPaths, exporting
+    from host.recording.record import RATES, Recording
+    from host.recording.record import replay as replay_recording
 
     if rate not in RATES:
         raise typer.BadParameter(f"--rate {rate!r}: choose realtime or max")
@@ -380,10 +380,10 @@ def process_command(
     from hal.calibration import Rig
     from hal.cli import Progress
     from hal.errors import ConfigError
-    from host.demo import write_report
-    from host.export import ExportPaths, require_video
-    from host.process import CameraTake, ProcessConfig, format_report, rig_from_takes
-    from host.process import process as process_takes
+    from host.demo.run import write_report
+    from host.recording.export import ExportPaths, require_video
+    from host.recording.process import CameraTake, ProcessConfig, format_report, rig_from_takes
+    from host.recording.process import process as process_takes
 
     configs = list(edge_config or [])
     if configs and len(configs) != len(takes):
@@ -423,9 +423,9 @@ def export_command(
     video: VideoOpt = None,
 ) -> None:
     """Replay a recording at full speed and write its poses as BVH, CSV and/or MP4."""
-    from host.export import ExportPaths, exporting
-    from host.record import Recording
-    from host.record import replay as replay_recording
+    from host.recording.export import ExportPaths, exporting
+    from host.recording.record import Recording
+    from host.recording.record import replay as replay_recording
 
     paths = ExportPaths(bvh=bvh, csv=csv, video=video)
     if not paths:
@@ -493,31 +493,31 @@ def bench(
     With --isolate or --phases: whole demo runs compared (a few minutes)."""
     say = lambda text: typer.echo(text, err=True)  # noqa: E731
     if flood is not None:
-        from host import flood_bench
+        from host.bench import flood as flood_bench
 
         r = flood_bench.flood(rate=flood_rate, kind=flood, say=say)
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else flood_bench.format_flood(r))
         return
     if impair:
-        from host import impair_bench
+        from host.bench import impair as impair_bench
 
         r = impair_bench.impair(seconds=seconds, say=say)
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else impair_bench.format_table(r))
         return
     if oracle:
-        from host import oracle as oracle_study
+        from host.bench import oracle as oracle_study
 
         rows = oracle_study.study(clips=[c.strip() for c in clips.split(",")] if clips else None, say=say)
         typer.echo(json.dumps(rows, sort_keys=True) if as_json else oracle_study.format_table(rows))
         return
     if auth:
-        from host import flood_bench
+        from host.bench import flood as flood_bench
 
         r = flood_bench.auth_cost()
         typer.echo(json.dumps(r, sort_keys=True) if as_json else flood_bench.format_auth(r))
         return
     if suite:
-        from host import suite as motion_suite
+        from host.bench import suite as motion_suite
 
         result = motion_suite.run(clips=[c.strip() for c in clips.split(",")] if clips else None,
                                   rigs=[r.strip() for r in rigs.split(",") if r.strip()], max_seconds=max_seconds,
@@ -525,7 +525,7 @@ def bench(
         typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else motion_suite.format_table(result))
         return
     if process:
-        from host import process_bench
+        from host.bench import process as process_bench
 
         r = process_bench.bench(frames=frames or 900, cameras=cameras or 4, lossless=not lossy,
                                 say=lambda text: typer.echo(text, err=True))
@@ -533,25 +533,24 @@ def bench(
         return
     cameras, frames = cameras or 8, frames or 600
     if isolate or phases:
-        from host import demo_bench
+        from host.bench import demo as demo_bench
 
         result = {**(demo_bench.isolate(seconds, say=say) if isolate else {}),
                   **(demo_bench.phases(seconds, say=say) if phases else {})}
         typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else demo_bench.format_table(result))
         return
     if render:
-        from host import render as render_mod
-        from host import render_worker
+        from host.bench import render as render_bench
 
-        drawn = render_mod.bench(min(frames, 300))
+        drawn = render_bench.draw_bench(min(frames, 300))
         typer.echo(f"timing the fusion loop with and without the renderer ({cameras} cameras) ...", err=True)
-        loop = render_worker.bench(cameras=cameras)
+        loop = render_bench.loop_bench(cameras=cameras)
         if as_json:
             typer.echo(json.dumps({"render": drawn, "loop": loop}, sort_keys=True))
         else:
-            typer.echo(render_mod.format_bench(drawn) + "\n" + render_worker.format_bench(loop))
+            typer.echo(render_bench.format_draw(drawn) + "\n" + render_bench.format_loop(loop))
         return
-    from host import bench as host_bench
+    from host.bench import pipeline as host_bench
 
     result = host_bench.run(cameras=cameras, frames=frames)
     typer.echo(json.dumps(result, sort_keys=True) if as_json else host_bench.format_table(result))
@@ -560,8 +559,8 @@ def bench(
 @app.command()
 def swivel(
     data: Annotated[Path | None, typer.Option(
-        "--data", metavar="DIR", help="The shared real-data folder [default: $BLOBCAP_SHARED_DATA, else ../shared/data "
-                                      "beside the repository].")] = None,
+        "--data", metavar="DIR", help="The shared real-data folder [default: $BLOBCAP_SHARED_DATA, else the first "
+                                      "shared/data from the current folder upwards].")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
     """The swivel study (paper 5.1(b)) on real mocap: elbow / knee errors of the two-link IK.
@@ -571,7 +570,7 @@ def swivel(
     circle's nearest point) with the default and the best single constant swivel, and reports how
     continuous the searched swivel is. With --json stdout holds exactly one JSON object.
     """
-    from host import swivel as study
+    from host.bench import swivel as study
 
     result = study.run_study(data if data is not None else study.default_data_dir())
     typer.echo(json.dumps(result, sort_keys=True) if as_json else study.format_table(result))

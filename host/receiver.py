@@ -11,7 +11,7 @@ Two layers:
   from the loop, or `start()` a thread and `get(timeout_s)` groups from a bounded hand-off (oldest
   dropped and counted when fusion falls behind: DESIGN.md section 5, nothing blocks fusion).
   An optional `ReceiverTap` sees every datagram `handle` lets past the rig key (raw bytes,
-  before decoding) and every `poll` between datagrams, in order: `host.record` logs them so a
+  before decoding) and every `poll` between datagrams, in order: `host.recording.record` logs them so a
   replay repeats the grouping exactly.
 
 Grouping rule (DESIGN.md section 5, hal.md section 3.3):
@@ -991,7 +991,7 @@ class ReceiverConfig:
 
 class ReceiverTap(Protocol):
     """Sees what drives a Receiver's assembler, in order (called under the receiver's lock, so it
-    must only buffer: `host.record.Recorder`). datagram: every datagram `handle` lets past the rig
+    must only buffer: `host.recording.record.Recorder`). datagram: every datagram `handle` lets past the rig
     key (a recording then replays without the key what was let in live), raw, with
     its arrival stamp and source. tick: every `poll` between datagrams, with its time."""
 

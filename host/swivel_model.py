@@ -19,7 +19,7 @@ off the axis), regularised towards the constant swivel (ridge on the difference 
 the data do not say, the model says what the constant does. Left limbs are mirrored onto right ones (x → −x: the same φ,
 which is outward-positive on both sides), so one table serves both and the model is symmetric.
 
-Data (`host.swivel`'s loaders, real mocap in ../shared/data): the CMU clips 14_14 and 131_01 and
+Data (`host.bench.swivel`'s loaders, real mocap in ../shared/data): the CMU clips 14_14 and 131_01 and
 the karate front kick, roundhouse kick and punch (cmu-bvh, cmu-karate-bvh), every limb; the
 Vicon arm (upper-limb-c3d, real skin markers) is used only to test. `python -m host.swivel_model`
 rebuilds the shipped table (`host/models/swivel.toml`, a few kB) from all five clips and prints
@@ -193,7 +193,7 @@ def _fit(d: np.ndarray, reach: np.ndarray, phi: np.ndarray, prior_rad: float) ->
 
 
 def fit(tracks: Sequence, config=None) -> SwivelModel:
-    """The model fitted to `tracks` (`host.swivel.LimbTrack`s, arms and legs)."""
+    """The model fitted to `tracks` (`host.bench.swivel.LimbTrack`s, arms and legs)."""
     from host.ik import IKConfig
 
     config = config or IKConfig()
@@ -210,8 +210,8 @@ def fit(tracks: Sequence, config=None) -> SwivelModel:
 
 
 def training_tracks(data_dir: Path) -> list:
-    """Every limb of the five real clips (host.swivel's loaders)."""
-    from host.swivel import ARMS, CMU_UNIT_M, INCH_M, LEGS, load_bvh_limbs
+    """Every limb of the five real clips (host.bench.swivel's loaders)."""
+    from host.bench.swivel import ARMS, CMU_UNIT_M, INCH_M, LEGS, load_bvh_limbs
 
     clips = (("cmu-bvh/14_14.bvh", "CMU 14_14", "cgspeed", CMU_UNIT_M), ("cmu-bvh/131_01.bvh", "CMU 131_01", "cgspeed", CMU_UNIT_M),
              ("cmu-karate-bvh/frontkick001.bvh", "karate front kick", "asf", INCH_M),
@@ -285,7 +285,7 @@ def evaluate(tracks: Sequence, extra_test: Sequence = ()) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from host.swivel import VICON_CSV, default_data_dir, load_vicon_arm
+    from host.bench.swivel import VICON_CSV, default_data_dir, load_vicon_arm
 
     parser = argparse.ArgumentParser(prog="python -m host.swivel_model",
                                      description="Rebuild the swivel model from ../shared/data and print the "

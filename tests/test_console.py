@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.console: the status board's JSON, the HTTP endpoints (page, status, MJPEG), slow and
+"""host.space.console: the status board's JSON, the HTTP endpoints (page, status, MJPEG), slow and
 stalled clients, the access token beyond loopback, --no-console, and the terminal table.
 (Many stream clients at once: test_console_clients.py.)"""
 
@@ -30,9 +30,9 @@ from hal.errors import ConfigError, DeviceError
 from hal.link import open_sender
 from hal.sim.world import SimConfig, World
 from hal.wire import BLOB_NAMES, encode
-from host.console import (STAGES, ConsoleConfig, ConsoleServer, StatusBoard, TerminalStatus, console_session,
+from host.space.console import (STAGES, ConsoleConfig, ConsoleServer, StatusBoard, TerminalStatus, console_session,
                           format_table)
-from host.console.server import _STATUS_MAX_AGE_S, BOUNDARY, Access, check_token, page_html
+from host.space.console.server import _STATUS_MAX_AGE_S, BOUNDARY, Access, check_token, page_html
 from host.loop import HostConfig, Pipeline
 from host.receiver import ReceiverConfig
 
@@ -149,7 +149,7 @@ def test_empty_board_and_failing_providers(caplog):
         raise RuntimeError("renderer crashed")
 
     board.attach(scene=broken, frames=broken, stats=broken)
-    with caplog.at_level(logging.ERROR, logger="host.console.board"):
+    with caplog.at_level(logging.ERROR, logger="host.space.console.board"):
         s = strict_json(json.dumps(board.snapshot(), allow_nan=False).encode())
         board.snapshot()
     assert s["poses"] == 0 and s["pose"] is None and s["pose_rate_hz"] is None
@@ -378,7 +378,7 @@ def test_a_slow_client_gets_the_latest_frame_not_a_backlog():
 
 def test_binding_beyond_loopback_prints_a_token_url_in_one_warning(caplog):
     board = StatusBoard()
-    with caplog.at_level(logging.INFO, logger="host.console.server"):
+    with caplog.at_level(logging.INFO, logger="host.space.console.server"):
         with ConsoleServer(board, ConsoleConfig(host="127.0.0.1", port=0)).start() as server:
             assert server.token is None and server.open_url == server.url
             url = server.url
@@ -506,7 +506,7 @@ def test_session_off_busy_default_and_busy_explicit(caplog):
         assert session.server is None and session.url is None
     with _busy_port() as busy:
         port = busy.getsockname()[1]
-        with caplog.at_level(logging.WARNING, logger="host.console"):
+        with caplog.at_level(logging.WARNING, logger="host.space.console"):
             with console_session(board, table=False, config=ConsoleConfig(port=port)) as session:
                 assert session.server is None          # the default was taken: carry on without
         assert any("running without it" in r.getMessage() for r in caplog.records)

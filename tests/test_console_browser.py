@@ -3,7 +3,7 @@
 
 A short live host run (synthetic packets of a moving simulated performer, paced in real time
 through mem:// into `host.loop.run`) feeds a `StatusBoard`; a frame source draws the solved
-avatar (the project's render worker, `host.render_worker`, when it is there; else a test
+avatar (the project's render worker, `host.space.worker`, when it is there; else a test
 drawing); the console serves both. The browser loads the page and we check what an operator
 would see: the image shows the avatar (not a blank frame) and moves, and the numbers change,
 five times a second or more, without a reload.
@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from console_helpers import AvatarFrames, LiveRun, draw_avatar
 
-from host.console import ConsoleConfig, ConsoleServer, StatusBoard
+from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
@@ -44,12 +44,12 @@ FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-u
 def avatar_view(board, rig):
     """The frame source, attached to `board`: yields its pose sink.
 
-    The project's render worker (`host.render_worker`, its own process, at 640×360) when it is
+    The project's render worker (`host.space.worker`, its own process, at 640×360) when it is
     there, wired the way the host wires it; else a test drawing of the solved body."""
     try:
         from host.body import BodyDims
-        from host.render import RenderConfig, ViewCamera
-        from host.render_worker import WorkerConfig, rendering
+        from host.space.render import RenderConfig, ViewCamera
+        from host.space.worker import WorkerConfig, rendering
     except ImportError:
         with AvatarFrames(fps=15, draw=lambda pose: draw_avatar(pose, (320, 240))) as frames:
             board.attach(frames=frames.latest_jpeg, scene=lambda: {"kicks": 0})

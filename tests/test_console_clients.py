@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from console_helpers import AvatarFrames, LiveRun, stream_clients
 
-from host.console import ConsoleConfig, ConsoleServer, StatusBoard
+from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
 
 HELPERS = Path(__file__).resolve().parent / "console_helpers.py"
 

@@ -10,8 +10,8 @@ import threading
 
 import pytest
 
-import host.edges as edges_mod
-from host.demo import DemoConfig, format_report, run_demo
+import host.demo.edges as edges_mod
+from host.demo.run import DemoConfig, format_report, run_demo
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ from hal.errors import NotSupported
 from hal.sim.world import SimConfig, World
 from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, BodyDims, rot_x, rot_y, rot_z, torso_rotation
-from host.export import (BVH_POINTS, CSV_COLUMNS, Z_UP_TO_BVH, BackgroundSink, BvhWriter, CsvWriter, ExportPaths,
+from host.recording.export import (BVH_POINTS, CSV_COLUMNS, Z_UP_TO_BVH, BackgroundSink, BvhWriter, CsvWriter, ExportPaths,
                          VideoWriter, euler_zxy_deg, exporting, video_renderer)
 from host.loop import HostConfig, Pipeline
 from host.receiver import Group
@@ -373,7 +373,7 @@ def test_video_writer_with_any_draw_function(tmp_path):
 
 
 def test_video_without_a_renderer_is_not_supported(monkeypatch):
-    monkeypatch.setitem(sys.modules, "host.render", None)      # as if host/render.py did not exist
+    monkeypatch.setitem(sys.modules, "host.space.render", None)      # as if host/space/render.py did not exist
     import host
 
     monkeypatch.delattr(host, "render", raising=False)

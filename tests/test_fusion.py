@@ -10,7 +10,7 @@ import pytest
 
 from hal.calibration import CameraModel, Rig, arc_rig
 from hal.wire import Blob, BlobPacket, Status
-from host.fusion import (METHODS, FusionConfig, FusionState, Observations, RigCache, bench, eq5, fuse, fuse_lsq,
+from host.fusion import (METHODS, FusionConfig, FusionState, Observations, RigCache, eq5, fuse, fuse_lsq,
                          fuse_methods, fuse_paper, observations, rays)
 from host.receiver import Assembler
 
@@ -475,6 +475,8 @@ def test_observations_shape_is_checked(arc5):
 
 
 def test_bench_reports_both_methods():
+    from host.bench.fusion import bench
+
     out = bench(frames=50, cameras=8)
     assert {"rays_us", "paper_us", "lsq_us", "both_us", "from_group_us"} <= set(out)
     assert out["cameras"] == 8 and out["blobs"] == 6

@@ -102,8 +102,8 @@ def test_camera_subsets_are_fused_beside_the_rig(scene):
 def test_side_by_side_gives_the_alternatives_the_live_pipeline_would_have():
     """The demo fuses only the driving estimator live; fusing its groups again afterwards with
     the full config gives the very alternatives a compare=True pipeline gives live."""
-    from host.bench import _groups
-    from host.demo import side_by_side
+    from host.bench.pipeline import _groups
+    from host.demo.run import side_by_side
 
     rig, groups = _groups(4, 40, 0.5, 0)     # noisy views, some lost: rejection paths run too
     full = HostConfig(compare=True, subsets=((1, 2),))

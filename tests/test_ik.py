@@ -23,7 +23,6 @@ from host.body import (
 )
 from host.ik import (
     IKConfig,
-    bench,
     measure_swivels,
     solve,
     solve_limbs,
@@ -296,6 +295,8 @@ def test_heading_sets_the_pan():
 
 def test_ik_is_fast_enough():
     # The budget is fusion + IK ≤ 0.3 ms; the IK's share is ~0.15 ms. Generous bound for CI noise.
+    from host.bench.ik import bench
+
     result = bench(repeats=300)
     assert result["solve_median_us"] < 1000.0, result
 
@@ -303,14 +304,14 @@ def test_ik_is_fast_enough():
 # -- real skeletons -----------------------------------------------------------------------------
 
 def _clip_limbs(shared_data, rel, scheme, unit_m, limbs):
-    from host.swivel import load_bvh_limbs
+    from host.bench.swivel import load_bvh_limbs
 
     return load_bvh_limbs(shared_data / rel, rel, scheme, unit_m, limbs)
 
 
 def test_cmu_14_14_round_trip_rebuilds_every_elbow_and_knee(shared_data):
     """real-data.md §A: exact lengths plus the measured swivel rebuild the elbow to ~1e-9 m."""
-    from host.swivel import ARMS, CMU_UNIT_M, LEGS
+    from host.bench.swivel import ARMS, CMU_UNIT_M, LEGS
 
     for t in _clip_limbs(shared_data, "cmu-bvh/14_14.bvh", "cgspeed", CMU_UNIT_M, ARMS + LEGS):
         assert len(t.root_m) == 4653
@@ -332,7 +333,7 @@ def test_cmu_14_14_round_trip_rebuilds_every_elbow_and_knee(shared_data):
 
 def test_karate_punches_reach_exactly_full_extension(shared_data):
     """cmu-karate-bvh/oiduki001.bvh: shoulder–wrist reaches L1 + L2 (0.52 m) in the punches."""
-    from host.swivel import ARMS, INCH_M
+    from host.bench.swivel import ARMS, INCH_M
 
     for t in _clip_limbs(shared_data, "cmu-karate-bvh/oiduki001.bvh", "asf", INCH_M, ARMS):
         S, E, W, R = t.root_m, t.mid_m, t.end_m, t.torso_frames

@@ -88,7 +88,7 @@ def test_the_relay_forwards_both_ways_per_client(loss):
 
 @pytest.mark.slow
 def test_the_demo_through_ten_percent_loss_keeps_its_poses(tmp_path):
-    from host.demo import DemoConfig, run_demo
+    from host.demo.run import DemoConfig, run_demo
 
     result = run_demo(DemoConfig(cameras=3, seconds=3, render=None, impair=ImpairConfig(loss=0.1, seed=4),
                                  workdir=tmp_path / "work"))

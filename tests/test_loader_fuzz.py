@@ -38,7 +38,7 @@ from hal.calibration import Rig
 from hal.errors import ConfigError
 from hal.packetlog import PacketLog, read_log
 from hal.take import Take
-from host.robot import RobotProfile, load_profile
+from host.robot.retarget import RobotProfile, load_profile
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

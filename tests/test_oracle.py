@@ -4,7 +4,7 @@ knees where the model's cannot (the floor under issue 11's elbow and knee rows).
 
 from __future__ import annotations
 
-from host import oracle
+from host.bench import oracle
 
 
 def test_true_proportions_beat_the_models_and_the_floor_is_reported():

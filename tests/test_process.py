@@ -1,10 +1,10 @@
 # SPDX-License-Identifier: MIT
-"""host.process: every frame of recorded takes through blobcap-edge workers and the host, offline.
+"""host.recording.process: every frame of recorded takes through blobcap-edge workers and the host, offline.
 
 One session of simulated takes (4 cameras × 60 frames of `exercise`, recorded together on one
 timeline) and their models, made in this process as `blobcap-edge` makes them; each test runs
 `process` on them, which starts real `blobcap-edge run` workers. No wall-clock asserts: the
-figures that depend on the machine are the benchmark's (`host.process.bench`).
+figures that depend on the machine are the benchmark's (`host.recording.process.bench`).
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from hal import tomlw
 from hal.calibration import Rig, arc_rig, view_deg
 from hal.camera import open_camera
 from hal.errors import ConfigError, DeviceError
-from host.export import ExportPaths, exporting
-from host.process import CameraTake, ProcessConfig, format_report, process, rig_from_takes
-from host.record import Recording, replay
+from host.recording.export import ExportPaths, exporting
+from host.recording.process import CameraTake, ProcessConfig, format_report, process, rig_from_takes
+from host.recording.record import Recording, replay
 
 CAMERAS = 4
 FRAMES = 60
@@ -146,7 +146,7 @@ def test_takes_of_different_clocks_are_aligned_by_their_first_frames(studio, rec
     moved = [CameraTake(shifted_take(c.take, tmp_path / f"take_{k}", 7_123_456_789, "monotonic:0123456789abcdef"),
                         c.edge_config) if k >= 2 else c for k, c in enumerate(cameras)]
     csv = tmp_path / "poses.csv"
-    with caplog.at_level(logging.WARNING, logger="host.process"):
+    with caplog.at_level(logging.WARNING, logger="host.recording.process"):
         result = process(moved, rig, ProcessConfig(jobs=2, export=ExportPaths(csv=csv)))
     assert "different clocks" in caplog.text and "aligned by their first frames" in caplog.text
     assert [c["offset_ns"] for c in result.report["per_camera"]] == [0, 0, -7_123_456_789, -7_123_456_789]
@@ -247,7 +247,7 @@ def test_bad_settings_are_refused_before_any_work():
 
 
 def test_the_benchmark_table_says_where_the_time_goes(recorded):
-    from host.process_bench import format_bench
+    from host.bench.process import format_bench
 
     report = dict(recorded[0], setup_s=12.0, take_format="png",
                   decode_ms={"frame": 11.5, "labels": 0.8, "png_level0": 1.5})

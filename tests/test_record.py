@@ -32,7 +32,7 @@ from host.loop import HostConfig, Pipeline, run
 from hal.packetlog import (HEADER_SIZE, Datagram, Header, PacketLogWriter, Tick, decode_log, encode_datagram,
                             encode_header, encode_tick, read_log)
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
-from host.record import LOG_NAME, Recorder, Recording, host_config_from, recording, replay, settings_dict
+from host.recording.record import LOG_NAME, Recorder, Recording, host_config_from, recording, replay, settings_dict
 from test_host_loop import synthetic_packets
 
 GOLDEN = Path(__file__).parent / "fixtures" / "packet_log_v1.hex"

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
-"""host.render (drawing the virtual space) and host.render_worker (the view's own process).
+"""host.space.render (drawing the virtual space) and host.space.worker (the view's own process).
 
-Speed is a benchmark, not a test here: `python -m host.render` prints the figures.
+Speed is a benchmark, not a test here: `python -m host.bench.render` prints the figures.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import pytest
 from hal.calibration import arc_rig
 from host.body import PART_NAMES, BodyDims, Pose, forward_kinematics
 from host.ik import solve
-from host.render import LABEL_BALL, LABEL_NONE, Hud, RenderConfig, Renderer, ViewCamera, render_pose
-from host.render_worker import RenderWorker, WorkerConfig, _Slot, rendering
-from host.scene import SceneConfig, SceneState
+from host.space.render import LABEL_BALL, LABEL_NONE, Hud, RenderConfig, Renderer, ViewCamera, render_pose
+from host.space.worker import RenderWorker, WorkerConfig, _Slot, rendering
+from host.space.scene import SceneConfig, SceneState
 
 DIMS = BodyDims.from_height(1.75)
 STAND_M = 0.039 * 1.75 + DIMS.shin_m + DIMS.thigh_m + DIMS.torso_down_m   # torso height with feet on the floor

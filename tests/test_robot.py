@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.robot: profiles, retargeting numbers, limits, and the safety state machine (FakeClock)."""
+"""host.robot.retarget: profiles, retargeting numbers, limits, and the safety state machine (FakeClock)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from hal.clock import FakeClock
 from hal.errors import ConfigError
 from host.body import BodyDims, Pose, forward_kinematics
 from host.ik import solve
-from host.robot import (
+from host.robot.retarget import (
     DERIVED_NAMES,
     SOURCE_NAMES,
     Governor,

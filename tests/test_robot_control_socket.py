@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.robot_link.ControlServer and the socket file a dead link leaves behind (issue 12).
+"""host.robot.link.ControlServer and the socket file a dead link leaves behind (issue 12).
 
 A link killed with SIGKILL runs no clean-up: its socket file stays with nobody listening. A new
 link must take that path over; a path a live process listens on must stay its own."""
@@ -15,7 +15,7 @@ import sys
 import pytest
 
 from hal.errors import DeviceError
-from host.robot_link import ControlServer, send_control
+from host.robot.link import ControlServer, send_control
 
 # A child that listens on argv[1] and says so on stdout, then waits to be killed.
 LISTENER = """

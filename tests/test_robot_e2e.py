@@ -23,9 +23,9 @@ from hal.sim.world import SimConfig, World
 from hal.wire import encode
 from host.loop import HostConfig, Pipeline, run
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
-from host.robot import SOURCE_NAMES, SafetyState, body_angles, load_profile
-from host.robot_link import RobotLink, open_robot_bus
-from host.robot_sim import start_sim
+from host.robot.retarget import SOURCE_NAMES, SafetyState, body_angles, load_profile
+from host.robot.link import RobotLink, open_robot_bus
+from host.robot.simulated import start_sim
 from robot_helpers import arm_pose, pose_frame
 from test_host_loop import synthetic_packets
 
@@ -244,7 +244,7 @@ def test_run_command_dry_run_relays_hex(tmp_path):
     try:
         sock = tmp_path / f"blobcap-robot-{os.getuid()}.sock"
         assert _wait(sock.exists, 30.0)
-        from host.robot_link import send_control
+        from host.robot.link import send_control
 
         assert send_control("estop", sock)["ok"]
         time.sleep(0.3)
@@ -269,8 +269,8 @@ def test_bench_command_prints_one_json_object():
 
 
 def test_demo_report_shows_the_robot_figures():
-    from host.demo import format_report
-    from host.robot_link import format_relay
+    from host.demo.run import format_report
+    from host.robot.link import format_relay
 
     robot = {"profile": "OP3", "port": "/dev/pts/3", "commands": 500, "commands_per_s": 50.0, "errors": 0,
              "reconnects": 0, "states": ["hold", "ramping", "engaged", "stopping", "parking", "parked"],

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.robot_figure: the console's stick figure shows the limb directions the servos encode."""
+"""host.robot.figure: the console's stick figure shows the limb directions the servos encode."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 
 from conftest import REPO
 from host.body import J_MIDS, J_ROOTS, J_WRISTS, LIMB_NAMES, BodyDims, Pose, forward_kinematics, torso_rotation
-from host.robot import DERIVED_NAMES, SOURCE_NAMES, Retargeter, body_angles, load_profile
-from host.robot_figure import limb_points, servo_sources, stick_figure
+from host.robot.retarget import DERIVED_NAMES, SOURCE_NAMES, Retargeter, body_angles, load_profile
+from host.robot.figure import limb_points, servo_sources, stick_figure
 
 OP3 = REPO / "deploy" / "robots" / "op3-xm430.toml"
 RC17 = REPO / "deploy" / "robots" / "rc17-maestro.toml"

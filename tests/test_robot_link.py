@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.robot_link: the link's tick on a fake bus (FakeClock), faults, dry run, e-stop plumbing."""
+"""host.robot.link: the link's tick on a fake bus (FakeClock), faults, dry run, e-stop plumbing."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import pytest
 from conftest import REPO
 from hal.clock import FakeClock
 from hal.errors import DeviceError, DeviceNotFound
-from host.robot import SafetyState, load_profile
-from host.robot_link import (
+from host.robot.retarget import SafetyState, load_profile
+from host.robot.link import (
     ControlServer,
     DryRunPort,
     RobotLink,
@@ -295,8 +295,8 @@ def test_sigusr1_estops():
 
 
 def test_relaying_feeds_the_console_board_and_parks_at_the_end(tmp_path):
-    from host.console.board import StatusBoard
-    from host.robot_link import RelayConfig, relaying
+    from host.space.console.board import StatusBoard
+    from host.robot.link import RelayConfig, relaying
 
     board = StatusBoard(provider_max_age_s=0)
     said: list[str] = []

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.scene: the soccer ball's physics and the kick reaction (paper 5.3), pure functions of time."""
+"""host.space.scene: the soccer ball's physics and the kick reaction (paper 5.3), pure functions of time."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from host.scene import SceneConfig, SceneState, feet_of, in_front_of, reset_ball, step
+from host.space.scene import SceneConfig, SceneState, feet_of, in_front_of, reset_ball, step
 
 CFG = SceneConfig()
 R = CFG.ball_radius_m

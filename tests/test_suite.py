@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hal.wire import Blob, BlobPacket, Status
-from host import suite
+from host.bench import suite
 
 P = 1e9 / 30
 

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""host.swivel and `blobcap-host swivel`: the paper's 5.1(b) study on real mocap."""
+"""host.bench.swivel and `blobcap-host swivel`: the paper's 5.1(b) study on real mocap."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from hal.errors import ConfigError
 from host.cli import app
-from host.swivel import VICON_CSV, load_vicon_arm, read_vicon_csv, run_study, study_limb
+from host.bench.swivel import VICON_CSV, load_vicon_arm, read_vicon_csv, run_study, study_limb
 
 runner = CliRunner()
 

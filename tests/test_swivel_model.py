@@ -64,7 +64,7 @@ def test_the_committed_table_is_what_the_script_builds_from_the_shared_data(shar
 
 def test_on_a_real_arm_it_never_saw_the_learned_swivel_puts_the_elbow_nearer(shared_data):
     """The Vicon upper-limb markers (real skin markers, another subject, never trained on)."""
-    from host.swivel import VICON_CSV, load_vicon_arm
+    from host.bench.swivel import VICON_CSV, load_vicon_arm
 
     arm = load_vicon_arm(shared_data / VICON_CSV[0])
     model = swivel_model.shipped()

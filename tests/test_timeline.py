@@ -14,8 +14,8 @@ import pytest
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
 from hal.take import Take
-from host.demo import DemoConfig, edge_configs, setup_steps
-from host.edges import EdgeProcesses, EdgeStep, run_steps
+from host.demo.run import DemoConfig, edge_configs, setup_steps
+from host.demo.edges import EdgeProcesses, EdgeStep, run_steps
 from host.loop import HostConfig, Pipeline, run
 from host.receiver import Receiver, ReceiverConfig
 

@@ -3,7 +3,7 @@
 
 Everything here is pure: functions of their arguments and clock-driven state machines that are
 handed the time (`now_ns`), so tests drive them with a FakeClock. The thread that feeds a real bus
-is `host.robot_link`; the bytes are `hal.servo`'s.
+is `host.robot.link`; the bytes are `hal.servo`'s.
 
 Angle conventions
 -----------------
@@ -126,6 +126,7 @@ from __future__ import annotations
 import collections
 import enum
 import math
+import importlib.resources
 import tomllib
 from collections.abc import Mapping
 from dataclasses import MISSING, dataclass, field, fields
@@ -569,18 +570,33 @@ def profile_from_mapping(data: Mapping[str, Any], source: str = "<profile>") -> 
         raise ConfigError(f"robot profile {source}: {exc}") from None
 
 
+DEFAULT_PROFILE = "op3-xm430"
+
+
+def builtin_profiles() -> tuple[str, ...]:
+    """The names of the profiles that come with blobcap (package data, `host/robot/profiles`)."""
+    folder = importlib.resources.files("host.robot") / "profiles"
+    return tuple(sorted(f.name.removesuffix(".toml") for f in folder.iterdir() if f.name.endswith(".toml")))
+
+
 def load_profile(path: str | Path) -> RobotProfile:
-    """Read a robot profile TOML. ConfigError (one line naming the file and the key) if invalid."""
+    """Read a robot profile TOML: a file, or a built-in profile's name (`builtin_profiles`, e.g.
+    ``op3-xm430``). ConfigError (one line naming the file and the key) if invalid."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"robot profile {p}: not found; deploy/robots/ has examples") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"robot profile {p}: not UTF-8 text, so not a profile TOML; deploy/robots/ has "
-                          f"examples") from None
-    except OSError as exc:
-        raise ConfigError(f"robot profile {p}: cannot read it ({exc.strerror})") from None
+    if not p.exists() and str(path) in builtin_profiles():
+        text = (importlib.resources.files("host.robot") / "profiles" / f"{path}.toml").read_text(encoding="utf-8")
+        p = Path(f"{path}.toml")
+    else:
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError(f"robot profile {p}: not found; give a profile TOML or a built-in one's name "
+                              f"({', '.join(builtin_profiles())})") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"robot profile {p}: not UTF-8 text, so not a profile TOML; deploy/robots/ has "
+                              f"examples") from None
+        except OSError as exc:
+            raise ConfigError(f"robot profile {p}: cannot read it ({exc.strerror})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -8,7 +8,7 @@ Endpoints (GET; anything else is 404, other methods 501):
 
 * ``/`` (and ``/index.html``): the page, one self-contained HTML file (no external URL: it works
   on a closed network). It polls ``status.json`` about 10 times a second and shows the view.
-* ``/status.json``: `StatusBoard.snapshot()` (schema in `host.console.board`) with the server's
+* ``/status.json``: `StatusBoard.snapshot()` (schema in `host.space.console.board`) with the server's
   counters added to ``video``: ``streams`` (MJPEG clients now), ``max_streams``, ``frames_sent``,
   ``frames_skipped`` (frames a client never got because it was slower than the renderer),
   ``streams_refused`` (503s: full) and ``streams_dropped`` (stalled clients ended).
@@ -23,7 +23,7 @@ Endpoints (GET; anything else is 404, other methods 501):
 Real-time rules: the server only reads the board; it never holds a lock the fusion loop waits
 for longer than the board's few stores. Requests are parsed on their own threads (a
 `ThreadingHTTPServer`, daemon threads); a stream's socket is then handed to one stream thread
-(`host.console.stream.Fanout`) that serves every stream from one shared copy of the newest frame,
+(`host.space.console.stream.Fanout`) that serves every stream from one shared copy of the newest frame,
 asking the frame provider once per `poll_s` however many watch. A slow client skips frames rather
 than queueing them (its socket buffer is kept small, `stream_buffer_bytes`); a client that takes
 no bytes for `send_timeout_s` (stalled, or gone without closing) is dropped. Nothing a browser
@@ -60,7 +60,7 @@ from typing import Any
 from urllib.parse import parse_qs
 
 from hal.errors import ConfigError, DeviceError
-from host.console.stream import BOUNDARY, Fanout, FanoutConfig, opening_boundary
+from host.space.console.stream import BOUNDARY, Fanout, FanoutConfig, opening_boundary
 
 __all__ = ["DEFAULT_ADDRESS", "BOUNDARY", "ConsoleConfig", "ConsoleServer", "Access", "check_token", "page_html",
            "is_loopback"]
@@ -141,8 +141,8 @@ class ConsoleConfig:
 
 
 def page_html() -> bytes:
-    """The page (package data: host/console/page.html)."""
-    return resources.files("host.console").joinpath("page.html").read_bytes()
+    """The page (package data: host/space/console/page.html)."""
+    return resources.files("host.space.console").joinpath("page.html").read_bytes()
 
 
 def is_loopback(host: str) -> bool:

@@ -4,7 +4,7 @@
 The live path drops frames by design (the newest frame wins); this is the offline path, which
 uses every one. Two stages:
 
-1. **Edge workers.** One ``blobcap-edge run`` process per camera, as `host.edges` starts them
+1. **Edge workers.** One ``blobcap-edge run`` process per camera, as `host.demo.edges` starts them
    (parent-death signal, a log file each), on ``replay://TAKE?rate=max`` (every frame, never
    sleeping, stamped with its recorded instant) sending to ``file://CAM.bclog`` (every datagram
    appended to a packet log: `hal.link`). At most `ProcessConfig.jobs` run at a time; each
@@ -16,7 +16,7 @@ uses every one. Two stages:
    `hal.clock.FakeClock`, each at its capture instant as its arrival time, and the groups it
    emits go through the same `host.loop.Pipeline` as live. At the end a poll one second later
    emits whatever is still open. Since the receiver sees only these calls, ``record`` (a
-   `host.record.Recorder` tap on it) gives a recording that ``blobcap-host replay`` turns into
+   `host.recording.record.Recorder` tap on it) gives a recording that ``blobcap-host replay`` turns into
    the same poses, bit for bit.
 
 Time. A take's frames are instants on its ``timeline`` (`hal.take`): takes of one timeline were
@@ -34,7 +34,7 @@ agents' own per-stage medians; host: fusion), and when every take has ground tru
 the 3-D blob errors against it: a pose is scored against the truth of the frame its group's
 reference camera (the one whose packet opened the group) captured.
 
-`host.process_bench` makes simulated takes and times `process` on them (`blobcap-host bench
+`host.bench.process` makes simulated takes and times `process` on them (`blobcap-host bench
 --process`).
 """
 
@@ -65,11 +65,11 @@ from hal.errors import ConfigError, DeviceError, WireError
 from hal.packetlog import HEADER_SIZE, Datagram, iter_records, read_log, record_size
 from hal.take import TRUTH, Take
 from hal.url import build
-from host.edges import EdgeProcesses, EdgeStep, tail
-from host.export import ExportPaths, exporting
+from host.demo.edges import EdgeProcesses, EdgeStep, tail
+from host.recording.export import ExportPaths, exporting
 from host.loop import HostConfig, Pipeline, PoseFrame
 from host.receiver import Group, Receiver
-from host.record import LOG_NAME, NoLink, recording
+from host.recording.record import LOG_NAME, NoLink, recording
 
 __all__ = ["CameraTake", "ProcessConfig", "ProcessResult", "process", "rig_from_takes", "format_report"]
 
@@ -535,7 +535,7 @@ def process(cameras: Sequence[CameraTake], rig: Rig, config: ProcessConfig | Non
     workers are stopped and reaped; the report says ``stopped``). Raises ConfigError for a bad
     take, edge config or output, DeviceError for a worker that fails.
     """
-    from host.demo import blob_errors
+    from host.demo.run import blob_errors
 
     config = config or ProcessConfig()
     stop = stop or threading.Event()

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """`blobcap-host bench --impair`: the demo through a lossy network, against the same demo without.
 
-Each row is a real `host.demo.run_demo` (edge processes, signed UDP, the live host) whose edges
+Each row is a real `host.demo.run.run_demo` (edge processes, signed UDP, the live host) whose edges
 send through a `hal.impair` relay (its own process) with the row's impairment: none; 10 % loss;
 30 % loss with 5 % duplicates and 5 % reordered; 1 % corrupted (which the rig key refuses); and
 the two loss rows again with the adaptive deadline (`ReceiverConfig.adaptive_deadline`).
@@ -16,7 +16,7 @@ from __future__ import annotations
 from typing import Any, Callable
 
 from hal.impair import ImpairConfig
-from host.demo import DemoConfig, run_demo
+from host.demo.run import DemoConfig, run_demo
 from host.loop import HostConfig
 from host.receiver import ReceiverConfig
 

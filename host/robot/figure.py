@@ -4,11 +4,11 @@
     sources = servo_sources(profile, q_rad)        # servo angles → the anatomical angles they mean
     fig = stick_figure(sources)                    # {"front": [...], "side": [...], "head": {...}}
 
-`servo_sources` inverts the profile's retargeting formula (`host.robot`: q = offset + sign ·
+`servo_sources` inverts the profile's retargeting formula (`host.robot.retarget`: q = offset + sign ·
 scale · (θ − human_zero)) for every servo that has a source, whether or not it follows the pose
 (legs that hold a stance still show where they are). `stick_figure` builds a human-proportioned
 figure in the torso frame (x the robot's right, y forward, z up, metres; the torso upright)
-from the derived anatomical angles with exactly the decompositions `host.robot.body_angles` takes
+from the derived anatomical angles with exactly the decompositions `host.robot.retarget.body_angles` takes
 apart, so a figure drawn from a pose's own angles has the pose's limb directions:
 
 * arm: upper arm d1 = Rx(flexion)·Ry(−s·abduction)·(0, 0, −1), forearm d2 = Rx(flexion)·
@@ -33,7 +33,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from host.body import LIMB_SIDE, BodyDims, rot_x, rot_y
-from host.robot import FIXED, RobotProfile, _mirrored
+from host.robot.retarget import FIXED, RobotProfile, _mirrored
 
 __all__ = ["servo_sources", "stick_figure", "limb_points"]
 

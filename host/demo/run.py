@@ -17,14 +17,14 @@ What it does, in the order an operator would (DESIGN.md: the demo orchestrates l
    host converts their capture times, as on a rig of several PCs;
 4. the host loop in real time: receive, group, fuse, solve; every pose is scored against the
    simulator's ground truth at its capture instant; with `record` every datagram is logged for
-   `blobcap-host replay` (`host.record`), with `export` the poses go to BVH / CSV / MP4 files
-   (`host.export`) as they come, with `robot` they drive a (simulated) robot (`host.robot_link`);
+   `blobcap-host replay` (`host.recording.record`), with `export` the poses go to BVH / CSV / MP4 files
+   (`host.recording.export`) as they come, with `robot` they drive a (simulated) robot (`host.robot.link`);
 5. a summary table, and with `report` a JSON file; it includes each camera's clock offset as
    the host estimated it against the true one (0 on one machine; the namespace's with `isolate`),
    2 s after the camera's first sync exchange and at the end.
 
 Ctrl-C (or SIGTERM) stops everything cleanly: the edges are stopped and reaped (and die with
-this process in any case, see `host.edges`).
+this process in any case, see `host.demo.edges`).
 """
 
 from __future__ import annotations
@@ -54,17 +54,17 @@ from hal.url import build
 from hal.wire import BLOB_NAMES
 from host.body import BodyDims
 from hal.netns import Namespaces, check_available
-from host.edges import EdgeProcesses, EdgeStep, run_steps
-from host.export import ExportPaths, exporting
+from host.demo.edges import EdgeProcesses, EdgeStep, run_steps
+from host.recording.export import ExportPaths, exporting
 from host.feedback import EdgeFeedback
 from host.loop import HostConfig, Pipeline, PoseFrame, run
 from host.receiver import Group, Receiver, camera_ids_of
-from host.record import recording
-from host.render_worker import WorkerConfig, rendering
-from host.robot_link import RelayConfig, format_relay, relaying
+from host.recording.record import recording
+from host.space.worker import WorkerConfig, rendering
+from host.robot.link import RelayConfig, format_relay, relaying
 
 if TYPE_CHECKING:
-    from host.console import StatusBoard
+    from host.space.console import StatusBoard
 
 logger = logging.getLogger(__name__)
 
@@ -79,9 +79,9 @@ class DemoConfig:
     how far ahead the shared start instant is set, so every edge is running before frame 0
     (None: 2 s plus 0.75 s per camera, what starting N Python processes on two cores takes).
     record: a folder to record the live run's datagrams in (None: no recording). export: pose
-    files to write while live. render: the live view (`host.render_worker`: the avatar kicking
+    files to write while live. render: the live view (`host.space.worker`: the avatar kicking
     the ball, drawn in its own process, on the board's video); None: no view. robot: relay the
-    poses to a robot (`host.robot_link.relaying`; port "sim" starts the profile's simulated robot).
+    poses to a robot (`host.robot.link.relaying`; port "sim" starts the profile's simulated robot).
     isolate: run each edge in its own network and time namespace (`hal.netns`; needs root).
     phases: per-camera capture phase for the sim cameras (``sim://?phase=``): "0" triggered,
     "random" free-running, or a fraction of the period. impair: a lossy network between the

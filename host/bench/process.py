@@ -1,11 +1,11 @@
 # SPDX-License-Identifier: MIT
-"""`blobcap-host bench --process`: how fast `host.process` turns recorded takes into poses.
+"""`blobcap-host bench --process`: how fast `host.recording.process` turns recorded takes into poses.
 
 It makes what a user would have: simulated 640×480 takes recorded together (one
 ``blobcap-edge record --camera 'sim://?rig=RIG&camera=K&motion=exercise&rate=max&t0_ns=0'`` per
 camera: the shared start instant puts them on one timeline), each camera's background and colour
-model (`host.demo.setup_steps`, the demo's own set-up through ``blobcap-edge``) and edge config;
-then times `host.process.process` on them. The target is real time: frames/s over all cameras at
+model (`host.demo.run.setup_steps`, the demo's own set-up through ``blobcap-edge``) and edge config;
+then times `host.recording.process.process` on them. The target is real time: frames/s over all cameras at
 least cameras × 30 fps. Alongside, what one frame costs the replay camera before 2DPM sees it
 (decoding the frame, its label image), which is where a worker's time goes.
 """
@@ -26,8 +26,8 @@ import numpy as np
 
 from hal.calibration import Rig
 from hal.take import Take
-from host.edges import EdgeStep
-from host.process import CameraTake, ProcessConfig, format_report, process
+from host.demo.edges import EdgeStep
+from host.recording.process import CameraTake, ProcessConfig, format_report, process
 
 __all__ = ["prepare_sim_takes", "bench", "format_bench"]
 
@@ -41,15 +41,15 @@ def prepare_sim_takes(work: Path, *, cameras: int = 4, frames: int = 300, motion
                       parallel: int | None = None) -> tuple[Rig, list[CameraTake]]:
     """Simulated takes recorded together, with their models and edge configs, in `work`.
 
-    As an operator would, through ``blobcap-edge`` (`host.demo.setup_steps`): per camera a
+    As an operator would, through ``blobcap-edge`` (`host.demo.run.setup_steps`): per camera a
     background (the empty room), a colour model (learned from a short idle take's labels) and a
-    take of `frames` frames; an edge config per camera (`host.demo.edge_configs`: its view of the
+    take of `frames` frames; an edge config per camera (`host.demo.run.edge_configs`: its view of the
     subject) naming its models. lossless: PNG takes (blobcap-edge record's default), else
     Motion-JPEG (``--lossy``). parallel: set-up commands at once (None: one per core). Returns
     the rig and the cameras to hand to `process`.
     """
     from hal.calibration import arc_rig
-    from host.demo import DemoConfig, deployed_edge_configs, run_steps, setup_steps, sim_url
+    from host.demo.run import DemoConfig, deployed_edge_configs, run_steps, setup_steps, sim_url
 
     work.mkdir(parents=True, exist_ok=True)
     demo = DemoConfig(cameras=cameras, motion=motion, background_frames=model_frames, training_frames=model_frames,

@@ -19,7 +19,7 @@ Contract (DESIGN.md §5: fusion never waits on rendering):
   new pose is there (so in the idle part of the camera period), at most one per 3/4 of its
   period (`fps`: the camera rate gives one frame per pose) and at least one per 5/4 (`_serve`),
   takes the newest pose, steps the scene's physics to the pose's capture time with the feet from
-  forward kinematics (`host.scene.step`), draws the frame (`host.render.Renderer`), hands it to
+  forward kinematics (`host.space.scene.step`), draws the frame (`host.space.render.Renderer`), hands it to
   `on_frame` if given (e.g. an MP4 writer) and JPEG-encodes it into a second latest-value slot.
   When poses stop coming (the subject lost, the run over) the ball goes on moving at the render
   rate, against the last feet seen.
@@ -61,8 +61,8 @@ import numpy as np
 from hal.calibration import Rig
 from hal.clock import Clock, SystemClock
 from host.body import BodyDims, BodyPositions, Pose, forward_kinematics
-from host.render import Hud, RenderConfig, Renderer
-from host.scene import SceneConfig, SceneState, feet_of, in_front_of, reset_ball, step
+from host.space.render import Hud, RenderConfig, Renderer
+from host.space.scene import SceneConfig, SceneState, feet_of, in_front_of, reset_ball, step
 
 logger = logging.getLogger(__name__)
 
@@ -383,7 +383,7 @@ class _ChildArgs:
 
 
 def _child_main() -> None:
-    """The render process (`python -m host.render_worker`, started by `RenderWorker.start`).
+    """The render process (`python -m host.space.worker`, started by `RenderWorker.start`).
 
     It reads its arguments from stdin, maps the shared file, lowers its priority and serves until
     the stop word is set or its stdin closes (the host is gone, however it died)."""
@@ -456,7 +456,7 @@ class RenderWorker:
             return self
         if self.config.mode == "process":
             # A file in /dev/shm (RAM) mapped by both processes. A plain interpreter runs the
-            # worker (python -m host.render_worker), not multiprocessing: no fork of a host that
+            # worker (python -m host.space.worker), not multiprocessing: no fork of a host that
             # has threads, no re-import of the host's __main__, no resource tracker.
             folder = "/dev/shm" if os.path.isdir("/dev/shm") else None
             fd, self._path = tempfile.mkstemp(prefix="blobcap-render-", dir=folder)
@@ -471,7 +471,7 @@ class RenderWorker:
             # lowers its priority (per thread on Linux), so a pool would run the renderer's big
             # products at full priority on every core, against the edges and fusion.
             env = {**os.environ, **{k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
-            self._runner = subprocess.Popen([sys.executable, "-m", "host.render_worker"], stdin=subprocess.PIPE,
+            self._runner = subprocess.Popen([sys.executable, "-m", "host.space.worker"], stdin=subprocess.PIPE,
                                             close_fds=True, start_new_session=True, env=env)
             self._runner.stdin.write(struct.pack("<Q", len(args)) + args)
             self._runner.stdin.flush()
@@ -589,7 +589,7 @@ _NO_BODY = (0.0,) * 26
 def rendering(config: WorkerConfig | None, dims: BodyDims, rig: Rig | None = None, *, board: Any = None,
               on_frame: Callable[[np.ndarray], None] | None = None) -> Iterator[RenderWorker | None]:
     """A started `RenderWorker` for the block (None when `config` is None: no rendering), stopped
-    at its end. board: a `host.console.StatusBoard` to publish its frames and state on."""
+    at its end. board: a `host.space.console.StatusBoard` to publish its frames and state on."""
     if config is None:
         yield None
         return
@@ -602,83 +602,9 @@ def rendering(config: WorkerConfig | None, dims: BodyDims, rig: Rig | None = Non
         worker.stop()
 
 
-# -- measuring what the worker costs the fusion loop --------------------------------------------------
-
-def bench(seconds: float = 10.0, cameras: int = 4, modes: tuple[str, ...] = ("none", "thread", "process"),
-          fps: float = 30.0) -> dict[str, Any]:
-    """The fusion loop's time per pose with no worker, a render thread and a render process.
-
-    A loop paced at `fps` runs `Pipeline.process` on `host.bench`'s packet groups (the
-    simulator's exercise seen by an arc of `cameras`) and submits each pose to the worker, as
-    `host.loop.run` does. Per pose: `late_ms`, how late the loop woke for its tick (a render
-    thread holding the GIL delays it), `step_ms`, process + submit, and `total_ms`, their sum
-    (what the worker adds to every pose's latency). Median, p95, p99 and max per mode, with the
-    worker's frames and render rate, and the 1-minute load average when each mode started.
-    """
-    from host.bench import _groups
-    from host.loop import HostConfig, Pipeline
-
-    rig, groups = _groups(cameras, max(30, round(seconds * fps)), 0.5, 0)
-    dims = BodyDims.from_height(1.75)
-    clock = SystemClock()
-    out: dict[str, Any] = {"seconds": seconds, "cameras": cameras, "fps": fps}
-    for mode in modes:
-        worker = None if mode == "none" else RenderWorker(dims, rig=rig, config=WorkerConfig(mode=mode)).start()
-        try:
-            if worker is not None:
-                deadline = time.monotonic() + 60.0
-                while worker.latest_jpeg() is None and time.monotonic() < deadline:
-                    time.sleep(0.05)
-            pipeline = Pipeline(rig, HostConfig())
-            load = os.getloadavg()[0]
-            late, steps = [], []
-            period = round(1e9 / fps)
-            tick = clock.now_ns() + period
-            for group in groups:
-                clock.sleep_until(tick)
-                t0 = clock.now_ns()
-                pose = pipeline.process(group, clock.now_ns)
-                if worker is not None:
-                    worker.submit(pose)
-                t1 = clock.now_ns()
-                if worker is not None:
-                    worker.latest_jpeg()     # a viewer (untimed, as a console thread): drawn at the full rate
-                late.append((t0 - tick) / 1e6)
-                steps.append((t1 - t0) / 1e6)
-                tick += period
-            state = worker.state() if worker is not None else {}
-        finally:
-            if worker is not None:
-                worker.stop()
-        row: dict[str, Any] = {"load_1min": load}
-        for name, values in (("late_ms", late), ("step_ms", steps), ("total_ms", np.add(late, steps))):
-            v = np.asarray(values)
-            row[name] = {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95)),
-                         "p99": float(np.percentile(v, 99)), "max": float(v.max())}
-        row.update({k: state[k] for k in ("frames", "render_fps", "poses_dropped") if k in state})
-        out[mode] = row
-    return out
-
-
-def format_bench(result: dict[str, Any]) -> str:
-    lines = [f"fusion loop per pose at {result['fps']:g} Hz, {result['cameras']} cameras, {result['seconds']:g} s "
-             "per mode (ms: p50 / p95 / p99 / max)"]
-    for mode in ("none", "thread", "process"):
-        if mode in result:
-            r = result[mode]
-            cells = "   ".join(f"{k[:-3]} " + "/".join(f"{r[k][q]:.2f}" for q in ("p50", "p95", "p99", "max"))
-                               for k in ("late_ms", "step_ms", "total_ms"))
-            extra = f"   render {r['render_fps']:.1f} fps, {r['frames']} frames" if "frames" in r else ""
-            lines.append(f"  {mode:<8} load {r['load_1min']:.2f}   {cells}{extra}")
-    return "\n".join(lines)
-
-
 if __name__ == "__main__":
-    if "--bench" in sys.argv:
-        print(format_bench(bench()))
-    else:
-        # The render process. Run the module's own copy (not this __main__ one), so that what the
-        # host pickled resolves to the same classes and functions.
-        from host.render_worker import _child_main as main
+    # The render process. Run the module's own copy (not this __main__ one), so that what the
+    # host pickled resolves to the same classes and functions.
+    from host.space.worker import _child_main as main
 
-        main()
+    main()

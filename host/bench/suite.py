@@ -3,7 +3,7 @@
 
 The demo's figures hold for its own motion seen from the front; this is what the system is
 measured by instead. Each clip is played by the simulated performer and recorded by four
-simulated cameras, each camera's take processed by its own ``blobcap-edge`` (`host.process`:
+simulated cameras, each camera's take processed by its own ``blobcap-edge`` (`host.recording.process`:
 every frame, deterministic), and the poses are scored against the simulator's truth:
 
 clips  exercise, kick, walk, idle, turn (the built-in motions; `turn` is a full turn on the spot
@@ -26,7 +26,7 @@ A row per clip and rig:
 * elbows and knees median / p95 (mm), the body's joints against the performer's;
 * the share of frames with a solved pose.
 
-Each edge's config is what an operator deploys from the rig (`host.demo.edge_configs`:
+Each edge's config is what an operator deploys from the rig (`host.demo.run.edge_configs`:
 ``[tracker] view_deg`` for a subject facing +y), and the host is given the performer's stature as
 its ``--height`` (1.75 m for the built-in motions, 1.54–1.79 m for the clips' skeletons), as an
 operator enters the subject's. Clips may be cut to `max_seconds`.
@@ -45,11 +45,11 @@ from typing import Any
 import numpy as np
 
 from hal.calibration import Rig, arc_rig, ring_rig
-from hal.take import TRUTH, Take
+from hal.take import TRUTH
 from hal.wire import BLOB_NAMES
-from host.edges import EdgeStep, run_steps
+from host.demo.edges import EdgeStep, run_steps
 from host.loop import HostConfig, PoseFrame
-from host.process import CameraTake, ProcessConfig, process
+from host.recording.process import CameraTake, ProcessConfig, process
 
 __all__ = ["Clip", "CLIPS", "RIGS", "SEEN_PX", "score", "run", "format_table"]
 
@@ -199,7 +199,7 @@ def _sim(rig_path: Path, camera: int, **options: Any) -> str:
 def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[Path]]:
     """The rig's file, each camera's background and colour model (through blobcap-edge, as the
     demo does) and edge config. Returns (rig, rig.toml, edge configs)."""
-    from host.demo import DemoConfig, deployed_edge_configs, setup_steps
+    from host.demo.run import DemoConfig, deployed_edge_configs, setup_steps
 
     rig = RIGS[name]()
     work.mkdir(parents=True, exist_ok=True)
@@ -256,7 +256,7 @@ def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ri
     import shutil
     import tempfile
 
-    from host.swivel import default_data_dir
+    from host.bench.swivel import default_data_dir
 
     data = Path(data) if data is not None else default_data_dir()
     host = host or HostConfig(compare=False)

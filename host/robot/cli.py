@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""``blobcap-host robot``: the robot relay's commands (thin adapters over `host.robot_link`).
+"""``blobcap-host robot``: the robot relay's commands (thin adapters over `host.robot.link`).
 
     blobcap-host robot ping  --port URL --profile FILE
     blobcap-host robot pose  --port URL --profile FILE --joint NAME=DEG [--joint ...] [--seconds S]
@@ -24,12 +24,11 @@ from typing import Annotated
 import typer
 
 from hal.errors import ConfigError, DeviceTimeout
+from host.robot.retarget import DEFAULT_PROFILE
 
 robot_app = typer.Typer(help="The robot relay: ping servos, pose the robot, simulate one, e-stop, benchmark.",
                         no_args_is_help=True, add_completion=False, rich_markup_mode=None)
 
-ROBOTS = Path(__file__).resolve().parents[1] / "deploy" / "robots"
-DEFAULT_PROFILE = ROBOTS / "op3-xm430.toml"
 
 PortOpt = Annotated[str, typer.Option("--port", metavar="URL", help="The servo bus: a device path "
                                       "(/dev/ttyUSB0, the simulated robot's /dev/pts/N) or a pyserial URL.")]
@@ -44,8 +43,8 @@ def ping(port: PortOpt, profile: ProfileOpt,
          timeout: Annotated[float, typer.Option("--timeout", metavar="S", help="Reply timeout per servo.")] = 0.05,
          ) -> None:
     """Ping every servo of the profile: one line each; exit code 1 naming the ones that do not answer."""
-    from host.robot import load_profile
-    from host.robot_link import open_robot_bus
+    from host.robot.retarget import load_profile
+    from host.robot.link import open_robot_bus
 
     prof = load_profile(profile)
     missing = []
@@ -105,8 +104,8 @@ def pose(port: PortOpt, profile: ProfileOpt,
     The limits, the velocity limit and the start-up ramp of a live relay apply. On exit the robot
     keeps holding the pose (torque stays on). SIGUSR1 or `robot estop` freezes it meanwhile.
     """
-    from host.robot import SafetyState, load_profile
-    from host.robot_link import ControlServer, RobotLink, estop_on_signal, open_robot_bus
+    from host.robot.retarget import SafetyState, load_profile
+    from host.robot.link import ControlServer, RobotLink, estop_on_signal, open_robot_bus
 
     prof = load_profile(profile)
     targets = _parse_joints(prof, joint)
@@ -142,7 +141,7 @@ def pose(port: PortOpt, profile: ProfileOpt,
 
 @robot_app.command("sim")
 def sim(profile: Annotated[Path, typer.Option("--profile", metavar="FILE", help="The robot profile TOML.")]
-        = DEFAULT_PROFILE,
+        = Path(DEFAULT_PROFILE),
         seconds: Annotated[float | None, typer.Option("--seconds", metavar="S", help="Run S seconds [default: "
                                                       "until Ctrl-C].")] = None,
         ) -> None:
@@ -151,8 +150,8 @@ def sim(profile: Annotated[Path, typer.Option("--profile", metavar="FILE", help=
     Prints the device path (give it to --port, or to `run --robot`), then a table of every servo
     (goal, present position, angle, torque) refreshed in place on a terminal, every 2 s otherwise.
     """
-    from host.robot import load_profile
-    from host.robot_sim import format_sim_table, start_sim
+    from host.robot.retarget import load_profile
+    from host.robot.simulated import format_sim_table, start_sim
 
     prof = load_profile(profile)
     device = start_sim(prof)
@@ -190,7 +189,7 @@ def estop(release: Annotated[bool, typer.Option("--release", help="Release the e
           control: ControlOpt = None) -> None:
     """E-stop the running robot link (hold position), through its local socket. SIGUSR1 to the
     running blobcap-host process does the same."""
-    from host.robot_link import send_control
+    from host.robot.link import send_control
 
     reply = send_control("release" if release else "estop", control)
     if not reply.get("ok"):
@@ -205,7 +204,7 @@ def bench(as_json: Annotated[bool, typer.Option("--json", help="One JSON object 
           frames: Annotated[int, typer.Option("--frames", min=100, help="Frames to time.")] = 3000) -> None:
     """Time the relay: Sync Write frames/s for 20 Dynamixel servos (software side, wire time
     computed for 1 Mbit/s) and pose → bytes written (retarget + filter + limits + encode + write)."""
-    from host import robot_bench
+    from host.bench import robot as robot_bench
 
     result = robot_bench.run(frames=frames)
     typer.echo(json.dumps(result, sort_keys=True) if as_json else robot_bench.format_table(result))
@@ -217,7 +216,7 @@ RobotOpt = Annotated[str | None, typer.Option("--robot", metavar="URL", help="Re
                                               "serial port (device path or pyserial URL; 'sim': a simulated "
                                               "robot on a pseudo-terminal).")]
 RobotProfileOpt = Annotated[Path | None, typer.Option("--robot-profile", metavar="FILE", help="The robot profile "
-                                                      "TOML [default: deploy/robots/op3-xm430.toml].")]
+                                                      "TOML or a built-in profile's name [default: op3-xm430].")]
 DryRunOpt = Annotated[bool, typer.Option("--dry-run", help="With --robot: log the command frames (hex) instead of "
                                          "opening the port.")]
 RobotTorqueOffOpt = Annotated[bool, typer.Option("--robot-torque-off", help="At the end, after parking the robot "
@@ -225,8 +224,8 @@ RobotTorqueOffOpt = Annotated[bool, typer.Option("--robot-torque-off", help="At 
 
 
 def relay_config(robot: str | None, robot_profile: Path | None, dry_run: bool, torque_off: bool = False):
-    """The `host.robot_link.RelayConfig` of the run/demo options (None without --robot)."""
-    from host.robot_link import RelayConfig
+    """The `host.robot.link.RelayConfig` of the run/demo options (None without --robot)."""
+    from host.robot.link import RelayConfig
 
     if robot is None:
         if dry_run or robot_profile is not None:

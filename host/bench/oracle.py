@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """`blobcap-host bench --oracle`: how close the elbows and knees can come from six blobs at all.
 
-Per clip of the motion suite (`host.suite.CLIPS`; the CMU and karate clips from the shared data
+Per clip of the motion suite (`host.bench.suite.CLIPS`; the CMU and karate clips from the shared data
 folder, skipped where it is absent), the IK (`host.ik.solve`, learned swivel) is given what no
 camera can do better than: the simulator's own blob centres, and the performer's true heading
 (from its hips and shoulders). It is solved twice:
@@ -80,8 +80,8 @@ def study(*, clips: Sequence[str] | None = None, data: Path | None = None, step_
           say: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
     from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
     from hal.sim.world import SimConfig, World
-    from host.suite import CLIPS, _clip_seconds
-    from host.swivel import default_data_dir
+    from host.bench.suite import CLIPS, _clip_seconds
+    from host.bench.swivel import default_data_dir
 
     data = Path(data) if data is not None else default_data_dir()
     rows: dict[str, Any] = {}

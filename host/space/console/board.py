@@ -57,7 +57,7 @@ Providers, each optional and replaceable at any time with `attach`:
      "video": {"available": bool, "frame": int | null},
      "robot": {...}}                        # only when a robot provider returned a mapping
 
-The HTTP server adds its own counters to "video" (`host.console.server`).
+The HTTP server adds its own counters to "video" (`host.space.console.server`).
 """
 
 from __future__ import annotations

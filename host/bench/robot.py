@@ -29,10 +29,10 @@ from typing import Any
 import numpy as np
 
 from hal.clock import FakeClock
+from host.robot.retarget import DEFAULT_PROFILE
 
 __all__ = ["run", "format_table"]
 
-DEFAULT_PROFILE = Path(__file__).resolve().parents[1] / "deploy" / "robots" / "op3-xm430.toml"
 
 
 class _DrainedPty:
@@ -91,8 +91,8 @@ def run(frames: int = 2000, servos: int = 20, baudrate: int = 1_000_000, profile
 
     from hal.servo import dynamixel2 as dxl2
     from hal.servo import open_bus
-    from host.robot import SafetyState, load_profile
-    from host.robot_link import RobotLink
+    from host.robot.retarget import SafetyState, load_profile
+    from host.robot.link import RobotLink
 
     out: dict[str, Any] = {"servos": servos, "baudrate": baudrate, "frames": frames}
     pty = _DrainedPty()

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from hal.clock import Clock, SystemClock
-from host.robot import RobotProfile
+from host.robot.retarget import RobotProfile
 
 __all__ = ["format_sim_table", "sim_config", "sim_lag_deg", "start_sim"]
 

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """`blobcap-host bench --flood`: the demo while one sender floods its UDP port.
 
-The real demo (`host.demo.run_demo`: edge processes, signed UDP, the live host) runs for
+The real demo (`host.demo.run.run_demo`: edge processes, signed UDP, the live host) runs for
 `seconds`; `start_s` after its start instant a separate process sends `rate` datagrams a second
 to the host's port for `flood_s`, from one address:
 
@@ -27,7 +27,7 @@ import time
 from typing import Any, Callable
 
 from hal import auth, wire
-from host.demo import DemoConfig, run_demo
+from host.demo.run import DemoConfig, run_demo
 
 
 def _flood(port: int, rate: int, seconds: float, kind: str, key_id: int, start_ns: int, out) -> None:

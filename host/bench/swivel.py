@@ -268,9 +268,17 @@ def study_limb(track: LimbTrack, config: IKConfig = IKConfig()) -> dict:
 
 
 def default_data_dir() -> Path:
-    """BLOBCAP_SHARED_DATA, else ../shared/data beside the repository."""
+    """BLOBCAP_SHARED_DATA, else the first shared/data found from the current folder upwards (a
+    checkout's ../shared/data when run in it). Not the installed package's location: an
+    installed blobcap has no checkout beside it."""
     env = os.environ.get("BLOBCAP_SHARED_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    if env:
+        return Path(env)
+    here = Path.cwd().resolve()
+    for folder in (here, *here.parents):
+        if (folder / "shared" / "data").is_dir():
+            return folder / "shared" / "data"
+    return here.parent / "shared" / "data"
 
 
 def load_tracks(data_dir: Path) -> tuple[list[LimbTrack], list[str]]:

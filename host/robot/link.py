@@ -12,8 +12,8 @@ Real-time rules (DESIGN.md §5): `submit` stores a reference in a one-slot hand-
 wins; O(1), no lock the link holds for longer than an assignment), so fusion never waits on the
 robot. The thread wakes every 1/rate_hz s (the profile's ``rate_hz``, 50 by default); per tick,
 `step` does, in order: (re)connect if needed → take the newest pose if it is new → retarget and
-1€-filter it with its capture timestamp (`host.robot.Retargeter`) → the safety state machine
-(`host.robot.Governor`: limits, watchdog, ramps, e-stop, parking) → encode → one `write_goals`
+1€-filter it with its capture timestamp (`host.robot.retarget.Retargeter`) → the safety state machine
+(`host.robot.retarget.Governor`: limits, watchdog, ramps, e-stop, parking) → encode → one `write_goals`
 (one packet: a Sync Write, a Set Multiple Targets, an SSC-32 group line).
 
 Connecting (start-up and every reconnect): ping every servo of the profile (a silent one is
@@ -39,7 +39,7 @@ the robot in its safe pose; `close()` never switches it off (a standing robot mu
 
 `relaying(RelayConfig(...))` is what ``blobcap-host run/demo --robot`` use: it opens the port
 first (a missing one is a one-line DeviceNotFound naming it), starts the simulated robot for
-``--robot sim`` (`host.robot_sim`), serves the e-stop socket, installs SIGUSR1, attaches
+``--robot sim`` (`host.robot.simulated`), serves the e-stop socket, installs SIGUSR1, attaches
 `Relay.console_state` to the status board, and parks the robot at the end. `hold_pose` drives
 fixed servo angles instead of poses (``blobcap-host robot pose``).
 
@@ -80,7 +80,7 @@ import numpy as np
 
 from hal.clock import Clock, SystemClock
 from hal.errors import DeviceError, DeviceTimeout, HalError
-from host.robot import Command, Governor, Retargeter, RobotProfile, SafetyState
+from host.robot.retarget import Command, Governor, Retargeter, RobotProfile, SafetyState
 
 __all__ = ["ControlServer", "DryRunPort", "Relay", "RelayConfig", "RobotLink", "default_control_path", "dry_run_bus",
            "estop_on_signal", "format_relay", "open_robot_bus", "relaying", "send_control", "speed_units"]
@@ -806,9 +806,9 @@ class Relay:
         return s
 
     def _figure(self, commanded_deg: list[float | None]) -> dict[str, Any]:
-        """The console's stick figure (`host.robot_figure`): where the simulated servos are, or
+        """The console's stick figure (`host.robot.figure`): where the simulated servos are, or
         what was last commanded to a real robot (which may not report where it is)."""
-        from host.robot_figure import servo_sources, stick_figure
+        from host.robot.figure import servo_sources, stick_figure
 
         if self.sim is not None:
             snap = self.sim.snapshot()
@@ -831,7 +831,7 @@ class Relay:
                 history.append(st.value)
         out["states"] = history
         if self.sim is not None:
-            from host.robot_sim import sim_lag_deg
+            from host.robot.simulated import sim_lag_deg
 
             stats = self.sim.sim.stats
             lag = sim_lag_deg(self.profile, self.sim.snapshot())
@@ -853,14 +853,14 @@ def relaying(config: RelayConfig | None, *, clock: Clock | None = None, board: A
     if config is None:
         yield None
         return
-    from host.robot import load_profile
+    from host.robot.retarget import load_profile
 
     tell = say or (lambda text: logger.info("%s", text))
     profile = load_profile(config.profile)
     sim = None
     with contextlib.ExitStack() as stack:
         if config.port == "sim" and not config.dry_run:
-            from host.robot_sim import start_sim
+            from host.robot.simulated import start_sim
 
             sim = start_sim(profile)
             stack.callback(sim.close)

@@ -6,12 +6,12 @@
         board.attach(stats=receiver.stats, frames=renderer.latest_jpeg, scene=renderer.state)
         run(receiver, pipeline, clock=clock, sinks=[board.on_pose])
 
-* `host.console.board`: `StatusBoard`, the pose sink the loop feeds and everything else reads
+* `host.space.console.board`: `StatusBoard`, the pose sink the loop feeds and everything else reads
   (its `snapshot()` is the JSON of ``/status.json``; schema there).
-* `host.console.server`: `ConsoleServer`, the HTTP server (endpoints ``/``, ``/status.json``,
+* `host.space.console.server`: `ConsoleServer`, the HTTP server (endpoints ``/``, ``/status.json``,
   ``/stream.mjpg``, ``/frame.jpg``; contract and access token there), standard library only.
-* `host.console.stream`: `Fanout`, the one thread serving every MJPEG client from one frame.
-* `host.console.terminal`: `format_table` and `TerminalStatus`, the in-place table.
+* `host.space.console.stream`: `Fanout`, the one thread serving every MJPEG client from one frame.
+* `host.space.console.terminal`: `format_table` and `TerminalStatus`, the in-place table.
 * `console_session`: what `blobcap-host run` and `demo` use: the server (unless turned off) and,
   on a terminal, the table, with the log lines routed above it.
 """
@@ -26,9 +26,9 @@ from collections.abc import Iterator
 from typing import Any, TextIO
 
 from hal.errors import DeviceError
-from host.console.board import SCHEMA_VERSION, STAGES, StatusBoard
-from host.console.server import DEFAULT_ADDRESS, ConsoleConfig, ConsoleServer
-from host.console.terminal import TerminalStatus, format_table, terminal_stream
+from host.space.console.board import SCHEMA_VERSION, STAGES, StatusBoard
+from host.space.console.server import DEFAULT_ADDRESS, ConsoleConfig, ConsoleServer
+from host.space.console.terminal import TerminalStatus, format_table, terminal_stream
 
 __all__ = ["SCHEMA_VERSION", "STAGES", "DEFAULT_ADDRESS", "TOKEN_ENV", "StatusBoard", "ConsoleConfig", "ConsoleServer",
            "TerminalStatus", "format_table", "terminal_stream", "Session", "console_session"]
@@ -67,7 +67,7 @@ def console_session(board: StatusBoard, *, address: str | None = None, serve: bo
     """Serve the console for `board` at `address` (None: DEFAULT_ADDRESS) unless `serve` is off, and
     draw the terminal table when `table` and stderr or stdout is a terminal.
 
-    token: the console's access token (`host.console.server`); None: ``$BLOBCAP_CONSOLE_TOKEN``
+    token: the console's access token (`host.space.console.server`); None: ``$BLOBCAP_CONSOLE_TOKEN``
     when set (a deployment's fixed token, kept out of the command line and so out of ``ps``),
     else none on loopback and a fresh one printed in the start line anywhere else. Ignored
     with `config` (its own token holds).

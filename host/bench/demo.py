@@ -11,7 +11,7 @@ and `blobcap-host bench --phases`.
   `kick`. Prints the hands' error of both, the ratio, and the latency capture → solved that
   fusing free-running views at one instant costs.
 
-Each run is a real `host.demo.run_demo` (edge processes, UDP, the live host), so the figures
+Each run is a real `host.demo.run.run_demo` (edge processes, UDP, the live host), so the figures
 include everything a live run has; machines here are shared, so repeat runs and compare ratios.
 """
 
@@ -21,7 +21,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from host.demo import DemoConfig, run_demo
+from host.demo.run import DemoConfig, run_demo
 
 BLOBS = ("head", "left_hand", "right_hand", "left_foot", "right_foot", "torso")
 

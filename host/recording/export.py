@@ -49,8 +49,8 @@ World frame (z up), metres; times host CLOCK_MONOTONIC ns; ``complete`` and ``*_
 ``repr``, so they read back bit-identical; a blob never fused yet, or a pose without a body
 (joints), has empty cells.
 
-MP4: each pose drawn by the renderer (`host.render`: the avatar, the pitch, the rig's cameras, the
-ball that `host.scene` moves with the feet at the capture times), written with OpenCV's ``mp4v``
+MP4: each pose drawn by the renderer (`host.space.render`: the avatar, the pitch, the rig's cameras, the
+ball that `host.space.scene` moves with the feet at the capture times), written with OpenCV's ``mp4v``
 codec at the capture rate, one video frame per pose.
 """
 
@@ -440,11 +440,12 @@ class ExportPaths:
 
 
 def _render_modules() -> tuple[Any, Any]:
-    """host.render and host.scene, or NotSupported while the renderer is not there yet."""
+    """host.space.render and host.space.scene, or NotSupported while the renderer is not there yet."""
     try:
-        from host import render, scene
+        from host.space import render
+        from host.space import scene
     except ImportError as exc:
-        raise NotSupported("--video: the renderer (host/render.py) is not available yet; use --bvh or --csv") from exc
+        raise NotSupported("--video: the renderer (host/space/render.py) is not available yet; use --bvh or --csv") from exc
     needed = [(render, "Renderer"), (render, "render_pose"), (render, "Hud"), (scene, "SceneConfig"),
               (scene, "SceneState"), (scene, "step"), (scene, "feet_of")]
     missing = [f"{m.__name__}.{n}" for m, n in needed if not hasattr(m, n)]
@@ -459,8 +460,8 @@ def require_video() -> None:
 
 
 def video_renderer(rig: Any, config: HostConfig) -> Callable[[PoseFrame], np.ndarray]:
-    """A pose -> frame function for the video: the renderer's view (`host.render`, with the rig's
-    frusta) of the avatar and the ball, the ball driven by the poses' feet through `host.scene`
+    """A pose -> frame function for the video: the renderer's view (`host.space.render`, with the rig's
+    frusta) of the avatar and the ball, the ball driven by the poses' feet through `host.space.scene`
     at their capture times, as live. Stateful (the scene), so one per video and one thread."""
     render, scene = _render_modules()
     dims = BodyDims.from_height(config.height_m)

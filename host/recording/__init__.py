@@ -1,0 +1,8 @@
+# SPDX-License-Identifier: MIT
+"""Recordings and exports: what the host received, kept and played again; poses written to files.
+
+* `host.recording.record`: every datagram logged with the rig and the settings (`--record`), and
+  `replay`, the same pipeline over a log (bit-identical poses).
+* `host.recording.export`: the pose stream as BVH, CSV and MP4 (`--bvh`, `--csv`, `--video`).
+* `host.recording.process`: recorded camera takes, every frame, offline, into poses (`process`).
+"""
