@@ -1,0 +1,210 @@
+# SPDX-License-Identifier: MIT
+"""TOML tables to frozen dataclasses and back: the one loader blobcap's file formats share.
+
+    cfg = from_table(HostConfig, tomlw.load_file(path, "host config"), f"host config {path}", base=path.parent)
+    text = tomlw.dumps(to_table(cfg))          # the effective configuration, loadable again
+
+`from_table` reads the dataclass's own fields and type hints, so a format is its dataclass: a
+key per field, a sub-table per nested dataclass, a field's default when the key is absent. What
+is wrong is named with the file and the dotted key, one line (`ConfigError`):
+
+    host config studio.toml: pipeline.fusion: unknown key 'methd' (did you mean 'method'?)
+    host config studio.toml: console.address: expected a string, got 8080
+    host config studio.toml: pipeline.fusion.method: 'foo' is not one of paper, lsq
+    host config studio.toml: rig: missing (no default: the rig calibration TOML)
+
+Types understood: bool, int, float (an integer is taken), str, Path (relative ones are
+resolved against `base`, the file's folder, so a config means the same from any working
+folder), Enum subclasses (by value), Literal choices, ``X | None`` (absent means None unless
+the field has another default; TOML has no null), ``tuple[X, ...]`` and fixed tuples (arrays),
+``dict[str, X]`` (tables) and nested dataclasses (tables). A `ValueError` from the dataclass's
+own checks (``__post_init__``) becomes the same one-line error, at the table it came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import enum
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+from hal.errors import ConfigError
+
+__all__ = ["from_table", "to_table", "check_keys", "describe"]
+
+T = TypeVar("T")
+
+_NONE = type(None)
+
+
+def _dotted(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _shown(value: Any, limit: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def check_keys(table: Mapping[str, Any], known: typing.Iterable[str], source: str, path: str = "") -> None:
+    """ConfigError naming the first key of `table` not in `known` (with the nearest known one)."""
+    names = list(known)
+    for key in table:
+        if key not in names:
+            near = difflib.get_close_matches(str(key), names, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else f" (known: {', '.join(names) or 'none'})"
+            where = f"{source}: {path}: " if path else f"{source}: "
+            raise ConfigError(f"{where}unknown key {key!r}{hint}")
+
+
+def describe(tp: Any) -> str:
+    """What a value of type `tp` is, in words, for error messages."""
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        return "true or false"
+    if tp is int:
+        return "an integer"
+    if tp is float:
+        return "a number"
+    if tp is str:
+        return "a string"
+    if tp is Path:
+        return "a path (string)"
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return "one of " + ", ".join(str(m.value) for m in tp)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(str(a) for a in typing.get_args(tp))
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join(describe(a) for a in typing.get_args(tp) if a is not _NONE)
+    if origin is tuple:
+        return "an array"
+    if origin in (dict, Mapping) or (isinstance(tp, type) and dataclasses.is_dataclass(tp)):
+        return "a table"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, source: str, path: str, base: Path | None) -> Any:
+    """`value` (from TOML) as type `tp`, or ConfigError "`source`: `path`: ..."."""
+    def wrong() -> ConfigError:
+        return ConfigError(f"{source}: {path}: expected {describe(tp)}, got {_shown(value)}")
+
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (types.UnionType, typing.Union):
+        options = [a for a in typing.get_args(tp) if a is not _NONE]
+        errors = []
+        for option in options:
+            try:
+                return _convert(value, option, source, path, base)
+            except ConfigError as exc:
+                errors.append(exc)
+        if len(errors) == 1:
+            raise errors[0]
+        raise wrong()
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise wrong()
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise wrong()
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise wrong()
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise wrong()
+        return value
+    if tp is Path:
+        if not isinstance(value, str) or not value:
+            raise wrong()
+        p = Path(value).expanduser()
+        return p if p.is_absolute() or base is None else base / p
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        for member in tp:
+            if value == member.value:
+                return member
+        raise ConfigError(f"{source}: {path}: {_shown(value)} is not one of "
+                          f"{', '.join(str(m.value) for m in tp)}")
+    if origin is typing.Literal:
+        choices = typing.get_args(tp)
+        if value not in choices or isinstance(value, bool) != any(isinstance(c, bool) for c in choices):
+            raise ConfigError(f"{source}: {path}: {_shown(value)} is not one of {', '.join(map(str, choices))}")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise wrong()
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], source, f"{path}[{i}]", base) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{source}: {path}: expected an array of {len(args)}, got {len(value)} items")
+        return tuple(_convert(v, a, source, f"{path}[{i}]", base) for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (dict, Mapping):
+        key_t, value_t = typing.get_args(tp) or (str, Any)
+        if not isinstance(value, Mapping):
+            raise wrong()
+        return {k: _convert(v, value_t, source, _dotted(path, k), base) for k, v in value.items()}
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise wrong()
+        return from_table(tp, value, source, path=path, base=base)
+    raise TypeError(f"hal.config cannot read a field of type {tp!r} ({path})")
+
+
+def from_table(cls: type[T], table: Mapping[str, Any], source: str, *, path: str = "", base: Path | None = None,
+               **given: Any) -> T:
+    """An instance of dataclass `cls` from the TOML `table`; `given` supplies fields the caller
+    builds itself (they are not read from the table). `source` names the file in every error
+    ("edge config cam0.toml"), `path` is the table's dotted key within it, `base` the folder
+    relative paths are resolved against."""
+    if not isinstance(table, Mapping):
+        where = f"{source}: {path}: " if path else f"{source}: "
+        raise ConfigError(f"{where}expected a table, got {_shown(table)}")
+    hints = typing.get_type_hints(cls)
+    fields = [f for f in dataclasses.fields(cls) if f.init and f.name not in given]
+    check_keys(table, [f.name for f in fields], source, path)
+    values: dict[str, Any] = dict(given)
+    for f in fields:
+        key = _dotted(path, f.name)
+        if f.name in table:
+            values[f.name] = _convert(table[f.name], hints[f.name], source, key, base)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            what = f.metadata.get("doc") if f.metadata else None
+            raise ConfigError(f"{source}: {key}: missing" + (f" ({what})" if what else ""))
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:
+        where = f"{source}: {path}: " if path else f"{source}: "
+        raise ConfigError(f"{where}{exc}") from None
+
+
+def to_table(obj: Any) -> Any:
+    """The TOML-ready form of a dataclass instance (a dict; None fields left out, enums by value,
+    paths as strings, tuples as arrays): ``from_table(type(x), to_table(x), ...) == x`` for the
+    fields `from_table` reads."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        out = {}
+        for f in dataclasses.fields(obj):
+            if not f.init:
+                continue
+            value = to_table(getattr(obj, f.name))
+            if value is not None:
+                out[f.name] = value
+        return out
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (tuple, list)):
+        return [to_table(v) for v in obj]
+    if isinstance(obj, Mapping):
+        return {str(k): to_table(v) for k, v in obj.items() if v is not None}
+    return obj
