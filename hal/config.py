@@ -17,7 +17,9 @@ Types understood: bool, int, float (an integer is taken), str, Path (relative on
 resolved against `base`, the file's folder, so a config means the same from any working
 folder), Enum subclasses (by value), Literal choices, ``X | None`` (absent means None unless
 the field has another default; TOML has no null), ``tuple[X, ...]`` and fixed tuples (arrays),
-``dict[str, X]`` (tables) and nested dataclasses (tables). A `ValueError` from the dataclass's
+``dict[str, X]`` (tables) and nested dataclasses (tables). TOML has no null: a field that is
+None where its default is not is listed in the table's ``none`` array (``none = ["deadline_ms"]``),
+which `to_table` writes and `from_table` reads. A `ValueError` from the dataclass's
 own checks (``__post_init__``) becomes the same one-line error, at the table it came from.
 """
 
@@ -170,10 +172,22 @@ def from_table(cls: type[T], table: Mapping[str, Any], source: str, *, path: str
         raise ConfigError(f"{where}expected a table, got {_shown(table)}")
     hints = typing.get_type_hints(cls)
     fields = [f for f in dataclasses.fields(cls) if f.init and f.name not in given]
-    check_keys(table, [f.name for f in fields], source, path)
+    names = [f.name for f in fields]
+    check_keys(table, [*names, "none"] if "none" not in names else names, source, path)
     values: dict[str, Any] = dict(given)
+    nulled = () if "none" in names else table.get("none", ())
+    if not isinstance(nulled, list) or not all(isinstance(n, str) for n in nulled):
+        raise ConfigError(f"{source}: {_dotted(path, 'none')}: expected an array of key names, got {_shown(nulled)}")
+    for name in nulled:
+        if name not in names or _NONE not in typing.get_args(hints[name]):
+            raise ConfigError(f"{source}: {_dotted(path, 'none')}: {name!r} is not a key that can be none")
+        if name in table:
+            raise ConfigError(f"{source}: {_dotted(path, name)}: both given and listed in none")
+        values[name] = None
     for f in fields:
         key = _dotted(path, f.name)
+        if f.name in nulled:
+            continue
         if f.name in table:
             values[f.name] = _convert(table[f.name], hints[f.name], source, key, base)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
@@ -187,17 +201,21 @@ def from_table(cls: type[T], table: Mapping[str, Any], source: str, *, path: str
 
 
 def to_table(obj: Any) -> Any:
-    """The TOML-ready form of a dataclass instance (a dict; None fields left out, enums by value,
-    paths as strings, tuples as arrays): ``from_table(type(x), to_table(x), ...) == x`` for the
+    """The TOML-ready form of a dataclass instance (a dict; None fields left out, or listed in
+    ``none`` when their default is not None; enums by value, paths as strings, tuples as arrays): ``from_table(type(x), to_table(x), ...) == x`` for the
     fields `from_table` reads."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        out = {}
+        out, nulled = {}, []
         for f in dataclasses.fields(obj):
             if not f.init:
                 continue
             value = to_table(getattr(obj, f.name))
             if value is not None:
                 out[f.name] = value
+            elif f.default is not None:       # None where the default is something: say so
+                nulled.append(f.name)
+        if nulled:
+            out["none"] = nulled
         return out
     if isinstance(obj, enum.Enum):
         return obj.value

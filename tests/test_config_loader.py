@@ -89,3 +89,20 @@ def test_to_table_round_trips_through_toml_text(tmp_path):
     assert "limit = 0.5" in text and 'colour = "blue"' in text
     assert from_table(Outer, tomllib.loads(text), "again") == cfg
     assert "limit" not in to_table(Outer(rig=Path("r")))       # None is left out: TOML has no null
+
+
+@dataclass(frozen=True)
+class Waits:
+    deadline_ms: float | None = 10.0
+    limit: float | None = None
+
+
+def test_none_where_the_default_is_a_value_is_listed_and_read_back():
+    table = to_table(Waits(deadline_ms=None))
+    assert table == {"none": ["deadline_ms"]}
+    assert from_table(Waits, tomllib.loads(tomlw.dumps(table)), "w") == Waits(deadline_ms=None)
+    assert from_table(Waits, {"none": ["limit"]}, "w") == Waits()        # old files list every None
+    with pytest.raises(ConfigError, match=r"^w: none: 'gain' is not a key that can be none$"):
+        from_table(Waits, {"none": ["gain"]}, "w")
+    with pytest.raises(ConfigError, match=r"^w: deadline_ms: both given and listed in none$"):
+        from_table(Waits, {"none": ["deadline_ms"], "deadline_ms": 3.0}, "w")
