@@ -175,7 +175,7 @@ def from_table(cls: type[T], table: Mapping[str, Any], source: str, *, path: str
     names = [f.name for f in fields]
     check_keys(table, [*names, "none"] if "none" not in names else names, source, path)
     values: dict[str, Any] = dict(given)
-    nulled = () if "none" in names else table.get("none", ())
+    nulled = [] if "none" in names else table.get("none", [])
     if not isinstance(nulled, list) or not all(isinstance(n, str) for n in nulled):
         raise ConfigError(f"{source}: {_dotted(path, 'none')}: expected an array of key names, got {_shown(nulled)}")
     for name in nulled:
