@@ -7,7 +7,7 @@ What `open_serial` accepts is exactly what pyserial accepts (we invent no serial
 
 ==============================  ===========================================================
 ``/dev/ttyUSB0``, ``/dev/pts/7``  a device path (a USB adapter, or the simulated robot's
-                                  pseudo-terminal, `hal.servo.sim.PtyServoDevice.port`)
+                                  pseudo-terminal, `hal.servo.simulated.PtyServoDevice.port`)
 ``loop://``                       an in-memory loopback: what you write, you read (tests)
 ``spy:///dev/ttyUSB0``            a device path whose traffic pyserial hex-dumps to stderr
                                   (``?file=PATH`` to a file); debugging the robot link

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""The robot relay end to end, on the pty-simulated robot (`hal.servo.sim`), in real time:
+"""The robot relay end to end, on the pty-simulated robot (`hal.servo.simulated`), in real time:
 the host pipeline drives it; the pty vanishes and comes back; the CLI commands."""
 
 from __future__ import annotations
@@ -153,7 +153,7 @@ def test_pty_closed_mid_run_is_reported_and_the_link_reconnects(tmp_path):
 
 def test_a_servo_missing_from_the_bus_is_reported_by_id():
     """The simulated bus lacks servo 7: the link names it and drives the other 19."""
-    from hal.servo.sim import PtyServoDevice, SimBusConfig
+    from hal.servo.simulated import PtyServoDevice, SimBusConfig
 
     ids = tuple(i for i in OP3.ids if i != 7)
     with PtyServoDevice(SimBusConfig("dynamixel2", ids=ids, initial=2048)) as device:
@@ -196,7 +196,7 @@ def _cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
 
 
 def test_ping_command_names_missing_servos():
-    from hal.servo.sim import PtyServoDevice, SimBusConfig
+    from hal.servo.simulated import PtyServoDevice, SimBusConfig
 
     ids = tuple(i for i in OP3.ids if i not in (7, 13))
     with PtyServoDevice(SimBusConfig("dynamixel2", ids=ids)) as device:

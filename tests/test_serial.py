@@ -12,7 +12,7 @@ import serial
 from hal.errors import BadURL, DeviceError, DeviceNotFound, DeviceTimeout
 from hal.serial import open_serial, port_error
 from hal.servo import open_bus
-from hal.servo.sim import PtyServoDevice, SimBusConfig
+from hal.servo.simulated import PtyServoDevice, SimBusConfig
 
 
 def test_loop_url_is_a_loopback():

@@ -18,7 +18,7 @@ from hal.servo import PROTOCOLS, ServoBus, ServoError, open_bus
 from hal.servo import dynamixel1 as dxl1
 from hal.servo import dynamixel2 as dxl2
 from hal.servo import maestro as mae
-from hal.servo.sim import PtyServoDevice, ServoSim, SimBusConfig
+from hal.servo.simulated import PtyServoDevice, ServoSim, SimBusConfig
 
 CENTRE = {"dynamixel2": 2048, "dynamixel1": 512, "maestro": 6000, "ssc32": 1500}
 IDS = {"dynamixel2": (1, 2, 3), "dynamixel1": (1, 2, 4), "maestro": (0, 1, 2), "ssc32": (0, 5, 31)}
@@ -389,3 +389,20 @@ def test_sim_config_is_validated():
     assert cfg.ids == (1, 3) and cfg.initial_of(1) == 1000 and cfg.initial_of(3) == 2048
     assert ServoSim(cfg).snapshot()[1].present == 1000
     assert dxl2.decode_status(ServoSim(cfg).receive(dxl2.ping(1))).data == bytes([0x06, 0x04, 45])
+
+
+def test_each_protocol_device_is_its_own_module_and_the_old_name_is_gone():
+    """Issue 13: one module per simulated protocol under `hal.servo.simulated`; `hal.sim` (the
+    world) is the only module named `sim`."""
+    import importlib
+
+    import hal.servo.simulated as simulated
+
+    devices = {"dynamixel1": "Dxl1Device", "dynamixel2": "Dxl2Device", "maestro": "MaestroDevice",
+               "ssc32": "Ssc32Device"}
+    for protocol, name in devices.items():
+        module = importlib.import_module(f"hal.servo.simulated.{protocol}")
+        assert getattr(module, name) is simulated._DEVICES[protocol]
+    assert set(simulated._DEVICES) == set(PROTOCOLS)
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("hal.servo.sim")

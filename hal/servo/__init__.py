@@ -24,7 +24,7 @@ Every bus offers the `ServoBus` verbs. ``feedback`` says what `read_positions` c
 servo goes limp; on is a no-op: pulses resume with the next `write_goals`). `set_speed` sets the
 protocol's own speed limit (Dynamixel Profile Velocity / Moving Speed, Maestro Set Speed, SSC-32
 S), raw units. Units per radian and centre values for the retargeting layer are in
-`hal.servo.units` (re-exported here). `hal.servo.sim` is the simulated robot, on a pseudo-terminal.
+`hal.servo.units` (re-exported here). `hal.servo.simulated` is the simulated robot, on a pseudo-terminal.
 
 `port` is a device path or pyserial URL (`hal.serial.open_serial`; the bus then owns and closes
 it) or an already open pyserial port. Errors: `DeviceNotFound` (no port), `DeviceTimeout` (a servo

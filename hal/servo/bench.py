@@ -70,7 +70,7 @@ def bench_sync_write(servos: int = 20, baudrate: int = 1_000_000, repeats: int =
 def bench_pty(servos: int = 20, frames: int = 500) -> float:
     """Frames per second `write_goals` delivers to a `PtyServoDevice` that decodes every one."""
     from hal.servo import open_bus
-    from hal.servo.sim import PtyServoDevice, SimBusConfig
+    from hal.servo.simulated import PtyServoDevice, SimBusConfig
 
     ids = list(range(1, servos + 1))
     with PtyServoDevice(SimBusConfig("dynamixel2", tuple(ids))) as device, \

@@ -30,7 +30,7 @@ SPEED_HEADROOM = 1.5
 
 def sim_config(profile: RobotProfile, initial_units: Mapping[int, int] | None = None):
     """The `hal.servo.sim.SimBusConfig` of `profile` (module docstring)."""
-    from hal.servo.sim import SimBusConfig
+    from hal.servo.simulated import SimBusConfig
 
     speed = profile.max_speed_rad_s * profile.units_per_rad * SPEED_HEADROOM
     initial = dict(initial_units) if initial_units is not None else \
@@ -53,7 +53,7 @@ def sim_config(profile: RobotProfile, initial_units: Mapping[int, int] | None = 
 
 def start_sim(profile: RobotProfile, *, clock: Clock | None = None, initial_units: Mapping[int, int] | None = None):
     """A running `PtyServoDevice` for `profile` (close it when done)."""
-    from hal.servo.sim import PtyServoDevice
+    from hal.servo.simulated import PtyServoDevice
 
     return PtyServoDevice(sim_config(profile, initial_units), clock=clock or SystemClock())
 
