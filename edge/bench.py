@@ -48,7 +48,7 @@ MOTION = "exercise"
 
 def _scene(frames: int) -> tuple[list[np.ndarray], BackgroundModel, ColourModel]:
     """(frames 640×480 BGR, background model, colour model) of the benchmark scene."""
-    from hal.camera.sim import SimCamera
+    from hal.camera.simulated import SimCamera
     from hal.url import build
 
     cam = SimCamera.from_url(build("sim", camera=CAMERA, motion=MOTION, rate="max", t0_ns=0))

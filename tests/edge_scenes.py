@@ -26,7 +26,7 @@ from edge.background import BackgroundModel, build_background
 from edge.blobs import Perception, TrackerConfig, extract_blobs, resize_to
 from edge.colour import ColourModel, label_samples, learn
 from hal.calibration import view_deg
-from hal.camera.sim import SimCamera
+from hal.camera.simulated import SimCamera
 from hal.url import build
 from hal.wire import BLOB_NAMES
 

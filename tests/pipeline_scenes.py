@@ -20,7 +20,7 @@ from edge.background import build_background
 from edge.blobs import Perception, TrackerConfig, extract_blobs, resize_to
 from edge.colour import label_samples, learn
 from hal.calibration import arc_rig, view_deg
-from hal.camera.sim import SimCamera
+from hal.camera.simulated import SimCamera
 from hal.url import build
 from hal.wire import BlobPacket
 from host.receiver import Group

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """Every registered camera scheme keeps the Camera protocol (gpiozero's test_real_pins pattern).
 
-One case per scheme in hal.camera.BACKENDS: sim:// runs as soon as hal/camera/sim.py exists,
+One case per scheme in hal.camera.BACKENDS: sim:// runs as soon as hal/camera/simulated.py exists,
 replay:// plays a tiny take made here, v4l2:// needs a real camera named by BLOBCAP_TEST_V4L2,
 usb:// is reserved and must say so.
 """

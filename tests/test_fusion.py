@@ -489,7 +489,7 @@ def test_on_simulated_bodies_lsq_beats_the_paper(cameras, motion):
     """The simulator's visible-mask centroids (what 2DPM measures: partly occluded blobs are
     biased towards their visible part) with 1 px noise, against the parts' 3-D centroids, R the
     visible pixel count. Visibility-weighted least squares is the better estimator on average."""
-    from hal.camera.sim import SimCamera
+    from hal.camera.simulated import SimCamera
     from hal.url import build
 
     cams = [SimCamera.from_url(build("sim", camera=i, cameras=cameras, motion=motion, rate="max", t0_ns=0))

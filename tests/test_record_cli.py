@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """blobcap-edge record and devices list, driven like a user would drive them.
 
-Until hal/camera/sim.py lands the source is a replay of PNGs made here; the sim-based cases skip.
+Until hal/camera/simulated.py lands the source is a replay of PNGs made here; the sim-based cases skip.
 """
 
 from __future__ import annotations

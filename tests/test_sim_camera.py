@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hal.camera import Frame, open_camera
-from hal.camera.sim import SimCamera
+from hal.camera.simulated import SimCamera
 from hal.clock import FakeClock
 from hal.errors import BadURL, ConfigError, DeviceError
 from hal.sim.truth import BLOB_NAMES, JOINT_NAMES, Truth, centroids_from_labels
@@ -147,7 +147,7 @@ def test_a_frame_rendered_after_its_instant_is_counted_late_and_reported(caplog)
     frames = [cam.read() for _ in range(3)]
     assert [f.seq for f in frames] == [0, 1, 2]
     assert cam.late_frames == 1 and cam.late_max_ns == 10_000_000 and cam.delivered == 3
-    with caplog.at_level("WARNING", logger="hal.camera.sim"):
+    with caplog.at_level("WARNING", logger="hal.camera.simulated"):
         cam.close()
     assert "1 of 3 frames were rendered late, up to 10.0 ms" in caplog.text
 
@@ -223,3 +223,16 @@ def test_labels_agree_with_centroids():
     n, c = centroids_from_labels(tr.labels)
     np.testing.assert_array_equal(n, tr.visible_px)
     np.testing.assert_allclose(c, tr.centroid_px, atol=1e-9)
+
+
+def test_the_sim_backend_is_hal_camera_simulated_and_keeps_the_sim_scheme():
+    """Issue 13: the module is `hal.camera.simulated` (`hal.sim` is the only module named sim);
+    the URL scheme is still sim://."""
+    import importlib
+
+    from hal.camera import BACKENDS
+
+    assert BACKENDS["sim"] == "hal.camera.simulated:SimCamera"
+    assert SIM_SCHEME.name == "sim"
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("hal.camera.sim")

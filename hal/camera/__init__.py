@@ -10,7 +10,7 @@ Schemes (each module's docstring gives its options; `blobcap-edge devices list` 
 =========  ==================================  ==============================================
 scheme     example                             backend
 =========  ==================================  ==============================================
-sim        ``sim://?camera=0&motion=walk``     `hal.camera.sim`: the synthetic world, ground truth
+sim        ``sim://?camera=0&motion=walk``     `hal.camera.simulated`: the synthetic world, ground truth
 replay     ``replay://take?rate=max``          `hal.camera.replay`: a take, video file or image folder
 v4l2       ``v4l2:///dev/video0?fps=30``       `hal.camera.v4l2`: Linux V4L2 through OpenCV
 usb        ``usb://1415:2000``                 `hal.camera.usb`: reserved (not supported yet)
@@ -47,7 +47,7 @@ logger = logging.getLogger(__name__)
 
 # scheme -> "module:Class"; imported on first use.
 BACKENDS: dict[str, str] = {
-    "sim": "hal.camera.sim:SimCamera",
+    "sim": "hal.camera.simulated:SimCamera",
     "replay": "hal.camera.replay:ReplayCamera",
     "v4l2": "hal.camera.v4l2:V4L2Camera",
     "usb": "hal.camera.usb:UsbCamera",

@@ -20,5 +20,5 @@ Modules:
 * `truth`: the ground-truth contract (`Truth`, `Truth3D`, names and label values).
 * `bench`: ``python -m hal.sim.bench`` times a frame.
 
-The camera backend serving it is `hal.camera.sim`.
+The camera backend serving it is `hal.camera.simulated`.
 """

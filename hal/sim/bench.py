@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from hal.camera.sim import SimCamera
+from hal.camera.simulated import SimCamera
 from hal.url import build
 
 

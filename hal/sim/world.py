@@ -11,7 +11,7 @@ instant ``t0_ns`` (CLOCK_MONOTONIC), so processes given the same ``t0_ns`` agree
 is deterministic: the same options give the same frames, bit for bit, in any process (of one
 build of numpy and OpenCV).
 
-URL options (`SIM_SCHEME`, the one declaration; `hal.camera.sim` serves it):
+URL options (`SIM_SCHEME`, the one declaration; `hal.camera.simulated` serves it):
 
 camera, cameras, rig        which camera; the default rig is `hal.calibration.arc_rig(cameras)`
                             (640×480, a front arc); ``rig=PATH`` loads a calibration TOML instead
