@@ -17,10 +17,14 @@ Types understood: bool, int, float (an integer is taken), str, Path (relative on
 resolved against `base`, the file's folder, so a config means the same from any working
 folder), Enum subclasses (by value), Literal choices, ``X | None`` (absent means None unless
 the field has another default; TOML has no null), ``tuple[X, ...]`` and fixed tuples (arrays),
-``dict[str, X]`` (tables) and nested dataclasses (tables). TOML has no null: a field that is
+``dict[str, X]`` (tables), nested dataclasses (tables) and ``np.ndarray`` (an array of
+numbers, float64; a field's ``shape`` metadata fixes it). A field's metadata also gives a TOML
+key other than its name, a ``read`` function for a file form its type does not say, and a
+``rest`` table for the keys of a format that is not ours (`from_table`). TOML has no null: a field that is
 None where its default is not is listed in the table's ``none`` array (``none = ["deadline_ms"]``),
 which `to_table` writes and `from_table` reads. A `ValueError` from the dataclass's
-own checks (``__post_init__``) becomes the same one-line error, at the table it came from.
+own checks (``__post_init__``) becomes the same one-line error, at the table it came from, or
+at the key its message begins with (``"gain: must be > 0"`` is ``inner.gain: must be > 0``).
 """
 
 from __future__ import annotations
@@ -86,7 +90,19 @@ def describe(tp: Any) -> str:
         return "an array"
     if origin in (dict, Mapping) or (isinstance(tp, type) and dataclasses.is_dataclass(tp)):
         return "a table"
+    if _is_ndarray(tp):
+        return "an array of numbers"
     return getattr(tp, "__name__", str(tp))
+
+
+def _is_ndarray(tp: Any) -> bool:
+    return getattr(tp, "__name__", "") == "ndarray" and getattr(tp, "__module__", "") == "numpy"
+
+
+def _all_numbers(value: Any) -> bool:
+    if isinstance(value, list):
+        return all(_all_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _convert(value: Any, tp: Any, source: str, path: str, base: Path | None) -> Any:
@@ -158,46 +174,99 @@ def _convert(value: Any, tp: Any, source: str, path: str, base: Path | None) -> 
         if not isinstance(value, Mapping):
             raise wrong()
         return from_table(tp, value, source, path=path, base=base)
+    if _is_ndarray(tp):       # a (nested) array of numbers, float64; its shape is the field's "shape"
+        import numpy as np
+
+        if not isinstance(value, list) or not _all_numbers(value):
+            raise wrong()
+        try:
+            return np.array(value, dtype=np.float64)
+        except (ValueError, OverflowError):           # ragged, or an integer beyond a float
+            raise ConfigError(f"{source}: {path}: expected a rectangular array of numbers, got {_shown(value)}") from None
     raise TypeError(f"hal.config cannot read a field of type {tp!r} ({path})")
 
 
-def from_table(cls: type[T], table: Mapping[str, Any], source: str, *, path: str = "", base: Path | None = None,
-               **given: Any) -> T:
+def _key_of(f: dataclasses.Field) -> str:
+    """The TOML key of field `f`: its name, or ``metadata["key"]`` when the file says it otherwise."""
+    return f.metadata.get("key", f.name)
+
+
+def _field(f: dataclasses.Field, value: Any, tp: Any, source: str, key: str, base: Path | None) -> Any:
+    """One field's value from the file: through its ``read`` function when it has one, else by
+    its type; an array of a given ``shape`` checked for it."""
+    read = f.metadata.get("read")
+    if read is not None:
+        try:
+            return read(value)
+        except (ValueError, TypeError, OverflowError) as exc:
+            raise ConfigError(f"{source}: {key}: {exc}") from None
+    out = _convert(value, tp, source, key, base)
+    shape = f.metadata.get("shape")
+    if shape is not None and out is not None and (
+            len(out.shape) != len(shape) or any(n is not None and n != m for n, m in zip(shape, out.shape))):
+        want = "a list" if shape == (None,) else "an array " + "×".join("N" if n is None else str(n) for n in shape)
+        raise ConfigError(f"{source}: {key}: expected {want} of numbers, got {_shown(value)}")
+    return out
+
+
+def _located(source: str, path: str, message: str, keys: typing.Iterable[str]) -> str:
+    """A dataclass check's message at its table; one that begins with a key of the table
+    (``"gain: must be > 0"``, ``"servos[2].id: ..."``) at that dotted key."""
+    head = message.split(": ", 1)[0]
+    if any(head == k or head.startswith((f"{k}.", f"{k}[")) for k in keys):
+        return f"{source}: {_dotted(path, message)}"
+    return f"{source}: {path}: {message}" if path else f"{source}: {message}"
+
+
+def from_table(cls: type[T], table: Mapping[str, Any], source: str, /, *, path: str = "",
+               base: Path | None = None, **given: Any) -> T:
     """An instance of dataclass `cls` from the TOML `table`; `given` supplies fields the caller
     builds itself (they are not read from the table). `source` names the file in every error
     ("edge config cam0.toml"), `path` is the table's dotted key within it, `base` the folder
-    relative paths are resolved against."""
+    relative paths are resolved against.
+
+    A field's ``metadata`` can say more than its type: ``key`` (its TOML key, when that is not
+    the field's name), ``read`` (a function from the TOML value to the field's, for a file form
+    the type does not say; its ValueError is the error at that key), ``shape`` (of an
+    ``np.ndarray`` field, None for any length), ``rest`` (on a dict field: the table's keys no
+    other field reads are kept there instead of refused, for formats that are not ours), ``doc``
+    (said when the key is missing)."""
     if not isinstance(table, Mapping):
         where = f"{source}: {path}: " if path else f"{source}: "
         raise ConfigError(f"{where}expected a table, got {_shown(table)}")
     hints = typing.get_type_hints(cls)
     fields = [f for f in dataclasses.fields(cls) if f.init and f.name not in given]
-    names = [f.name for f in fields]
-    check_keys(table, [*names, "none"] if "none" not in names else names, source, path)
+    rest = next((f for f in fields if f.metadata.get("rest")), None)
+    by_key = {_key_of(f): f for f in fields if f is not rest}
+    names = list(by_key)
+    nullable = "none" not in names and rest is None
+    if rest is None:
+        check_keys(table, [*names, "none"] if nullable else names, source, path)
     values: dict[str, Any] = dict(given)
-    nulled = [] if "none" in names else table.get("none", [])
+    nulled = table.get("none", []) if nullable else []
     if not isinstance(nulled, list) or not all(isinstance(n, str) for n in nulled):
         raise ConfigError(f"{source}: {_dotted(path, 'none')}: expected an array of key names, got {_shown(nulled)}")
     for name in nulled:
-        if name not in names or _NONE not in typing.get_args(hints[name]):
+        if name not in names or _NONE not in typing.get_args(hints[by_key[name].name]):
             raise ConfigError(f"{source}: {_dotted(path, 'none')}: {name!r} is not a key that can be none")
         if name in table:
             raise ConfigError(f"{source}: {_dotted(path, name)}: both given and listed in none")
-        values[name] = None
-    for f in fields:
-        key = _dotted(path, f.name)
-        if f.name in nulled:
+        values[by_key[name].name] = None
+    for name, f in by_key.items():
+        key = _dotted(path, name)
+        if name in nulled:
             continue
-        if f.name in table:
-            values[f.name] = _convert(table[f.name], hints[f.name], source, key, base)
+        if name in table:
+            values[f.name] = _field(f, table[name], hints[f.name], source, key, base)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             what = f.metadata.get("doc") if f.metadata else None
             raise ConfigError(f"{source}: {key}: missing" + (f" ({what})" if what else ""))
+    if rest is not None:
+        values[rest.name] = {k: v for k, v in table.items() if k not in by_key}
     try:
         return cls(**values)
     except (ValueError, TypeError) as exc:
-        where = f"{source}: {path}: " if path else f"{source}: "
-        raise ConfigError(f"{where}{exc}") from None
+        raise ConfigError(_located(source, path, str(exc), [*names, *given])) from None
 
 
 def to_table(obj: Any) -> Any:
@@ -210,8 +279,10 @@ def to_table(obj: Any) -> Any:
             if not f.init:
                 continue
             value = to_table(getattr(obj, f.name))
-            if value is not None:
-                out[f.name] = value
+            if f.metadata.get("rest"):
+                out.update(value or {})
+            elif value is not None:
+                out[_key_of(f)] = value
             elif f.default is not None:       # None where the default is something: say so
                 nulled.append(f.name)
         if nulled:
@@ -223,6 +294,8 @@ def to_table(obj: Any) -> Any:
         return str(obj)
     if isinstance(obj, (tuple, list)):
         return [to_table(v) for v in obj]
+    if _is_ndarray(type(obj)):
+        return obj.tolist()
     if isinstance(obj, Mapping):
         return {str(k): to_table(v) for k, v in obj.items() if v is not None}
     return obj

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import pytest
 
 from hal import tomlw
@@ -106,3 +107,62 @@ def test_none_where_the_default_is_a_value_is_listed_and_read_back():
         from_table(Waits, {"none": ["gain"]}, "w")
     with pytest.raises(ConfigError, match=r"^w: deadline_ms: both given and listed in none$"):
         from_table(Waits, {"none": ["deadline_ms"], "deadline_ms": 3.0}, "w")
+
+
+# -- what a field's metadata adds: numpy arrays, another key, a reader, a rest table -------------
+
+@dataclass(frozen=True)
+class Camera:
+    matrix: "np.ndarray" = field(metadata={"shape": (3, 3)})
+    dist: "np.ndarray" = field(default_factory=lambda: np.zeros(5), metadata={"key": "distortions", "shape": (None,)})
+    size: tuple[int, int] = field(default=(640, 480), metadata={"read": lambda v: _size(v)})
+    extra: dict[str, object] = field(default_factory=dict, metadata={"rest": True})
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.matrix[0, 0] <= 0:
+            raise ValueError("matrix: fx must be > 0")
+
+
+def _size(value: object) -> tuple[int, int]:
+    if isinstance(value, str) and "x" in value:
+        w, h = value.split("x")
+        return int(w), int(h)
+    if isinstance(value, list) and len(value) == 2:
+        return int(value[0]), int(value[1])
+    raise ValueError(f"expected [WIDTH, HEIGHT] or 'WIDTHxHEIGHT', got {value!r}")
+
+
+def test_arrays_keys_readers_and_rest_tables():
+    cam = from_table(Camera, tomllib.loads('matrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\ndistortions = [0.1, 0]\n'
+                                           'size = "320x240"\nport = 3\n[charuco]\nrows = 4\n'), "rig r.toml", path="c0")
+    assert cam.matrix.dtype == np.float64 and cam.matrix.shape == (3, 3) and cam.dist.tolist() == [0.1, 0.0]
+    assert cam.size == (320, 240) and cam.extra == {"port": 3, "charuco": {"rows": 4}}
+    back = to_table(cam)
+    assert back["distortions"] == [0.1, 0.0] and back["port"] == 3 and "extra" not in back and "dist" not in back
+    assert from_table(Camera, back, "again").size == (320, 240)
+
+
+@pytest.mark.parametrize("text, message", [
+    ('matrix = [[1, 0], [0, 1]]', "rig r.toml: c0.matrix: expected an array 3×3 of numbers, got [[1, 0], [0, 1]]"),
+    ('matrix = [[1, 0, 0], [0, 1]]', "rig r.toml: c0.matrix: expected a rectangular array of numbers, got [[1, 0, 0], [0, 1]]"),
+    ('matrix = [[1, 0, 0], [0, 1, 0], [0, 0, true]]', "rig r.toml: c0.matrix: expected an array of numbers, got [[1, 0, 0], [0, 1, 0], [0, 0, True]]"),
+    ('matrix = 3', "rig r.toml: c0.matrix: expected an array of numbers, got 3"),
+    ('matrix = [[-1, 0, 0], [0, 1, 0], [0, 0, 1]]', "rig r.toml: c0.matrix: fx must be > 0"),
+    ('matrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\ndistortions = [[1]]', "rig r.toml: c0.distortions: expected a list of numbers, got [[1]]"),
+    ('matrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\nsize = 3', "rig r.toml: c0.size: expected [WIDTH, HEIGHT] or 'WIDTHxHEIGHT', got 3"),
+    ('distortions = [1]', "rig r.toml: c0.matrix: missing"),
+])
+def test_array_reader_and_check_errors_name_the_dotted_key(text, message):
+    with pytest.raises(ConfigError) as info:
+        from_table(Camera, tomllib.loads(text), "rig r.toml", path="c0")
+    assert str(info.value) == message
+
+
+def test_source_path_and_base_may_also_be_field_names():
+    @dataclass(frozen=True)
+    class Named:
+        source: str
+        path: str = ""
+
+    assert from_table(Named, {"path": "p"}, "f.toml", source="given") == Named("given", "p")
