@@ -193,3 +193,13 @@ def test_the_collar_reaches_the_chin(exercise):
         c = int(np.median(np.nonzero(head)[1]))
         chin = np.nonzero(head[:, c])[0].max()
         assert (truth.labels[chin + 1:chin + 3, c] == TORSO_LABEL).any(), (t, r.index)
+
+
+def test_the_simulated_cameras_renderer_is_camera_renderer(exercise):
+    """Issue 13: `host.space.render.Renderer` (the avatar view) is the only class named Renderer;
+    the simulator's per-camera one is `CameraRenderer`."""
+    import hal.sim.render as render
+
+    world, renderers = exercise
+    assert all(isinstance(r, render.CameraRenderer) for r in renderers)
+    assert not hasattr(render, "Renderer")

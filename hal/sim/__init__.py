@@ -15,7 +15,7 @@ Modules:
   of `truth.PART_NAMES`), the procedural skeleton's `forward_kinematics`.
 * `motions`: the built-in motions ``exercise``, ``kick``, ``walk``, ``idle``.
 * `bvh`, `clip`: BVH parsing and forward kinematics; playing a CMU clip in the world.
-* `render`: `Renderer` (one camera: room image, ray-cast solids, shading, sensor, `Truth`).
+* `render`: `CameraRenderer` (one camera: room image, ray-cast solids, shading, sensor, `Truth`).
 * `room`, `light`: the studio's surfaces, lights, clothing colours and camera response.
 * `truth`: the ground-truth contract (`Truth`, `Truth3D`, names and label values).
 * `bench`: ``python -m hal.sim.bench`` times a frame.

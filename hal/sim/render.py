@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """Rendering one camera's view: the performer's solids ray-cast over the precomputed room.
 
-``Renderer(camera, ...).render(solids, t_s, seq) -> (image H×W×3 BGR uint8, Truth)`` is a pure
+``CameraRenderer(camera, ...).render(solids, t_s, seq) -> (image H×W×3 BGR uint8, Truth)`` is a pure
 function of its arguments (the renderer only holds per-camera tables computed at construction:
 the world ray of every pixel, the room image, the noise bank).
 
@@ -140,7 +140,7 @@ def _camera_key(camera: CameraModel) -> tuple:
     return (camera.size, camera.matrix.tobytes(), camera.dist.tobytes(), camera.rvec.tobytes(), camera.tvec.tobytes())
 
 
-class Renderer:
+class CameraRenderer:
     """Renders one camera of the simulated studio.
 
     camera: the camera model (size, intrinsics, distortion, pose). index: the camera's number in

@@ -43,7 +43,7 @@ from hal.sim.clip import ClipMotion
 from hal.sim.light import Lighting, Wardrobe
 from hal.sim.motions import PROCEDURAL, ProceduralMotion
 from hal.sim.performer import Body, Pose, Solids
-from hal.sim.render import Renderer, Sensor
+from hal.sim.render import CameraRenderer, Sensor
 from hal.sim.room import Room
 from hal.sim.truth import BLOB_NAMES, JOINT_NAMES, Truth3D
 from hal.url import DeviceURL, Opt, Scheme, parse
@@ -211,14 +211,14 @@ class World:
         out = [self.truth_3d(t) for t in np.asarray(times_s, dtype=np.float64).ravel()]
         return np.array([o.blob_centres_m for o in out]), np.array([o.joints_m for o in out])
 
-    def renderer(self, camera: int) -> Renderer:
+    def renderer(self, camera: int) -> CameraRenderer:
         """A renderer for rig camera `camera` (ray-casts the room: about 0.3 s at 640×480)."""
         cam = self.rig[camera]
         if cam.centre[2] <= 0:
             raise ConfigError(f"rig camera {cam.name!r} is at z = {cam.centre[2]:.2f} m, below the floor; the "
                               "simulator's world has z up and the floor at z = 0")
-        return Renderer(cam, index=camera, seed=self.config.seed, room=self.room, lighting=self.lighting,
-                        wardrobe=self.wardrobe, sensor=Sensor(self.config.noise_dn, self.config.flicker))
+        return CameraRenderer(cam, index=camera, seed=self.config.seed, room=self.room, lighting=self.lighting,
+                              wardrobe=self.wardrobe, sensor=Sensor(self.config.noise_dn, self.config.flicker))
 
 
 def frame_instant_ns(t0_ns: int, seq: int, fps: float) -> int:
