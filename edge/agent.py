@@ -40,6 +40,13 @@ capture->sent, and the running totals of drops, camera losses, send errors, came
 reopens; frames that reached the agent more than two frame periods after their capture instant
 ("late": this PC, or the source, is slower than real time) and the clock sync. At the end one
 summary line of the whole run, which `run` also returns (`AgentStats`).
+
+Under systemd (``Type=notify``, `hal.sdnotify.Notifier`; a no-op elsewhere) the loop says READY=1
+once the first frame was processed and its packet handed to the sender, a short STATUS= with each
+stats line, and STOPPING=1 when the run ends cleanly. It pings the watchdog after every frame and,
+while no frames come, as long as the capture thread is not stuck inside one camera call for over
+`_HUNG_S`: a camera being reopened with backoff is the agent recovering by itself, a read or open
+that never returns (a wedged driver) is what only a restart by systemd can cure.
 """
 
 from __future__ import annotations
@@ -60,6 +67,7 @@ from hal import auth, wire
 from hal.camera import Camera, Frame
 from hal.clock import Clock
 from hal.errors import ConfigError, EndOfStream, HalError
+from hal.sdnotify import Notifier
 
 __all__ = ["run", "AgentStats", "FrameSlot", "prepare_perception", "STAGES"]
 
@@ -74,6 +82,9 @@ _END_REASONS = {"frames": wire.EndReason.FRAMES, "stopped": wire.EndReason.STOPP
                 "camera ended": wire.EndReason.SOURCE_ENDED}
 _LATE_PERIODS = 2        # a frame this many periods past its capture instant is "late"
 _END_COPIES = 3          # end-of-stream messages sent (UDP may lose one)
+# A camera call (read, open) running this long is stuck: OpenCV's V4L2 read gives up by itself
+# after 10 s (CAP_PROP_READ_TIMEOUT_MSEC), so past that only a restart helps.
+_HUNG_S = 15.0
 
 
 class Sender(Protocol):
@@ -278,6 +289,7 @@ class _Capture(threading.Thread):
         self.behind = 0
         self.ended = False
         self.error: BaseException | None = None
+        self.in_call_since_ns: int | None = None   # when the camera call now running began (None: none)
         self.paced = bool(getattr(camera, "paced", True))
         fps = float(getattr(camera, "fps", 0.0) or 0.0)
         self._late_ns = round(_LATE_PERIODS * 1e9 / fps) if fps > 0 else None
@@ -312,6 +324,7 @@ class _Capture(threading.Thread):
                     continue
                 previous_seq, pending_lost = None, pending_lost + 1  # the outage lost frames, how many unknown
             try:
+                self.in_call_since_ns = self.clock.now_ns()
                 frame = self.camera.read()
             except EndOfStream:
                 logger.info("camera %s: its stream ended", self.url)
@@ -322,6 +335,8 @@ class _Capture(threading.Thread):
                 logger.warning("camera %s failed: %s; reopening in %.1f s", self.url, _one_line(exc), delay_s)
                 self._close()
                 continue
+            finally:
+                self.in_call_since_ns = None
             delay_s = self.config.reopen_initial_s  # a good frame: the camera works again
             lost = max(0, int(frame.meta.get("lost", 0) or 0))
             if previous_seq is not None and frame.seq != previous_seq + 1 and not lost:
@@ -336,15 +351,23 @@ class _Capture(threading.Thread):
             self.slot.put(frame, lost + pending_lost, self.halt)
             pending_lost = 0
 
+    def responsive(self, now_ns: int) -> bool:
+        """Alive and not stuck in one camera call for `_HUNG_S` (waiting out a backoff is fine)."""
+        since = self.in_call_since_ns
+        return self.is_alive() and (since is None or now_ns - since < _HUNG_S * 1e9)
+
     def _reopen(self, delay_s: float) -> float:
         """Try once to reopen; returns the wait before the next attempt."""
         next_s = min(2 * delay_s, self.config.reopen_max_s)
         try:
+            self.in_call_since_ns = self.clock.now_ns()
             camera = self.open_camera()
         except (HalError, OSError) as exc:
             self.failures += 1
             logger.warning("camera %s: cannot reopen it: %s; retrying in %.1f s", self.url, _one_line(exc), next_s)
             return next_s
+        finally:
+            self.in_call_since_ns = None
         if tuple(camera.size) != self.size:
             camera.close()
             self.failures += 1
@@ -372,7 +395,7 @@ def _flags(frame: Frame, lost: int) -> int:
 
 def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perception, config: EdgeConfig, *,
         clock: Clock, camera: Camera | None = None, frames: int | None = None,
-        stop: threading.Event | None = None, sync: Any = None) -> AgentStats:
+        stop: threading.Event | None = None, sync: Any = None, notifier: Notifier | None = None) -> AgentStats:
     """Capture, extract and send until `frames` packets went out, `stop` is set or the camera ends.
 
     open_camera: makes a new camera (the first, unless `camera` is given, and every reopen).
@@ -384,12 +407,14 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     closes it), for the stats line and the end-of-stream's epoch, and the host's corrections:
     before each frame the newest one is applied (the tracker's hands or feet renamed, its view of
     the subject updated), so the 2-D tracking continues under the names every view agrees on;
-    None without clock sync.
+    None without clock sync. notifier: systemd's (`hal.sdnotify`): READY, STATUS, WATCHDOG and
+    STOPPING as the module docstring says; None: none.
     Returns the run's statistics (also logged as the final summary line).
     """
     if frames is not None and frames < 0:
         raise ValueError(f"frames must be >= 0, not {frames}")
     stop = stop if stop is not None else threading.Event()
+    notifier = notifier if notifier is not None else Notifier({})   # {}: no socket, every call a no-op
     camera = camera if camera is not None else open_camera()
     url = getattr(camera, "url", "") or config.camera
     width, height = config.calibrated_size or tuple(camera.size)
@@ -427,6 +452,9 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
         stages, latency = timings.medians(timings.interval)
         logger.info("camera %d: %.1f fps; %s; %s", camera_id, fps, _format_stages(stages, latency),
                     snapshot(stages, latency).counts())
+        # systemctl status shows one line: the figures an operator looks at first.
+        notifier.status(f"{fps:.1f} fps, latency {latency:.1f} ms, drops {slot.overwritten}, send errors "
+                        f"{send_errors}, camera failures {capture.failures}, reopens {capture.reopens}")
         timings.reset_interval()
         t_report_ns, processed_at_report = now_ns, processed
 
@@ -441,7 +469,10 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
             while got is None and not stop.is_set() and not slot.closed:
                 got = slot.take(_POLL_S)
                 if got is None:
-                    report_if_due(clock.now_ns())
+                    now_ns = clock.now_ns()
+                    report_if_due(now_ns)
+                    if capture.responsive(now_ns):
+                        notifier.watchdog(now_ns)
             if got is None:
                 ended = "stopped" if stop.is_set() else "camera ended"
                 break
@@ -471,12 +502,18 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
                 send_errors += 1
             t_done_ns = clock.now_ns()
             processed += 1
+            if processed == 1:
+                # Camera open, models right, first packet out: the service is doing its job.
+                notifier.ready(f"camera {camera_id}: {url} -> {config.host or getattr(sender, 'url', 'sender')}")
+            notifier.watchdog(t_done_ns)
             last_seq, last_capture_ns = frame.seq, frame.t_capture_ns
             timings.add(wait=t_got_ns - t_wait_ns, resize=t_resized_ns - t_got_ns, **{"2dpm": t_processed_ns - t_resized_ns},
                         send=t_done_ns - t_sent_ns, latency=t_sent_ns - frame.t_capture_ns)
             report_if_due(t_done_ns)
         completed = True
     finally:
+        if completed:
+            notifier.stopping()
         capture.halt.set()
         capture.join(_JOIN_S)
         if capture.is_alive():

@@ -443,3 +443,114 @@ def test_the_agent_applies_the_hosts_correction_before_its_next_frame(models):
     assert swapped, "the correction never took"
     first = min(swapped)
     assert len([q for q in same if q < first]) >= 3, (same, swapped)     # renamed only when told
+
+
+# -- systemd: readiness, status, watchdog ------------------------------------------------------
+
+class NotifySocket:
+    """A datagram socket standing in for systemd's $NOTIFY_SOCKET, collecting what arrives."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = str(path)
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.2)
+
+    def notifier(self, watchdog_usec: int = 100_000):
+        from hal.sdnotify import Notifier
+
+        return Notifier({"NOTIFY_SOCKET": self.path, "WATCHDOG_USEC": str(watchdog_usec)})
+
+    def messages(self) -> list[bytes]:
+        got = []
+        while True:
+            try:
+                got.append(self.sock.recv(4096))
+            except TimeoutError:
+                return got
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def notify_socket(tmp_path):
+    sock = NotifySocket(tmp_path / "notify")
+    yield sock
+    sock.close()
+
+
+def test_the_agent_says_ready_after_its_first_packet_pings_and_says_stopping(models, notify_socket):
+    clock = FakeClock(T0_NS)
+    cfg = config(host="mem://agent-notify", stats_interval_s=0.2)
+    with open_sender(cfg.host) as sender, open_receiver(cfg.host), notify_socket.notifier() as notifier:
+        # 30 fps on the fake clock: 12 frames span 0.4 s, the watchdog (100 ms) wants a ping per 50 ms.
+        stats = agent.run(lambda: open_camera(f"{CAMERA}&rate=realtime", clock=clock), sender,
+                          perception(models, cfg), cfg, clock=clock, frames=12, notifier=notifier)
+    messages = notify_socket.messages()
+    assert stats.frames == 12
+    assert messages[0] == f"READY=1\nSTATUS=camera 7: {CAMERA}&rate=realtime -> mem://agent-notify".encode()
+    assert messages[-1] == b"STOPPING=1"
+    pings = messages.count(b"WATCHDOG=1")
+    assert 4 <= pings <= 12, messages                  # about one per 50 ms of frames, never one per frame
+    statuses = [m for m in messages if m.startswith(b"STATUS=") and b"fps" in m]
+    assert statuses and statuses[0].startswith(b"STATUS=") and b"send errors 0" in statuses[0], messages
+
+
+def test_a_camera_being_reopened_keeps_the_watchdog_fed(models, notify_socket):
+    """Backoff between reopen attempts is the agent recovering by itself: no restart wanted."""
+    clock = SystemClock()
+    first = FlakyCamera(open_camera(f"{CAMERA}&rate=max", clock=clock), {2: DeviceError("sim://dead: gone")})
+
+    def reopen():
+        raise DeviceNotFound("sim://dead: no such camera")
+
+    cfg = config(host="mem://agent-notify-dead", reopen_initial_s=0.05, reopen_max_s=0.1)
+    stop = threading.Event()
+    threading.Timer(0.8, stop.set).start()
+    with open_sender(cfg.host) as sender, notify_socket.notifier() as notifier:
+        stats = agent.run(reopen, sender, perception(models, cfg), cfg, clock=clock, camera=first, stop=stop,
+                          notifier=notifier)
+    assert stats.frames == 1
+    # 0.8 s of a dead camera at a ping per 50 ms: ~15; a loaded machine polls less often.
+    assert notify_socket.messages().count(b"WATCHDOG=1") >= 4
+
+
+def test_a_camera_stuck_in_read_stops_the_watchdog(models, notify_socket, monkeypatch):
+    """A read that never returns is what systemd's restart is for: the pings stop."""
+
+    class Stuck(FlakyCamera):
+        def __init__(self, inner, release: threading.Event) -> None:
+            super().__init__(inner, {})
+            self.release = release
+
+        def read(self) -> Frame:
+            if self.reads >= 2:
+                self.release.wait()  # the third read hangs (a wedged driver) until the test ends
+                raise DeviceError("sim://stuck: released")
+            return super().read()
+
+    monkeypatch.setattr(agent, "_HUNG_S", 0.0)  # any camera call in progress counts as stuck
+    clock, release, stop = SystemClock(), threading.Event(), threading.Event()
+    cam = Stuck(open_camera(f"{CAMERA}&rate=max", clock=clock), release)
+    cfg = config(host="mem://agent-notify-stuck")
+    timer = threading.Timer(0.8, lambda: (stop.set(), release.set()))
+    timer.start()
+    with open_sender(cfg.host) as sender, notify_socket.notifier() as notifier:
+        stats = agent.run(lambda: pytest.fail("no reopen expected"), sender, perception(models, cfg), cfg,
+                          clock=clock, camera=cam, stop=stop, notifier=notifier)
+    timer.join()
+    assert stats.frames == 2
+    # The two frames' pings (at most one each), none during the 0.8 s hang (it would be ~15).
+    assert notify_socket.messages().count(b"WATCHDOG=1") <= 2
+
+
+def test_responsive_is_alive_and_no_camera_call_older_than_hung_s():
+    with open_camera(f"{CAMERA}&rate=max") as cam:
+        capture = agent._Capture(cam, lambda: cam, FrameSlot(), config(), FakeClock(T0_NS), CAMERA)
+        assert not capture.responsive(0)                    # not started: not alive
+        capture.is_alive = lambda: True
+        assert capture.responsive(0)                        # between calls (a backoff, say)
+        capture.in_call_since_ns = T0_NS
+        assert capture.responsive(T0_NS + round((agent._HUNG_S - 0.1) * 1e9))
+        assert not capture.responsive(T0_NS + round(agent._HUNG_S * 1e9))
