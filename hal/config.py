@@ -143,7 +143,13 @@ def _convert(value: Any, tp: Any, source: str, path: str, base: Path | None) -> 
     if tp is Path:
         if not isinstance(value, str) or not value:
             raise wrong()
-        p = Path(value).expanduser()
+        if "\0" in value:           # it would fail only when the file is opened, far from here
+            raise ConfigError(f"{source}: {path}: {_shown(value)} holds a NUL byte; give a file path")
+        try:
+            p = Path(value).expanduser()
+        except RuntimeError:        # ~user of no user
+            raise ConfigError(f"{source}: {path}: {_shown(value)}: no such user's home directory; "
+                              f"give a full path") from None
         return p if p.is_absolute() or base is None else base / p
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         for member in tp:

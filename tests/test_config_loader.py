@@ -76,6 +76,9 @@ def test_absent_keys_take_the_defaults_and_absolute_paths_stay():
     ('rig = "r"\ninner = 3', "host config h.toml: inner: expected a table, got 3"),
     ('rig = "r"\n[inner]\ngain = -1', "host config h.toml: inner: gain must be > 0, not -1.0"),
     ('rig = "r"\nlimit = "x"', "host config h.toml: limit: expected a number, got 'x'"),
+    ('rig = "~nobody-blobcap/r"', "host config h.toml: rig: '~nobody-blobcap/r': no such user's home directory; "
+                                  "give a full path"),
+    ('rig = "r\\u0000"', "host config h.toml: rig: 'r\\x00' holds a NUL byte; give a file path"),
 ])
 def test_every_mistake_is_one_line_naming_the_file_and_the_dotted_key(text, message):
     with pytest.raises(ConfigError) as info:
