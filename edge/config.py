@@ -23,22 +23,23 @@ Every key is optional in the file; what it leaves out the command line gives (``
 ``--host``, ...), and command-line options override file values (`override`, which is
 ``dataclasses.replace``). `EdgeConfig.require` then says what is still missing. Relative paths in
 a file are relative to the file's directory, so a config and its models can move together;
-relative paths on the command line are relative to the working directory. Unknown keys, wrong
-types and bad values raise `ConfigError` naming the key and the file, on one line.
+relative paths on the command line are relative to the working directory. The file is read by
+`hal.config.from_table` (the fields and their types are the format): unknown keys, wrong types
+and bad values raise `ConfigError` naming the file and the key, on one line.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from edge.blobs import TrackerConfig
 from hal import link, tomlw
-from hal.errors import ConfigError, HalError
+from hal.config import from_table
+from hal.errors import ConfigError
 from hal.url import parse, split
 
 __all__ = ["EdgeConfig", "load_config", "override", "parse_size", "DEFAULT_PROCESSING_SIZE"]
@@ -78,6 +79,23 @@ def _size(name: str, value: Any) -> tuple[int, int]:
     return int(w), int(h)
 
 
+def _file_size(value: Any) -> tuple[int, int]:
+    """A size as a config file gives it: [WIDTH, HEIGHT], or "WIDTHxHEIGHT" as on the command
+    line; the range is `__post_init__`'s check, for both."""
+    if isinstance(value, str):
+        m = _SIZE_TEXT.fullmatch(value.lower().replace("×", "x"))
+        if m is None:
+            raise ValueError(f"{_shown(value)} is not WIDTHxHEIGHT in pixels, e.g. 320x240")
+        return int(m[1]), int(m[2])
+    if (not isinstance(value, list) or len(value) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+        raise ValueError(f"expected [WIDTH, HEIGHT] in pixels, e.g. [320, 240], got {_shown(value)}")
+    return value[0], value[1]
+
+
+_SIZE_FIELD = {"read": _file_size}
+
+
 def _number(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
         raise ConfigError(f"{name} = {value!r} is not a number")
@@ -107,8 +125,8 @@ class EdgeConfig:
     background: Path | None = None
     colours: Path | None = None
     key: Path | None = None
-    processing_size: tuple[int, int] = DEFAULT_PROCESSING_SIZE
-    calibrated_size: tuple[int, int] | None = None
+    processing_size: tuple[int, int] = field(default=DEFAULT_PROCESSING_SIZE, metadata=_SIZE_FIELD)
+    calibrated_size: tuple[int, int] | None = field(default=None, metadata=_SIZE_FIELD)
     stats_interval_s: float = 5.0
     reopen_initial_s: float = 0.5
     reopen_max_s: float = 5.0
@@ -165,52 +183,11 @@ _REQUIRED = {"camera": "--camera URL", "camera_id": "--camera-id N", "host": "--
 _KEYS = tuple(f.name for f in dataclasses.fields(EdgeConfig))
 
 
-def _tracker(table: Any, source: str) -> TrackerConfig:
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"edge config {source}: tracker must be a table ([tracker]), not {table!r}")
-    known = [f.name for f in dataclasses.fields(TrackerConfig)]
-    for key in table:
-        if key not in known:
-            raise ConfigError(f"edge config {source}: unknown key {key!r} in [tracker]; known: {', '.join(known)}")
-    try:
-        return TrackerConfig(**table)
-    except HalError as exc:
-        raise ConfigError(f"edge config {source}: [tracker]: {exc}") from exc
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"edge config {source}: [tracker]: {exc}") from exc
-
-
-def _file_path(key: str, text: str, source: str) -> Path:
-    """A model file's path as the config wrote it, ``~`` expanded. Path.expanduser raises
-    RuntimeError for an unknown ``~user``, and a NUL byte fails only later, when the agent opens
-    the file: both are the config's fault, so both are said here, naming the key."""
-    if "\0" in text:
-        raise ConfigError(f"edge config {source}: {key} = {text!r} holds a NUL byte; give a file path")
-    try:
-        return Path(text).expanduser()
-    except RuntimeError:
-        raise ConfigError(f"edge config {source}: {key} = {text!r}: no such user's home directory; "
-                          f"give a full path") from None
-
-
 def load_config(path: str | Path) -> EdgeConfig:
     """Read an edge config TOML (see the module docstring). Raises ConfigError naming the file."""
     p = Path(path)
-    source = str(p)
     data = tomlw.load_file(p, "edge config", "give the path of an edge TOML (example: deploy/edge/edge-cam0.toml)")
-    for key in data:
-        if key not in _KEYS:
-            raise ConfigError(f"edge config {source}: unknown key {key!r}; known: {', '.join(_KEYS)}")
-    values = dict(data)
-    if "tracker" in values:
-        values["tracker"] = _tracker(values["tracker"], source)
-    for key in ("background", "colours", "key"):
-        if isinstance(values.get(key), str) and values[key]:
-            values[key] = p.parent / _file_path(key, values[key], source)
-    try:
-        return EdgeConfig(**values)
-    except HalError as exc:
-        raise ConfigError(f"edge config {source}: {exc}") from exc
+    return from_table(EdgeConfig, data, f"edge config {p}", base=p.parent)
 
 
 def override(config: EdgeConfig, **options: Any) -> EdgeConfig:

@@ -199,9 +199,7 @@ def test_config_errors_are_one_line(tmp_path, models):
     result = blobcap_edge("run", "--config", str(bad))
     assert result.returncode == 1
     assert result.stderr.strip().splitlines() == [
-        f"blobcap-edge: error: edge config {bad}: unknown key 'stats_intervall_s'; known: camera, camera_id, host, "
-        f"background, colours, key, processing_size, calibrated_size, stats_interval_s, reopen_initial_s, reopen_max_s, "
-        f"tracker"]
+        f"blobcap-edge: error: edge config {bad}: unknown key 'stats_intervall_s' (did you mean 'stats_interval_s'?)"]
     result = blobcap_edge("run", "--camera", CAMERA)
     assert result.returncode == 1 and len(result.stderr.strip().splitlines()) == 1
     assert "missing --camera-id N (camera_id in the config file), --host URL" in result.stderr

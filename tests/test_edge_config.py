@@ -101,22 +101,27 @@ def test_unknown_keys_are_one_line_naming_the_key_and_the_file(tmp_path):
     with pytest.raises(ConfigError) as exc:
         load_config(path)
     text = one_line(exc)
-    assert str(path) in text and "'no_such_knob'" in text and "[tracker]" in text
+    assert text.startswith(f"edge config {path}: tracker: unknown key 'no_such_knob'")
 
 
 @pytest.mark.parametrize("text, words", [
     ("camera_id = -1", ["camera_id", "0..65535"]),
     ("camera_id = true", ["camera_id"]),
     ("processing_size = [0, 240]", ["processing_size", "1..65535"]),
-    ("processing_size = [320]", ["processing_size", "[WIDTH, HEIGHT]"]),
+    ("processing_size = [320]", ["processing_size: expected [WIDTH, HEIGHT]"]),
+    ("processing_size = '320x240x3'", ["processing_size: '320x240x3' is not WIDTHxHEIGHT"]),
     ("calibrated_size = 'big'", ["big", "WIDTHxHEIGHT"]),
     ("stats_interval_s = 0", ["stats_interval_s", "above 0"]),
-    ("stats_interval_s = 'often'", ["stats_interval_s", "not a number"]),
+    ("stats_interval_s = 'often'", ["stats_interval_s: expected a number, got 'often'"]),
+    ("stats_interval_s = nan", ["stats_interval_s", "not a number"]),
     ("reopen_initial_s = 2.0\nreopen_max_s = 1.0", ["reopen_max_s", "below reopen_initial_s"]),
     ("host = 'tcp://10.0.0.1:5005'", ["tcp://", "udp://"]),
     ("camera = 'dev/video0'", ["dev/video0", "scheme://"]),
-    ("background = 3", ["background", "not a file path"]),
-    ("tracker = 3", ["tracker", "table"]),
+    ("background = 3", ["background: expected a path"]),
+    ("background = '~nobody-blobcap/bg.npz'", ["background:", "no such user"]),
+    ("camera_id = 'x'", ["camera_id: expected an integer"]),
+    ("tracker = 3", ["tracker: expected a table"]),
+    ("[tracker]\nn_min = 0", ["tracker", "n_min"]),
     ("camera = [", ["not valid TOML"]),
 ])
 def test_bad_values_are_one_line_naming_the_file(tmp_path, text, words):
