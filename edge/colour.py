@@ -77,6 +77,7 @@ import cv2
 import numpy as np
 
 from hal import tomlw
+from hal.config import from_table
 from hal.errors import ConfigError
 
 KIND = "blobcap-colours"
@@ -503,30 +504,11 @@ def load_colours(path: str | os.PathLike) -> ColourModel:
     tables = data.get("classes")
     if not isinstance(tables, dict) or not tables:
         raise ConfigError(f"{what}: no [classes.NAME] tables")
-    classes = []
-    for name, t in tables.items():
-        key = f"classes.{name}"
-        if not isinstance(t, dict):
-            raise ConfigError(f"{what}: {key} must be a table")
-        unknown = set(t) - {"coeffs", "threshold", "i_min", "i_max"}
-        if unknown:
-            raise ConfigError(f"{what}: {key} has unknown key {sorted(unknown)[0]!r}")
-        for k in ("coeffs", "threshold"):
-            if k not in t:
-                raise ConfigError(f"{what}: {key} has no {k!r}")
-        try:
-            classes.append(ColourClass(name, t["coeffs"], _number(t["threshold"], f"{key}.threshold"),
-                                       _number(t.get("i_min", 0.0), f"{key}.i_min"),
-                                       _number(t.get("i_max", 255.0), f"{key}.i_max")))
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{what}: {key}: {exc}") from None
+    # One table per class, ColourClass's fields (hal.config: unknown, missing and mistyped keys
+    # named at classes.NAME.KEY); the table's name is the class's.
+    classes = [from_table(ColourClass, t, what, path=f"classes.{name}", name=name) for name, t in tables.items()]
     try:
         return ColourModel(tuple(classes))
     except ValueError as exc:
         raise ConfigError(f"{what}: {exc}") from None
 
-
-def _number(v: Any, key: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ValueError(f"{key} must be a number, not {v!r}")
-    return float(v)
