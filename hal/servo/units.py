@@ -3,11 +3,11 @@
 
 Every driver in `hal.servo` speaks raw units (no angles): Dynamixel X pulses, AX-12 units,
 Maestro quarter-microseconds, SSC-32 microseconds. A retargeting layer turns a joint angle q
-(radians, 0 at the servo's centre) into ``round(center + sign · q · units_per_rad)`` and clamps it
-to ``min``..``max`` (robot.md §7.2). The figures:
+(radians, 0 at the servo's centre) into ``round(centre + sign · q · units_per_rad)`` and clamps it
+to ``raw_min``..``raw_max`` (robot.md §7.2). The figures:
 
 ================  =========  ======================  ======  ===========  ===========================
-key               protocol   units_per_rad           center  min..max     source
+model             protocol   units_per_rad           centre  raw_min..max source
 ================  =========  ======================  ======  ===========  ===========================
 x-series          dynamixel2 4096 / 2π  ≈ 651.90     2048    0..4095      e-Manual: 0.088°/pulse;
                                                                           SDK models: 2048 = 0 rad
@@ -20,9 +20,9 @@ rc-us             ssc32      1000 / (π/2) ≈ 636.62   1500    500..2500    ≈
                                                                           accepts 500–2500 µs
 ================  =========  ======================  ======  ===========  ===========================
 
-X-series min..max is Position Control Mode (3); in Extended Position Mode (4) goals may range
+X-series raw_min..raw_max is Position Control Mode (3); in Extended Position Mode (4) goals may range
 ±1 048 575. `PROTOCOL_UNITS` gives each protocol's default entry, `MODEL_UNITS` every entry by
-key, `DYNAMIXEL_MODELS` model numbers (as PING reports them) to names, `MODEL_KEYS` names to keys.
+model key, `DYNAMIXEL_MODELS` model numbers (as PING reports them) to names, `MODEL_KEYS` names to keys.
 """
 
 from __future__ import annotations
@@ -30,36 +30,64 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from hal.errors import ConfigError
+
 __all__ = ["ServoUnits", "MODEL_UNITS", "PROTOCOL_UNITS", "DYNAMIXEL_MODELS", "MODEL_KEYS", "UNITS_PER_RAD",
            "CENTER", "units_for"]
 
 
 @dataclass(frozen=True)
 class ServoUnits:
-    """How one kind of servo counts: raw units per radian, the raw value at 0 rad, the raw range."""
+    """How one kind of servo counts: ``centre`` raw units at q = 0, ``units_per_rad`` (> 0), the
+    raw range ``raw_min``..``raw_max``; validated, ConfigError naming the field.
 
-    key: str
-    protocol: str
-    unit: str            # what one raw unit is: "pulse", "unit", "quarter-µs", "µs"
+    model: the servo model or family (a profile's "XM430-W350-R", or a `MODEL_UNITS` key such as
+    "x-series"). The field names are a robot profile's ``[units]`` keys (`host.robot.retarget`
+    builds this class from that table), so the hal's table and a profile's are one type.
+    """
+
+    model: str
+    centre: float
     units_per_rad: float
-    center: int
-    min: int
-    max: int
+    raw_min: int
+    raw_max: int
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, str) or not self.model.strip():
+            raise ConfigError(f"model: must be a non-empty string, not {self.model!r}")
+        for key in ("centre", "units_per_rad"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"{key}: must be a finite number, not {v!r}")
+        if not self.units_per_rad > 0:
+            raise ConfigError(f"units_per_rad: must be > 0, not {self.units_per_rad!r}")
+        for key in ("raw_min", "raw_max"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"{key}: must be an integer, not {v!r}")
+            if not -(2 ** 31) <= v <= 2 ** 31 - 1:  # what a Dynamixel 4-byte register holds
+                raise ConfigError(f"{key}: must be {-(2 ** 31)}..{2 ** 31 - 1}, not {v}")
+        if not self.raw_max > self.raw_min:
+            raise ConfigError(f"raw_max: must be > raw_min ({self.raw_max} <= {self.raw_min})")
+        if not self.raw_min <= self.centre <= self.raw_max:
+            raise ConfigError(f"centre: must lie in raw_min..raw_max ({self.raw_min}..{self.raw_max}), "
+                              f"not {self.centre}")
 
 
-_X = ServoUnits("x-series", "dynamixel2", "pulse", 4096 / (2 * math.pi), 2048, 0, 4095)
-_XL320 = ServoUnits("xl-320", "dynamixel2", "unit", 1023 / math.radians(300), 512, 0, 1023)
-_AX = ServoUnits("ax-12a", "dynamixel1", "unit", 1023 / math.radians(300), 512, 0, 1023)
-_MAESTRO = ServoUnits("rc-quarter-us", "maestro", "quarter-µs", 4000 / (math.pi / 2), 6000, 3968, 8000)
-_SSC32 = ServoUnits("rc-us", "ssc32", "µs", 1000 / (math.pi / 2), 1500, 500, 2500)
+# model, centre, units_per_rad, raw_min, raw_max (the table above)
+_X = ServoUnits("x-series", 2048, 4096 / (2 * math.pi), 0, 4095)
+_XL320 = ServoUnits("xl-320", 512, 1023 / math.radians(300), 0, 1023)
+_AX = ServoUnits("ax-12a", 512, 1023 / math.radians(300), 0, 1023)
+_MAESTRO = ServoUnits("rc-quarter-us", 6000, 4000 / (math.pi / 2), 3968, 8000)
+_SSC32 = ServoUnits("rc-us", 1500, 1000 / (math.pi / 2), 500, 2500)
 
-MODEL_UNITS: dict[str, ServoUnits] = {u.key: u for u in (_X, _XL320, _AX, _MAESTRO, _SSC32)}
+MODEL_UNITS: dict[str, ServoUnits] = {u.model: u for u in (_X, _XL320, _AX, _MAESTRO, _SSC32)}
 
 PROTOCOL_UNITS: dict[str, ServoUnits] = {"dynamixel2": _X, "dynamixel1": _AX, "maestro": _MAESTRO, "ssc32": _SSC32}
 
 # The same figures flat, by protocol, for code that only needs the default servo.
 UNITS_PER_RAD: dict[str, float] = {p: u.units_per_rad for p, u in PROTOCOL_UNITS.items()}
-CENTER: dict[str, int] = {p: u.center for p, u in PROTOCOL_UNITS.items()}
+CENTER: dict[str, int] = {p: int(u.centre) for p, u in PROTOCOL_UNITS.items()}
 
 # Model numbers at control-table address 0 (PING reports them in Protocol 2.0).
 DYNAMIXEL_MODELS: dict[int, str] = {

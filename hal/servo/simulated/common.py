@@ -96,7 +96,7 @@ class SimBusConfig:
         v = self.initial
         if isinstance(v, Mapping):
             v = v.get(servo_id)
-        return int(PROTOCOL_UNITS[self.protocol].center if v is None else v)
+        return int(PROTOCOL_UNITS[self.protocol].centre if v is None else v)
 
     def model_number(self) -> int | None:
         name = (self.model or DEFAULT_MODEL.get(self.protocol, "")).upper()
