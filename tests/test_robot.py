@@ -75,7 +75,7 @@ def test_shipped_profiles_load():
 
 @pytest.mark.parametrize("edit, key, why", [
     (lambda d: d["servos"][3].update(max_deg=-200), "servos[3].max_deg", "must be > min_deg"),
-    (lambda d: d["servos"][0].update(speed=3), "servos[0].speed", "unknown key"),
+    (lambda d: d["servos"][0].update(speed=3), "servos[0]", "unknown key 'speed'"),
     (lambda d: d["servos"][2].pop("max_speed_dps"), "servos[2].max_speed_dps", "missing"),
     (lambda d: d["servos"][1].update(source="left_arm.wiggle"), "servos[1].source", "unknown angle"),
     (lambda d: d["servos"][5].update(id=1), "servos[5].id", "already servos[0]"),
@@ -83,11 +83,13 @@ def test_shipped_profiles_load():
     (lambda d: d["servos"][4].update(scale=1.5), "servos[4].scale", "(0, 1]"),
     (lambda d: d["servos"][6].update(safe_deg=80), "servos[6].safe_deg", "must lie in"),
     (lambda d: d["servos"][0].update(min_deg=-190, max_deg=100), "servos[0].min_deg", "outside the servo's"),
-    (lambda d: d["servos"][0].update(max_speed_dps="fast"), "servos[0].max_speed_dps", "finite number"),
+    (lambda d: d["servos"][0].update(max_speed_dps="fast"), "servos[0].max_speed_dps", "expected a number, got 'fast'"),
+    (lambda d: d["servos"][0].update(max_speed_dps=float("nan")), "servos[0].max_speed_dps", "finite number"),
     (lambda d: d["safety"].update(safe_pose_after_ms=100), "safety.safe_pose_after_ms", "must be > hold_after_ms"),
     (lambda d: d["units"].update(units_per_rad=0), "units.units_per_rad", "must be > 0"),
     (lambda d: d.update(protocol="canbus"), "protocol", "must be one of"),
-    (lambda d: d.update(colour="red"), "colour", "unknown key"),
+    (lambda d: d.update(colour="red"), "", "unknown key 'colour'"),
+    (lambda d: d.update(source="x"), "", "unknown key 'source'"),
     (lambda d: d.update(mirror=True) or d["servos"][0].update(source="right_arm.lift"), "servos[0].source",
      "mirror = true needs derived"),
     (lambda d: d["filter"].update(min_cutoff=0), "filter.min_cutoff", "> 0"),
@@ -98,7 +100,8 @@ def test_an_invalid_profile_is_one_line_naming_the_key(edit, key, why):
     with pytest.raises(ConfigError) as info:
         profile_from_mapping(data, "deploy/robots/x.toml")
     text = str(info.value)
-    assert text.startswith(f"robot profile deploy/robots/x.toml: {key}: "), text
+    assert text.startswith(f"robot profile deploy/robots/x.toml: {key}: " if key else
+                           "robot profile deploy/robots/x.toml: "), text
     assert why in text and "\n" not in text
 
 

@@ -129,13 +129,14 @@ import math
 import importlib.resources
 import tomllib
 from collections.abc import Mapping
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hal.config import from_table
 from hal.errors import ConfigError
 from hal.servo.units import ServoUnits  # the profile's [units] table: one type with the hal's
 from host.body import ANGLE_NAMES, LIMB_SIDE, Pose
@@ -503,47 +504,21 @@ class RobotProfile:
         return (np.asarray(units, dtype=np.float64) - self.centre_units) / self.units_per_rad
 
 
-def _build(cls, table: Any, where: str, **extra: Any):
-    """`cls` from a TOML table: unknown keys and missing ones named, errors prefixed with `where`."""
-    prefix = f"{where}." if where else ""
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"{where or 'profile'}: must be a table, not {table!r}")
-    known = {f.name for f in fields(cls)} - set(extra) - ({"source"} if cls is RobotProfile else set())
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown key; known: {', '.join(sorted(known))}")
-    required = {f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING}
-    missing = sorted(required - set(extra) - set(table))
-    if missing:
-        raise ConfigError(f"{prefix}{missing[0]}: missing")
-    try:
-        return cls(**table, **extra)
-    except ConfigError as exc:
-        raise ConfigError(f"{prefix}{exc}") from None
-
-
 def profile_from_mapping(data: Mapping[str, Any], source: str = "<profile>") -> RobotProfile:
-    """A `RobotProfile` from parsed TOML (module docstring). ConfigError naming `source` and the key."""
-    try:
-        data = dict(data)
-        servos_table = data.pop("servos", None)
-        if not isinstance(servos_table, list) or not servos_table:
-            raise ConfigError("servos: missing; give one [[servos]] table per servo")
-        servos = []
-        for i, t in enumerate(servos_table):
-            t = dict(t) if isinstance(t, Mapping) else t
-            if isinstance(t, dict) and "channel" in t:
-                if "id" in t:
-                    raise ConfigError(f"servos[{i}].channel: give id or channel, not both")
-                t["id"] = t.pop("channel")
-            servos.append(_build(ServoSpec, t, f"servos[{i}]"))
-        units = _build(ServoUnits, data.pop("units", None), "units")
-        safety = _build(SafetyConfig, data.pop("safety", {}), "safety")
-        filt = _build(FilterSettings, data.pop("filter", {}), "filter")
-        return _build(RobotProfile, data, "", units=units, servos=tuple(servos), safety=safety, filter=filt,
-                      source=source)
-    except ConfigError as exc:
-        raise ConfigError(f"robot profile {source}: {exc}") from None
+    """A `RobotProfile` from parsed TOML (module docstring), read by `hal.config.from_table`: the
+    dataclasses' fields and types are the schema. ConfigError naming `source` and the dotted key."""
+    where = f"robot profile {source}"
+    servos = data.get("servos") if isinstance(data, Mapping) else None
+    if not isinstance(servos, list) or not servos:
+        raise ConfigError(f"{where}: servos: missing; give one [[servos]] table per servo")
+    tables = []
+    for i, t in enumerate(servos):
+        if isinstance(t, Mapping) and "channel" in t:     # Maestro and SSC-32 number channels
+            if "id" in t:
+                raise ConfigError(f"{where}: servos[{i}].channel: give id or channel, not both")
+            t = {("id" if k == "channel" else k): v for k, v in t.items()}
+        tables.append(t)
+    return from_table(RobotProfile, {**data, "servos": tables}, where, source=source)
 
 
 DEFAULT_PROFILE = "op3-xm430"
