@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from hal import tomlw
+from hal.config import from_table
 from hal.errors import ConfigError
 
 __all__ = ["DEGREE", "SwivelModel", "monomials", "shipped", "load", "fit", "main"]
@@ -83,6 +84,11 @@ class SwivelModel:
     arms: np.ndarray
     legs: np.ndarray
     trained_on: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        shape = (len(_EXPONENTS), 2)
+        if any(np.shape(c) != shape or not np.isfinite(c).all() for c in (self.arms, self.legs)):
+            raise ValueError(f"coefficients must be {shape[0]}×2 finite numbers per limb type")
 
     def predict(self, directions: np.ndarray, reach: np.ndarray) -> np.ndarray:
         """4 swivels φ (radians, LIMB_NAMES order) from 4×3 unit torso-frame directions and 4 reaches.
@@ -128,13 +134,8 @@ def _from_dict(data: dict, source: str) -> SwivelModel:
         raise ConfigError(f"swivel model {source}: format {data.get('model_format')!r} degree {data.get('degree')!r}, "
                           f"this blobcap reads format {MODEL_FORMAT} degree {DEGREE}; rebuild it: python -m "
                           f"host.swivel_model --out {source}")
-    try:
-        arms, legs = (np.array(data[k], dtype=np.float64) for k in ("arms", "legs"))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ConfigError(f"swivel model {source}: bad or missing coefficients ({exc})") from None
-    if arms.shape != (len(_EXPONENTS), 2) or legs.shape != arms.shape or not (np.isfinite(arms).all() and np.isfinite(legs).all()):
-        raise ConfigError(f"swivel model {source}: coefficients must be {len(_EXPONENTS)}×2 finite numbers per limb type")
-    return SwivelModel(arms, legs, tuple(str(c) for c in data.get("trained_on", ())))
+    table = {k: v for k, v in data.items() if k not in ("model_format", "degree")}
+    return from_table(SwivelModel, table, f"swivel model {source}")
 
 
 def load(path: str | Path) -> SwivelModel:
