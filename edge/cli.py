@@ -4,6 +4,7 @@
     blobcap-edge background capture --camera URL --frames 30 --out cam0-background.npz
     blobcap-edge colours learn --take TAKE --out colours.toml       (or --image IMG --region ...)
     blobcap-edge run --config edge-cam0.toml                        (or --camera ... --host ...)
+    blobcap-edge config from-rig RIG.toml --host udp://HOST:5005 --out DIR   (one edge config per camera)
     blobcap-edge record | bench | devices list
 
 Each command is an adapter: parse options, load files, open devices through `hal`, call one
@@ -164,6 +165,7 @@ def run(
     from hal.camera import open_camera
     from hal.clock import SystemClock
     from hal.link import open_sender
+    from hal.sdnotify import Notifier
 
     # Sizes stay "WxH" text here: EdgeConfig parses them (and names them when they are bad).
     config = override(load_config(config_file) if config_file else EdgeConfig(), camera=camera, camera_id=camera_id,
@@ -192,9 +194,11 @@ def run(
             # would start off by the clock offset. A host that does not answer costs this wait
             # (and the client's warning), and capture times stay this PC's.
             sync.wait_synced(timeout_s=3.0)
+        # Under a Type=notify unit: readiness, status and watchdog (a no-op without $NOTIFY_SOCKET).
+        notifier = closing.enter_context(Notifier())
         with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
             agent.run(lambda: open_camera(config.camera, clock=clock, timeline=sync), sender, perception, config,
-                      clock=clock, camera=cam, frames=frames, stop=stop, sync=sync)
+                      clock=clock, camera=cam, frames=frames, stop=stop, sync=sync, notifier=notifier)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
 
@@ -354,6 +358,75 @@ def _region_samples(images: list[Path], regions: list) -> Iterator[tuple[str, np
                 raise ConfigError(f"--region {cls}={x},{y},{w},{h}: outside image {path}, which is "
                                   f"{picture.shape[1]}×{picture.shape[0]} px")
             yield cls, region_pixels(picture, x, y, w, h)
+
+
+# -- config -----------------------------------------------------------------------------------
+
+config_app = typer.Typer(help="Edge config files: made from a rig calibration.", no_args_is_help=True,
+                         add_completion=False, rich_markup_mode=None)
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("from-rig")
+def config_from_rig(
+    rig: Annotated[Path, typer.Argument(metavar="RIG", help="The rig calibration TOML (e.g. deploy/rigs/paper-5cam.toml).")],
+    host: Annotated[str, typer.Option("--host", metavar="URL", help="Where the edges send: udp://HOST:PORT of the "
+                                                                    "fusion host.")],
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="DIR", help="Folder to write edge-NAME.toml into.")],
+    key: Annotated[Path, typer.Option("--key", metavar="FILE", help="The rig key's path on the edge PCs.")]
+    = Path("/etc/blobcap/rig.key"),
+    camera: Annotated[list[str] | None, typer.Option(
+        "--camera", "-c", metavar="NAME=URL", help="Camera NAME of the rig is at URL (repeatable); the others get "
+                                                   "a placeholder URL to edit.")] = None,
+    state_dir: Annotated[Path, typer.Option("--state-dir", metavar="DIR", help="Where the models go on the edge "
+                                                                               "PCs, a folder per camera.")]
+    = Path("/var/lib/blobcap"),
+    force: Annotated[bool, typer.Option("--force", help="Replace config files already in DIR.")] = False,
+) -> None:
+    """Write one edge config per camera of a rig: edge-NAME.toml, NAME being the camera's name.
+
+    Each file has the camera's id (its index in the rig), its calibrated image size, the host
+    URL, the key path and model paths under the state dir, and loads with `run --config`. Copy
+    edge-NAME.toml to /etc/blobcap/ on that camera's PC and start blobcap-edge@NAME there. A camera
+    not given with --camera gets the placeholder v4l2:///dev/video0, marked in its file: edit it.
+    Existing files are not replaced without --force (nothing is written then).
+    """
+    import shlex
+    from pathlib import PurePosixPath
+
+    from edge.deploy import edge_configs, parse_camera_option
+    from hal.calibration import Rig
+    from hal.errors import ConfigError
+
+    urls: dict[str, str] = {}
+    for text in camera or []:
+        name, url = parse_camera_option(text)
+        if name in urls:
+            raise ConfigError(f"--camera {name}=... given twice; give each camera once")
+        urls[name] = url
+    # The command again, for each file's header: how to make them anew after a recalibration.
+    made_by = shlex.join(["blobcap-edge", "config", "from-rig", str(rig), "--host", host, "--out", str(out),
+                          "--key", str(key), *[f"--camera={c}" for c in camera or []]])
+    files = edge_configs(Rig.load(rig), host=host, key=PurePosixPath(key), cameras=urls,
+                         state_dir=PurePosixPath(state_dir), made_by=made_by)
+    existing = [f.file_name for f in files if (out / f.file_name).exists()]
+    if existing and not force:
+        raise ConfigError(f"--out {out}: {', '.join(existing)} already there; give --force to replace "
+                          f"{'it' if len(existing) == 1 else 'them'}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for f in files:
+            # Beside the target, then renamed: a crash leaves the old file or the new one, not half.
+            part = out / f".{f.file_name}.part"
+            part.write_text(f.text, encoding="utf-8")
+            part.replace(out / f.file_name)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write the configs there ({exc.strerror or exc})") from exc
+    for f in files:
+        note = "  (camera URL is a placeholder: edit it)" if f.placeholder else ""
+        typer.echo(f"{out / f.file_name}: camera {f.name}{note}")
+    typer.echo(f"copy each to /etc/blobcap/ on its camera's PC, then: systemctl enable --now blobcap-edge@NAME",
+               err=True)
 
 
 # -- bench ------------------------------------------------------------------------------------
