@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""Shared test fixtures.
+"""Shared test fixtures (the helpers they use, and that tests import, are in helpers.py).
 
 Real data written by others lives in ../shared/data beside the repository (CI puts it there);
 BLOBCAP_SHARED_DATA overrides the location. Tests that need it skip with a reason when it is absent.
@@ -7,26 +7,24 @@ BLOBCAP_SHARED_DATA overrides the location. Tests that need it skip with a reaso
 
 from __future__ import annotations
 
-import os
-import socket
+import signal
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from helpers import REPO, free_udp_port, shared_data_dir, unprivileged_argv  # noqa: F401 (older imports from here)
 
 
-def free_udp_port() -> int:
-    """A loopback UDP port nobody listens on now (for a process the test starts to bind)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def pytest_configure(config) -> None:
+    """Children get Ctrl-C as a terminal gives it, however this run was started.
 
-
-def shared_data_dir() -> Path | None:
-    env = os.environ.get("BLOBCAP_SHARED_DATA")
-    path = Path(env) if env else REPO.parent / "shared" / "data"
-    return path if path.is_dir() else None
+    A test suite started in the background without job control (`pytest &` in a script, some CI
+    runners) inherits SIGINT ignored, every child it starts inherits that too, and a Python child
+    then never turns SIGINT into KeyboardInterrupt: a test that sends SIGINT to a CLI to check its
+    Ctrl-C path saw it run to the end instead. A handled SIGINT here is reset to the default in
+    every child at exec."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
@@ -36,24 +34,3 @@ def shared_data() -> Path:
     if path is None:
         pytest.skip("real data folder ../shared/data is absent (set BLOBCAP_SHARED_DATA to point at it)")
     return path
-
-
-UNPRIVILEGED = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--inh-caps=-all"]
-
-
-def unprivileged_argv() -> list[str]:
-    """The prefix that runs a command as nobody without capabilities, or skip the test: no
-    setpriv, or this checkout (and its interpreter) cannot be read by nobody (a CI clone in a
-    private temporary folder)."""
-    import shutil
-    import subprocess
-    import sys
-
-    if shutil.which("setpriv") is None:
-        pytest.skip("no setpriv (util-linux) to drop to an unprivileged user")
-    probe = subprocess.run([*UNPRIVILEGED, sys.executable, "-c", "import hal"], capture_output=True, text=True,
-                           cwd="/", env={"PATH": os.environ.get("PATH", ""), "PYTHONPATH": str(REPO)})
-    if probe.returncode != 0:
-        pytest.skip(f"an unprivileged user cannot run this checkout's Python here ({REPO} is not readable to it: "
-                    f"{probe.stderr.strip().splitlines()[-1][:120] if probe.stderr.strip() else probe.returncode})")
-    return list(UNPRIVILEGED)

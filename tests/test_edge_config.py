@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO
+from helpers import REPO
 from edge.blobs import TrackerConfig
 from edge.config import EdgeConfig, load_config, override, parse_size
 from hal.camera import parse_camera_url

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from conftest import REPO, unprivileged_argv
+from helpers import REPO, unprivileged_argv
 from hal.errors import HalError
 from hal.netns import check_available
 

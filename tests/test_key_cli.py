@@ -8,7 +8,7 @@ import stat
 import subprocess
 import sys
 
-from conftest import REPO, free_udp_port
+from helpers import REPO, free_udp_port
 from hal import auth
 from hal.calibration import arc_rig
 

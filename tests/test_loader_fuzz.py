@@ -29,7 +29,7 @@ import pytest
 from hypothesis import HealthCheck, currently_in_test_context, event, given, settings
 from hypothesis import strategies as st
 
-from conftest import REPO
+from helpers import REPO
 from edge.background import BackgroundModel, load_background, save_background
 from edge.colour import ColourClass, ColourModel, load_colours, save_colours
 from edge.config import EdgeConfig, load_config

@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from conftest import REPO, unprivileged_argv
+from helpers import REPO, unprivileged_argv
 
 from hal import netns
 from hal.errors import BackendUnavailable, ConfigError, DeviceError, HalError

@@ -9,7 +9,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from conftest import REPO
+from helpers import REPO
 from hal.clock import FakeClock
 from hal.errors import ConfigError
 from host.body import BodyDims, Pose, forward_kinematics

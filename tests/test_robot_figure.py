@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import REPO
+from helpers import REPO
 from host.body import J_MIDS, J_ROOTS, J_WRISTS, LIMB_NAMES, BodyDims, Pose, forward_kinematics, torso_rotation
 from host.robot.retarget import DERIVED_NAMES, SOURCE_NAMES, Retargeter, body_angles, load_profile
 from host.robot.figure import limb_points, servo_sources, stick_figure

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO
+from helpers import REPO
 from hal.clock import FakeClock
 from hal.errors import DeviceError, DeviceNotFound
 from host.robot.retarget import SafetyState, load_profile

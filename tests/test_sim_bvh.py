@@ -8,12 +8,11 @@ BLOBCAP_SHARED_DATA overrides where. Tests that need them skip, saying why, when
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers import need_shared
 from hal.camera import open_camera
 from hal.errors import ConfigError
 from hal.sim.bvh import forward_kinematics, load_bvh, parse_bvh
@@ -25,20 +24,6 @@ from hal.sim.truth import JOINT_NAMES
 J = {n: i for i, n in enumerate(JOINT_NAMES)}
 
 
-def _shared_data() -> Path:
-    env = os.environ.get("BLOBCAP_SHARED_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-DATA = _shared_data()
-CMU = DATA / "cmu-bvh"
-KARATE = DATA / "cmu-karate-bvh"
-
-
-def _need(path: Path) -> Path:
-    if not path.is_file():
-        pytest.skip(f"{path} is absent (the shared data set is not beside the repository; set BLOBCAP_SHARED_DATA)")
-    return path
 
 
 TINY = """HIERARCHY
@@ -127,12 +112,12 @@ def test_unknown_joint_names_are_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def jacks():
-    return ClipMotion.load(_need(CMU / "14_14.bvh"))
+    return ClipMotion.load(need_shared("cmu-bvh/14_14.bvh"))
 
 
 @pytest.fixture(scope="module")
 def punch():
-    return ClipMotion.load(_need(KARATE / "oiduki001.bvh"))
+    return ClipMotion.load(need_shared("cmu-karate-bvh/oiduki001.bvh"))
 
 
 def _arm_lengths(motion, f=0):
@@ -164,7 +149,7 @@ def test_cmu_clip_faces_plus_y_and_stands_on_the_floor(jacks):
 
 
 def test_cmu_walk_is_played_in_place():
-    walk = ClipMotion.load(_need(CMU / "131_01.bvh"))
+    walk = ClipMotion.load(need_shared("cmu-bvh/131_01.bvh"))
     assert walk.in_place
     pelvis = walk.joints[:, [J["left_hip"], J["right_hip"]]].mean(axis=1)
     assert np.abs(pelvis[:, :2]).max() < 0.5
@@ -188,7 +173,7 @@ def test_karate_clip_is_z_up_inches_and_reaches_full_extension(punch):
 
 
 def test_kick_clip_without_in_place_keeps_its_travel():
-    path = _need(KARATE / "frontkick001.bvh")
+    path = need_shared("cmu-karate-bvh/frontkick001.bvh")
     kick = ClipMotion.load(path, in_place=False)
     pelvis = kick.joints[:, [J["left_hip"], J["right_hip"]]].mean(axis=1)
     travel = np.ptp(pelvis[:, :2], axis=0).max()
@@ -200,7 +185,7 @@ def test_kick_clip_without_in_place_keeps_its_travel():
 
 
 def test_overrides_take_effect(tmp_path):
-    path = _need(CMU / "14_14.bvh")
+    path = need_shared("cmu-bvh/14_14.bvh")
     clip = load_bvh(path)
     tall = from_clip(clip, height_m=1.9)
     assert tall.body.height_m == 1.9
@@ -212,7 +197,7 @@ def test_overrides_take_effect(tmp_path):
 
 
 def test_a_clip_through_the_camera_url():
-    path = _need(KARATE / "mawashigeri.bvh")
+    path = need_shared("cmu-karate-bvh/mawashigeri.bvh")
     cam = open_camera(f"sim://?motion={path}&camera=1&rate=max&noise=0")
     f = cam.read()
     tr = f.meta["truth"]
@@ -225,7 +210,7 @@ def test_a_clip_through_the_camera_url():
                                   "cmu-karate-bvh/mawashigeri.bvh", "cmu-karate-bvh/oiduki001.bvh"])
 def test_clips_stay_in_view_of_the_default_rig(name):
     from hal.calibration import arc_rig
-    clip = ClipMotion.load(_need(DATA / name))
+    clip = ClipMotion.load(need_shared(name))
     rig = arc_rig(4)
     for f in range(0, clip.frames, 40):
         s = clip.solids(f * clip.frame_time_s)
