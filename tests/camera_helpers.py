@@ -1,13 +1,8 @@
 # SPDX-License-Identifier: MIT
-"""Sources for the camera, take and record tests: image folders, takes, a sim-like camera.
-
-None of these needs hal/camera/simulated.py, which is written separately; `SIM_AVAILABLE` says whether
-it is there, so sim-based tests can skip until it lands.
-"""
+"""Sources for the camera, take and record tests: image folders, takes, a sim-like camera."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import cv2
@@ -18,8 +13,6 @@ from hal.camera import CameraBase, Frame
 from hal.clock import FakeClock
 from hal.sim.truth import BLOB_NAMES, JOINT_NAMES, Truth
 
-SIM_AVAILABLE = importlib.util.find_spec("hal.camera.simulated") is not None
-SIM_SKIP_REASON = "hal/camera/simulated.py (the sim:// backend) is not written yet"
 
 
 def write_png_folder(path: Path, n: int = 5, size: tuple[int, int] = (64, 48), seed: int = 0) -> list[np.ndarray]:

@@ -13,7 +13,7 @@ import os
 import numpy as np
 import pytest
 
-from camera_helpers import SIM_AVAILABLE, SIM_SKIP_REASON, write_png_folder
+from camera_helpers import write_png_folder
 from hal import take as takes
 from hal.camera import BACKENDS, Camera, open_camera, parse_camera_url
 from hal.camera import _backend as backend_class
@@ -27,8 +27,6 @@ def sample_url(request, tmp_path):
     """An openable URL of the scheme under test, or a skip saying what is missing."""
     scheme = request.param
     if scheme == "sim":
-        if not SIM_AVAILABLE:
-            pytest.skip(SIM_SKIP_REASON)
         return "sim://?rate=max"
     if scheme == "replay":
         write_png_folder(tmp_path / "imgs", n=N_FRAMES)
@@ -79,8 +77,6 @@ def test_usb_is_reserved(sample_url):
 
 @pytest.mark.parametrize("scheme", list(BACKENDS))
 def test_discovered_urls_are_valid_camera_urls(scheme):
-    if scheme == "sim" and not SIM_AVAILABLE:
-        pytest.skip(SIM_SKIP_REASON)
     cls = backend_class(scheme)
     assert cls.SCHEME.name == scheme and cls.SCHEME.summary
     for url, description in cls.discover():
@@ -91,8 +87,6 @@ def test_discovered_urls_are_valid_camera_urls(scheme):
 @pytest.mark.parametrize("scheme", list(BACKENDS))
 def test_discovered_urls_open(scheme, tmp_path, monkeypatch):
     """What `devices list` prints must open, or fail only for lack of hardware (v4l2 here)."""
-    if scheme == "sim" and not SIM_AVAILABLE:
-        pytest.skip(SIM_SKIP_REASON)
     if scheme == "replay":  # give discovery a take to find
         write_png_folder(tmp_path / "imgs", n=2)
         with open_camera(f"replay://{tmp_path / 'imgs'}?rate=max") as src:

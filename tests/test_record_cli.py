@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """blobcap-edge record and devices list, driven like a user would drive them.
 
-Until hal/camera/simulated.py lands the source is a replay of PNGs made here; the sim-based cases skip.
+The sources are replays of PNGs made here and the sim:// camera.
 """
 
 from __future__ import annotations
@@ -9,14 +9,14 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from camera_helpers import SIM_AVAILABLE, SIM_SKIP_REASON, write_png_folder
+from camera_helpers import write_png_folder
 from edge.cli import app
+from helpers import free_udp_port, wait_until
 from hal import take as takes
 from hal.camera import open_camera, parse_camera_url
 
@@ -106,12 +106,10 @@ def test_ctrl_c_stops_cleanly_with_a_valid_take(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", "from edge.cli import main; main()", "record",
                              "--camera", f"replay://{tmp_path / 'imgs'}?loop=1&fps=50", "--out", str(out)],
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # wait until some frames are on disk
-        csv = out / "timestamps.csv"
-        if csv.exists() and len(csv.read_text().splitlines()) > 5:
-            break
-        time.sleep(0.05)
+    csv = out / "timestamps.csv"   # some frames are on disk: recording (and its Ctrl-C handler) runs
+    wait_until(lambda: proc.poll() is not None or (csv.exists() and len(csv.read_text().splitlines()) > 5),
+               "the recorder to write 5 frames' timestamps")
+    assert proc.poll() is None, proc.communicate()[1]
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130
@@ -132,8 +130,7 @@ def test_devices_list_prints_urls_that_parse(tmp_path, pngs, monkeypatch):
         found_url, _, description = line.partition("  ")
         assert parse_camera_url(found_url) and description.strip()
     assert any(line.startswith("replay://take1 ") for line in lines)
-    if SIM_AVAILABLE:
-        assert any(line.startswith("sim://") for line in lines)
+    assert any(line.startswith("sim://") for line in lines)
     monkeypatch.chdir(tmp_path)  # replay URLs are relative to where devices list ran
     for line in lines:
         found_url = line.split("  ", 1)[0]
@@ -143,7 +140,6 @@ def test_devices_list_prints_urls_that_parse(tmp_path, pngs, monkeypatch):
     assert "no usb:// devices found" in result.stderr  # the forms of what was not found, on stderr
 
 
-@pytest.mark.skipif(not SIM_AVAILABLE, reason=SIM_SKIP_REASON)
 def test_record_a_sim_camera_keeps_rig_and_truth(tmp_path):
     out = tmp_path / "take"
     result = runner.invoke(app, ["record", "--camera", "sim://?camera=0&rate=max", "--frames", "3", "--out", str(out)])
@@ -156,7 +152,6 @@ def test_record_a_sim_camera_keeps_rig_and_truth(tmp_path):
         assert cam.rig is not None and frame.meta["truth"].camera == 0
 
 
-@pytest.mark.skipif(not SIM_AVAILABLE, reason=SIM_SKIP_REASON)
 def test_sim_record_replays_bit_exact(tmp_path):
     with open_camera("sim://?camera=0&rate=max") as sim:
         sent = [sim.read() for _ in range(3)]
@@ -186,7 +181,6 @@ def test_record_synced_to_a_host_stamps_every_frame_on_the_hosts_clock(tmp_path)
 
 
 def test_record_synced_to_no_host_is_one_line_saying_what_to_start(tmp_path):
-    from conftest import free_udp_port
 
     result = runner.invoke(app, ["record", "-c", "sim://?camera=0&rate=max", "-n", "2", "-o", str(tmp_path / "t"),
                                  "--sync", f"udp://127.0.0.1:{free_udp_port()}"])
