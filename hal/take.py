@@ -61,7 +61,7 @@ import tomllib
 import zipfile
 import zlib
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +71,7 @@ import numpy as np
 import hal
 from hal import tomlw
 from hal.calibration import Rig
+from hal.config import from_table
 from hal.camera._convert import as_bgr
 from hal.clock import clock_id
 from hal.errors import ConfigError, DeviceError, EndOfStream
@@ -117,20 +118,34 @@ def is_take(path: str | Path) -> bool:
     return (Path(path) / MANIFEST).is_file()
 
 
+def _integer_from(lo: int) -> Callable[[Any], int]:
+    def read(value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+            raise ValueError(f"{_shown(value)} is not an integer >= {lo}")
+        return value
+    return read
+
+
+def _frame_rate(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{_shown(value)} is not a frame rate above 0")
+    return float(value)
+
+
 @dataclass(frozen=True)
 class TakeInfo:
     """A take's manifest. size: (width, height) px; fps: nominal frame rate; frames: count."""
 
     camera: str
     size: tuple[int, int]
-    fps: float
-    frames: int
+    fps: float = field(metadata={"read": _frame_rate})
+    frames: int = field(metadata={"read": _integer_from(0)})
     format: str
     closed: bool
     ended: str = ""
     created: str = ""
     blobcap: str = hal.__version__
-    camera_index: int | None = None
+    camera_index: int | None = field(default=None, metadata={"read": _integer_from(0)})
     truth: bool = False
     labels: bool = False
     timeline: str = ""
@@ -160,44 +175,26 @@ class TakeInfo:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str) -> "TakeInfo":
-        """The manifest's values, each checked for its type and range: int() and bool() would
-        take ``width = inf`` (OverflowError), ``width = -1`` or ``closed = "false"`` (true)."""
+        """The manifest's values, read by `hal.config.from_table` (TakeInfo's fields, with
+        ``width`` and ``height`` for `size`), each checked for its type and range: int() and
+        bool() would take ``width = inf`` (OverflowError), ``width = -1`` or ``closed = "false"``."""
         version = data.get("take_format")
         if version != TAKE_FORMAT:
             raise ConfigError(f"take {source}: take_format {_shown(version)} is not {TAKE_FORMAT}; "
                               f"record it again with this blobcap ({hal.__version__})")
-        for key in ("camera", "width", "height", "fps", "frames", "format", "closed"):
-            if key not in data:
-                raise ConfigError(f"take {source}: {MANIFEST} has no {key!r} key")
+        where = f"take {source}: {MANIFEST}"
+        frame = from_table(_Frame, {k: data[k] for k in ("width", "height") if k in data}, where)
+        table = {k: v for k, v in data.items() if k not in ("take_format", "width", "height")}
+        given = {} if "blobcap" in table else {"blobcap": ""}       # a take that does not say
+        return from_table(cls, table, where, size=(frame.width, frame.height), **given)
 
-        def bad(key: str, want: str) -> ConfigError:
-            return ConfigError(f"take {source}: {MANIFEST} {key} = {_shown(data[key])} is not {want}; "
-                               f"fix {MANIFEST} or record the take again")
 
-        def integer(key: str, lo: int) -> int:
-            v = data[key]
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise bad(key, f"an integer >= {lo}")
-            return v
+@dataclass(frozen=True)
+class _Frame:
+    """The manifest's image size, TakeInfo.size."""
 
-        def flag(key: str) -> bool:
-            if not isinstance(data.get(key, False), bool):
-                raise bad(key, "true or false")
-            return data.get(key, False)
-
-        fps = data["fps"]
-        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0):
-            raise bad("fps", "a frame rate above 0")
-        if not isinstance(data["format"], str) or data["format"] not in FORMATS:
-            raise bad("format", " or ".join(repr(f) for f in FORMATS))
-        if not isinstance(data["camera"], str):
-            raise bad("camera", "a camera URL")
-        index = data.get("camera_index")
-        return cls(camera=data["camera"], size=(integer("width", 1), integer("height", 1)), fps=float(fps),
-                   frames=integer("frames", 0), format=data["format"], closed=flag("closed"),
-                   ended=str(data.get("ended", "")), created=str(data.get("created", "")),
-                   blobcap=str(data.get("blobcap", "")), camera_index=None if index is None else integer("camera_index", 0),
-                   truth=flag("truth"), labels=flag("labels"), timeline=str(data.get("timeline", "")))
+    width: int = field(metadata={"read": _integer_from(1)})
+    height: int = field(metadata={"read": _integer_from(1)})
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

@@ -519,16 +519,17 @@ def test_take_truth_structure(take, data):
         (path / "truth.npz").write_bytes(files["truth.npz"])
 
 
-@pytest.mark.parametrize("line, says", [("width = inf", "width = inf is not an integer >= 1"),
-                                        ("closed = \"false\"", "closed = 'false' is not true or false"),
-                                        ("fps = -30.0", "fps = -30.0 is not a frame rate above 0")])
+@pytest.mark.parametrize("line, says", [("width = inf", "width: inf is not an integer >= 1"),
+                                        ("closed = \"false\"", "closed: expected true or false, got 'false'"),
+                                        ("fps = -30.0", "fps: -30.0 is not a frame rate above 0"),
+                                        ("frames = -1", "frames: -1 is not an integer >= 0")])
 def test_take_manifest_values_are_checked(take, line, says):
     path, files = take
     key = line.split(" =")[0]
     text = "\n".join(line if row.startswith(f"{key} =") else row for row in files["take.toml"].decode().splitlines())
     try:
         (path / "take.toml").write_text(text + "\n", encoding="utf-8")
-        with pytest.raises(ConfigError, match=f"take {path}: take.toml {says}"):
+        with pytest.raises(ConfigError, match=f"take {path}: take.toml: {says}"):
             Take(path)
     finally:
         (path / "take.toml").write_bytes(files["take.toml"])
