@@ -30,7 +30,8 @@ from typing import Annotated
 import typer
 
 from hal.cli import devices, make_app, run_app, stop_on_signals
-from host.robot.cli import DryRunOpt, RobotOpt, RobotProfileOpt, RobotTorqueOffOpt, relay_config, robot_app
+from host.config import FusionMethod, ReplayRate
+from host.robot.cli import DryRunOpt, RobotOpt, RobotProfileOpt, RobotTorqueOffOpt, robot_app
 
 app = make_app("blobcap host: fuse the cameras' blobs into one body, render it, relay it.")
 app.add_typer(devices, name="devices")
@@ -41,21 +42,28 @@ app.add_typer(key_app, name="key")
 
 logger = logging.getLogger("blobcap-host")
 
-FusionOpt = Annotated[str, typer.Option("--fusion", metavar="paper|lsq",
-                                        help="Estimator driving the body: the paper's eq. 5-7, or weighted least "
-                                             "squares with outlier rejection (both are measured side by side).")]
+ConfigOpt = Annotated[Path | None, typer.Option(
+    "--config", metavar="FILE", help="A host config TOML (deploy/host/ has examples): every option below is a key "
+                                     "there; options given here override it.")]
+PrintConfigOpt = Annotated[bool, typer.Option(
+    "--print-config", help="Print the effective configuration (defaults, --config, these options) as TOML and "
+                           "exit without starting anything.")]
+FusionOpt = Annotated[FusionMethod | None, typer.Option(
+    "--fusion", help="Estimator driving the body: the paper's eq. 5-7, or weighted least squares with outlier "
+                     "rejection (both are measured side by side) [default: lsq].")]
 ReportOpt = Annotated[Path | None, typer.Option("--report", metavar="FILE", help="Write the run's figures as JSON.")]
 ConsoleOpt = Annotated[str | None, typer.Option(
-    "--console", metavar="HOST:PORT", help="Serve the live console (view, cameras, latency, blobs) here [default: "
-                                           "127.0.0.1:8080]. Beyond loopback it asks for a token (printed at start "
-                                           "in the URL to open; --console-token sets it).")]
+    "--console", metavar="HOST:PORT", help="Serve the live console (view, cameras, latency, blobs) here, HOST:PORT or "
+                                           "http://HOST:PORT [default: 127.0.0.1:8080]. Beyond loopback it asks for a "
+                                           "token (printed at start in the URL to open; --console-token sets it).")]
 ConsoleTokenOpt = Annotated[str | None, typer.Option(
     "--console-token", envvar="BLOBCAP_CONSOLE_TOKEN", metavar="TOKEN",
     help="The console's access token (8+ of A-Z a-z 0-9 - _ . ~) [default: none on loopback, a fresh one printed at "
          "start elsewhere].")]
-NoConsoleOpt = Annotated[bool, typer.Option("--no-console", help="Serve no console page.")]
-TableOpt = Annotated[bool, typer.Option("--table/--no-table", help="On a terminal, a status table refreshed in "
-                                                                   "place instead of the periodic log line.")]
+NoConsoleOpt = Annotated[bool | None, typer.Option("--no-console", help="Serve no console page.")]
+TableOpt = Annotated[bool | None, typer.Option("--table/--no-table", help="On a terminal, a status table refreshed "
+                                                                          "in place instead of the periodic log line "
+                                                                          "[default: table].")]
 RecordOpt = Annotated[Path | None, typer.Option(
     "--record", metavar="DIR", help="Record every received datagram (with the rig and these settings) into DIR, "
                                     "for `blobcap-host replay DIR`.")]
@@ -71,47 +79,76 @@ FramesOpt = Annotated[int | None, typer.Option(
 KeyOpt = Annotated[Path | None, typer.Option(
     "--key", metavar="FILE", help="The rig key (make one: blobcap-host key new FILE; give every edge a copy): only "
                                   "datagrams signed with it are let in, and the answers are signed.")]
-InsecureOpt = Annotated[bool, typer.Option(
+InsecureOpt = Annotated[bool | None, typer.Option(
     "--insecure", help="Listen beyond loopback without a rig key: anyone on the network can then move the avatar "
                        "and the robot.")]
-AdaptiveDeadlineOpt = Annotated[bool, typer.Option(
+AdaptiveDeadlineOpt = Annotated[bool | None, typer.Option(
     "--adaptive-deadline", help="Wait for a missing view only as long as that camera's recent arrivals varied, not half "
                                 "a frame period: less latency on a lossy network, but views a busy PC delays beyond "
                                 "that are lost (see the README's 'The rig key, floods and faults').")]
-RenderOpt = Annotated[bool, typer.Option("--render/--no-render", help="Draw the live view (the avatar kicking the "
-                                                                      "ball) in a render process, for the console.")]
+RenderOpt = Annotated[bool | None, typer.Option("--render/--no-render", help="Draw the live view (the avatar kicking "
+                                                                             "the ball) in a render process, for the "
+                                                                             "console [default: render].")]
+HeightOpt = Annotated[float | None, typer.Option("--height", metavar="M", min=0.5, max=2.5,
+                                                 help="The subject's height, metres [default: 1.75].")]
+FpsOpt = Annotated[float | None, typer.Option("--fps", min=0.001, help="The cameras' frame rate (the grouping period) "
+                                                                       "[default: 30].")]
 
 
-def _host_config(fusion: str, height_m: float, fps: float, subsets: tuple[tuple[int, ...], ...] = (),
-                 compare: bool = True, adaptive_deadline: bool = False):
+def _configured(config: Path | None, options: dict[str, object], *, print_config: bool = False):
+    """The HostConfig of --config (or the defaults) with the given `options` (dotted keys; None:
+    not given) applied; with `print_config` it is printed and the command ends here."""
     from hal.errors import ConfigError
-    from host.fusion import FusionConfig
-    from host.loop import HostConfig
-    from host.receiver import ReceiverConfig
+    from host import config as host_config
 
-    try:
-        return HostConfig(fusion=FusionConfig(method=fusion), height_m=height_m, subsets=subsets, compare=compare,
-                          receiver=ReceiverConfig(fps=fps, adaptive_deadline=adaptive_deadline))
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    cfg = host_config.load(config) if config is not None else host_config.HostConfig()
+    for dotted, value in options.items():
+        if isinstance(value, Path):
+            value = value.absolute()    # the printed configuration means the same from any folder
+        try:
+            cfg = host_config.override(cfg, {dotted: value})
+        except ConfigError as exc:
+            flag = FLAGS.get(dotted, "--" + dotted.rsplit(".", 1)[-1].replace("_", "-"))
+            raise typer.BadParameter(str(exc).split(": ", 2)[-1], param_hint=f"'{flag}'") from None
+    if print_config:
+        typer.echo(host_config.dumps(cfg), nl=False)
+        raise typer.Exit(0)
+    return cfg
 
 
-def _parse_cameras(text: str | None) -> tuple[tuple[int, ...], ...]:
-    if not text:
-        return ()
-    try:
-        return (tuple(int(c) for c in text.split(",")),)
-    except ValueError:
-        raise typer.BadParameter(f"{text!r} is not a comma-separated list of camera indices, e.g. 1,2") from None
+# The option that sets each config key, where its name is not the key's last part.
+FLAGS = {"pipeline.fusion.method": "--fusion", "pipeline.height_m": "--height", "console.address": "--console",
+         "console.token": "--console-token", "console.serve": "--no-console", "robot.port": "--robot",
+         "robot.profile": "--robot-profile", "robot.torque_off": "--robot-torque-off", "output.report": "--report"}
+
+
+def _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render, robot,
+            robot_profile, dry_run, adaptive_deadline, report) -> dict[str, object]:
+    """The dotted config keys of the options `run` and `demo` share."""
+    return {"pipeline.fusion.method": fusion, "pipeline.height_m": height, "pipeline.receiver.fps": fps,
+            "pipeline.receiver.adaptive_deadline": adaptive_deadline, "console.address": console,
+            "console.token": console_token, "console.serve": None if no_console is None else not no_console,
+            "console.table": table, "console.render": render, "output.record": record, "output.bvh": bvh,
+            "output.csv": csv, "output.video": video, "output.report": report, "robot.port": robot,
+            "robot.profile": None if robot_profile is None else str(robot_profile), "robot.dry_run": dry_run}
+
+
+def _check_robot(cfg) -> None:
+    if cfg.robot.port is None and cfg.robot.dry_run:
+        raise typer.BadParameter("--dry-run needs --robot URL (or --robot sim)", param_hint="'--dry-run'")
 
 
 @app.command()
 def demo(
-    cameras: Annotated[int, typer.Option("--cameras", min=1, max=16, help="Cameras in the simulated arc.")] = 4,
-    motion: Annotated[str, typer.Option("--motion", help="exercise, kick, walk, idle or a .bvh clip.")] = "exercise",
-    seconds: Annotated[float, typer.Option("--seconds", min=0.5, help="Length of the live run.")] = 20.0,
+    config: ConfigOpt = None,
+    cameras: Annotated[int | None, typer.Option("--cameras", min=1, max=16, help="Cameras in the simulated arc "
+                                                                                  "[default: 4].")] = None,
+    motion: Annotated[str | None, typer.Option("--motion", help="exercise, kick, walk, idle, turn or a .bvh clip "
+                                                                "[default: exercise].")] = None,
+    seconds: Annotated[float | None, typer.Option("--seconds", min=0.5, help="Length of the live run [default: "
+                                                                               "20].")] = None,
     report: ReportOpt = None,
-    fusion: FusionOpt = "lsq",
+    fusion: FusionOpt = None,
     compare_cameras: Annotated[str | None, typer.Option(
         "--compare-cameras", metavar="I,J", help="Also fuse with only these cameras (the paper's 5.2: 1,2) and "
                                                  "report both.")] = None,
@@ -120,29 +157,30 @@ def demo(
         "--workdir", metavar="DIR", help="Keep set-up files and edge logs here [default: a temporary folder].")] = None,
     console: ConsoleOpt = None,
     console_token: ConsoleTokenOpt = None,
-    no_console: NoConsoleOpt = False,
-    table: TableOpt = True,
+    no_console: NoConsoleOpt = None,
+    table: TableOpt = None,
     record: RecordOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
     video: VideoOpt = None,
-    render: RenderOpt = True,
+    render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
-    dry_run: DryRunOpt = False,
-    adaptive_deadline: AdaptiveDeadlineOpt = False,
+    dry_run: DryRunOpt = None,
+    adaptive_deadline: AdaptiveDeadlineOpt = None,
     impair: Annotated[str | None, typer.Option(
         "--impair", metavar="SPEC", help="Rehearse a bad network: the edges send through an impairment relay, e.g. "
                                          "loss=0.1,duplicate=0.05,reorder=0.05,delay_ms=2,jitter_ms=1,corrupt=0.01 "
                                          "(hal.impair).")] = None,
-    isolate: Annotated[bool, typer.Option(
+    isolate: Annotated[bool | None, typer.Option(
         "--isolate", help="Rehearse a rig of several PCs: each edge in its own network namespace (a veth pair to "
                           "this host) and time namespace (a CLOCK_MONOTONIC hours away), synced in band. Needs "
-                          "root.")] = False,
-    phases: Annotated[str, typer.Option(
+                          "root.")] = None,
+    phases: Annotated[str | None, typer.Option(
         "--phases", metavar="0|random|F", help="The simulated cameras' capture phase: 0 triggered together, "
                                                "random free-running (a phase per camera), or a fraction of the "
-                                               "frame period.")] = "0",
+                                               "frame period [default: 0].")] = None,
+    print_config: PrintConfigOpt = False,
 ) -> None:
     """Run the whole system simulated: edge processes per camera, UDP, fusion, IK, scored.
 
@@ -154,63 +192,78 @@ def demo(
     --robot sim drives a simulated robot (the profile's, on a pseudo-terminal) from the captured
     motion and adds the robot link's figures to the summary. --isolate puts each edge on its own
     simulated PC (network and time namespaces) and reports the clock offsets the host estimated
-    against the true ones.
+    against the true ones. --config FILE takes the settings from a host config (its [demo] table
+    for these options).
     """
-    from hal.impair import parse_spec
+    from host.demo.run import demo_config, format_report, run_demo, write_report
     from host.space.console import StatusBoard, console_session
-    from host.demo.run import DemoConfig, format_report, run_demo, write_report
-    from host.recording.export import ExportPaths, require_video
-    from host.space.worker import WorkerConfig
 
-    if video is not None:
-        require_video()   # now, not after the set-up steps
-    config = DemoConfig(cameras=cameras, motion=motion, seconds=seconds, rig=rig, workdir=workdir,
-                        host=_host_config(fusion, 1.75, 30.0, _parse_cameras(compare_cameras),
-                                          adaptive_deadline=adaptive_deadline), record=record,
-                        export=ExportPaths(bvh=bvh, csv=csv, video=video), render=WorkerConfig() if render else None,
-                        robot=relay_config(robot, robot_profile, dry_run), isolate=isolate, phases=phases,
-                        impair=parse_spec(impair) if impair is not None else None)
+    options = _shared(fusion, height=None, fps=None, console=console, console_token=console_token,
+                      no_console=no_console, table=table, record=record, bvh=bvh, csv=csv, video=video,
+                      render=render, robot=robot, robot_profile=robot_profile, dry_run=dry_run,
+                      adaptive_deadline=adaptive_deadline, report=report)
+    options.update({"rig": rig, "demo.cameras": cameras, "demo.motion": motion, "demo.seconds": seconds,
+                    "demo.workdir": workdir, "demo.compare_cameras": _parse_cameras(compare_cameras),
+                    "demo.isolate": isolate, "demo.phases": phases, "demo.impair": impair})
+    cfg = _configured(config, options, print_config=print_config)
+    _check_robot(cfg)
+    demo_cfg = demo_config(cfg)    # every setting checked here, before any edge starts
     stop = threading.Event()
     board = StatusBoard()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
-            console_session(board, address=console, serve=not no_console, table=table, token=console_token) as session:
-        result = run_demo(config, stop=stop, progress=session.say, board=board)
+            console_session(board, address=cfg.console.address, serve=cfg.console.serve, table=cfg.console.table,
+                            token=cfg.console.token) as session:
+        result = run_demo(demo_cfg, stop=stop, progress=session.say, board=board)
     typer.echo(format_report(result.report))
-    if report is not None:
-        write_report(result.report, report)
+    if cfg.output.report is not None:
+        write_report(result.report, cfg.output.report)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
 
 
+def _parse_cameras(text: str | None) -> tuple[int, ...] | None:
+    if not text:
+        return None
+    try:
+        return tuple(int(c) for c in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"{text!r} is not a comma-separated list of camera indices, e.g. 1,2",
+                                 param_hint="'--compare-cameras'") from None
+
+
 @app.command()
 def run(
-    rig: Annotated[Path, typer.Option("--rig", metavar="FILE", help="The rig calibration TOML (anipose/Pose2Sim).")],
-    listen: Annotated[str, typer.Option("--listen", metavar="URL", help="Where the edges send: udp://HOST:PORT.")]
-    = "udp://0.0.0.0:5005",
+    config: ConfigOpt = None,
+    rig: Annotated[Path | None, typer.Option("--rig", metavar="FILE", help="The rig calibration TOML "
+                                                                           "(anipose/Pose2Sim).")] = None,
+    listen: Annotated[str | None, typer.Option("--listen", metavar="URL", help="Where the edges send: udp://HOST:PORT "
+                                                                               "[default: udp://0.0.0.0:5005].")]
+    = None,
     frames: FramesOpt = None,
-    until_end: Annotated[bool, typer.Option(
+    until_end: Annotated[bool | None, typer.Option(
         "--until-end", help="Stop once every camera's edge has said its stream ended (replayed takes, "
-                            "blobcap-edge run --frames).")] = False,
+                            "blobcap-edge run --frames).")] = None,
     report: ReportOpt = None,
-    fusion: FusionOpt = "lsq",
-    height: Annotated[float, typer.Option("--height", metavar="M", help="The subject's height, metres.")] = 1.75,
-    fps: Annotated[float, typer.Option("--fps", help="The cameras' frame rate (the grouping period).")] = 30.0,
+    fusion: FusionOpt = None,
+    height: HeightOpt = None,
+    fps: FpsOpt = None,
     console: ConsoleOpt = None,
     console_token: ConsoleTokenOpt = None,
-    no_console: NoConsoleOpt = False,
-    table: TableOpt = True,
+    no_console: NoConsoleOpt = None,
+    table: TableOpt = None,
     record: RecordOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
     video: VideoOpt = None,
-    render: RenderOpt = True,
+    render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
-    dry_run: DryRunOpt = False,
-    robot_torque_off: RobotTorqueOffOpt = False,
+    dry_run: DryRunOpt = None,
+    robot_torque_off: RobotTorqueOffOpt = None,
     key: KeyOpt = None,
-    insecure: InsecureOpt = False,
-    adaptive_deadline: AdaptiveDeadlineOpt = False,
+    insecure: InsecureOpt = None,
+    adaptive_deadline: AdaptiveDeadlineOpt = None,
+    print_config: PrintConfigOpt = False,
 ) -> None:
     """Receive blob packets, group the views of each instant, fuse them, solve the body.
 
@@ -225,55 +278,36 @@ def run(
     --robot-profile FILE relays the pose to a servo robot (host.robot.link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     --key FILE lets in only what the rig's edges signed (their --key); without one the host
-    listens only on loopback, unless --insecure.
+    listens only on loopback, unless --insecure. --config FILE reads all of this from a host
+    config (deploy/host/); the options given override it; --print-config shows the result.
+    Under systemd (Type=notify) it reports readiness once listening and pings the watchdog.
     """
-    from hal.calibration import Rig
-    from host.receiver import listen_key
-    from hal.clock import SystemClock
-    from host.space.console import StatusBoard, console_session
-    from host.recording.export import ExportPaths, exporting
-    from host.feedback import EdgeFeedback
-    from host.loop import Pipeline
-    from host.loop import run as run_loop
-    from host.receiver import Receiver, camera_ids_of
-    from host.recording.record import recording
-    from host.space.worker import WorkerConfig, rendering
-    from host.robot.link import relaying
+    from hal import sdnotify
+    from host.compose import run_host, summary, write_report
+    from host.robot.link import format_relay
 
-    relay_cfg = relay_config(robot, robot_profile, dry_run, robot_torque_off)
-    rig_key = listen_key(listen, key, insecure)
-    rig_model = Rig.load(rig)
-    config = _host_config(fusion, height, fps, compare=False,    # live: only the estimator that drives the body
-                          adaptive_deadline=adaptive_deadline)
-    clock, stop = SystemClock(), threading.Event()
-    latencies: list[int] = []
-    board = StatusBoard(rig_model.names)
-    pipeline = Pipeline(rig_model, config)
-    with Receiver.open(listen, camera_ids_of(rig_model), config.receiver, clock, key=rig_key) as receiver, \
-            stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
-            console_session(board, address=console, serve=not no_console, table=table,
-                            token=console_token) as session, \
-            relaying(relay_cfg, clock=clock, board=board, say=session.say) as relay, \
-            rendering(WorkerConfig() if render and session.server is not None else None, pipeline.dims, rig_model,
-                      board=board) as view, \
-            recording(record, receiver, rig_model, config, clock=clock), \
-            exporting(ExportPaths(bvh=bvh, csv=csv, video=video), config, rig_model) as export_sinks:
-        board.attach(stats=receiver.stats)
-        logger.info("listening on %s for %d cameras (%s); %s", listen, len(rig_model), ", ".join(rig_model.names),
-                    f"rig key {key} (id {rig_key.key_id})" if rig_key else "no rig key: unauthenticated")
-        view_sinks = [view.submit] if view is not None else []
-        feedback = EdgeFeedback(rig_model, receiver.send_to_camera, receiver.sync_epoch)
-        stats = run_loop(receiver, pipeline, clock=clock, frames=frames, until_end=until_end, stop=stop,
-                         sinks=[lambda pose: latencies.append(pose.latency_ns), board.on_pose, feedback, *view_sinks,
-                                *export_sinks, *([relay.submit] if relay is not None else [])])
-        rstats = receiver.stats()
-    _summarize(stats, latencies, rstats, report, None if relay is None else {"robot": relay.summary()})
-    if relay is not None:
-        from host.robot.link import format_relay
-
-        logger.info("%s", format_relay(relay.summary()))
+    options = _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render,
+                      robot, robot_profile, dry_run, adaptive_deadline, report)
+    options.update({"rig": rig, "listen": listen, "frames": frames, "until_end": until_end, "key": key,
+                    "insecure": insecure, "robot.torque_off": robot_torque_off})
+    cfg = _configured(config, options, print_config=print_config)
+    _check_robot(cfg)
+    stop = threading.Event()
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, sdnotify.Notifier() as notify:
+        result = run_host(cfg, stop=stop, notify=notify if notify.enabled else None)
+    data = summary(result.stats, result.latencies_ns, result.receiver,
+                   None if result.robot is None else {"robot": result.robot})
+    _log_summary(result.stats, data, result.receiver)
+    if cfg.output.report is not None:
+        write_report(data, cfg.output.report)
+    if result.robot is not None:
+        logger.info("%s", format_relay(result.robot))
     if signal.SIGINT in caught:
         raise typer.Exit(130)
+
+
+def _log_summary(stats, data: dict, rstats) -> None:
+    logger.info("%d poses; latency p50 %.1f ms; %s", stats.poses, data["latency_ms"]["p50"], rstats.summary())
 
 
 @key_app.command("new")
@@ -293,27 +327,11 @@ def key_new(
     typer.echo(f"rig key {path}: id {made.key_id}; give it to the host (--key) and copy it to every edge")
 
 
-def _summarize(stats, latencies_ns, rstats, report: Path | None, extra: dict | None = None) -> None:
-    """The end-of-run line (and --report JSON) that `run` and `replay` share."""
-    from host.loop import run_summary
-
-    summary = run_summary(stats, latencies_ns, rstats)
-    summary.update(extra or {})
-    logger.info("%d poses; latency p50 %.1f ms; %s", stats.poses, summary["latency_ms"]["p50"], rstats.summary())
-    if report is not None:
-        try:
-            report.write_text(json.dumps(summary, indent=2) + "\n")
-        except OSError as exc:
-            from hal.errors import ConfigError
-
-            raise ConfigError(f"report file {report}: cannot write it ({exc.strerror})") from exc
-
-
 @app.command()
 def replay(
     recording: RecordingArg,
-    rate: Annotated[str, typer.Option("--rate", metavar="realtime|max", help="realtime: paced by the recorded "
-                                      "arrival times; max: as fast as the host can.")] = "realtime",
+    rate: Annotated[ReplayRate, typer.Option("--rate", help="realtime: paced by the recorded arrival times; max: as "
+                                                            "fast as the host can.")] = ReplayRate.REALTIME,
     frames: FramesOpt = None,
     report: ReportOpt = None,
     bvh: BvhOpt = None,
@@ -324,22 +342,26 @@ def replay(
     same poses (bit-identical). Prints the summary `run` prints (its latency is capture → arrival
     or deadline: the replay's clock is the log's, without processing time); --bvh / --csv /
     --video export the poses."""
-    from host.recording.export import ExportPaths, exporting
-    from host.recording.record import RATES, Recording
+    from host.compose import summary, write_report
+    from host.recording.export import ExportPaths, exporting, require_video
+    from host.recording.record import Recording
     from host.recording.record import replay as replay_recording
 
-    if rate not in RATES:
-        raise typer.BadParameter(f"--rate {rate!r}: choose realtime or max")
+    if video is not None:
+        require_video()
     rec = Recording.load(recording)
     logger.info("replaying %s: %d datagrams over %.1f s, %d cameras, at %s rate", recording, rec.datagrams,
-                rec.duration_ns / 1e9, len(rec.camera_ids), rate)
+                rec.duration_ns / 1e9, len(rec.camera_ids), rate.value)
     stop = threading.Event()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
             exporting(ExportPaths(bvh=bvh, csv=csv, video=video), rec.config, rec.rig, block=True) as sinks:
-        result = replay_recording(rec, rate=rate, sinks=sinks, stop=stop, frames=frames)
-    _summarize(result.loop, result.latencies_ns, result.receiver, report,
-               {"replay": {"records": result.records, "played": result.records_played, "recorded_s": result.recorded_s,
-                           "wall_s": result.wall_s, "rate": rate}})
+        result = replay_recording(rec, rate=rate.value, sinks=sinks, stop=stop, frames=frames)
+    data = summary(result.loop, result.latencies_ns, result.receiver,
+                   {"replay": {"records": result.records, "played": result.records_played,
+                               "recorded_s": result.recorded_s, "wall_s": result.wall_s, "rate": rate.value}})
+    _log_summary(result.loop, data, result.receiver)
+    if report is not None:
+        write_report(data, report)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
 
@@ -358,8 +380,12 @@ def process_command(
                                              help="Edge workers at a time [default: one per core].")] = None,
     fps: Annotated[float | None, typer.Option("--fps", min=0.001, help="The rate views are grouped at [default: the "
                                                                        "takes' frame rate].")] = None,
-    fusion: FusionOpt = "lsq",
-    height: Annotated[float, typer.Option("--height", metavar="M", help="The subject's height, metres.")] = 1.75,
+    fusion: FusionOpt = None,
+    height: HeightOpt = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", metavar="FILE", help="A host config TOML: its [pipeline] settings (fusion, IK, identity, ...) "
+                                         "process the takes, as they would run live; the options here override "
+                                         "it.")] = None,
     workdir: Annotated[Path | None, typer.Option(
         "--workdir", metavar="DIR", help="Keep the workers' logs and packet logs here [default: a temporary folder, "
                                          "removed].")] = None,
@@ -397,14 +423,16 @@ def process_command(
                               f"camera's blobcap-edge config with its background and colours), or put one there")
     if video is not None:
         require_video()
+    cfg = _configured(config, {"pipeline.fusion.method": fusion, "pipeline.height_m": height,
+                               "pipeline.receiver.fps": fps})
     rig_model = Rig.load(rig) if rig is not None else rig_from_takes(takes)
-    config = ProcessConfig(host=_host_config(fusion, height, fps or 30.0, compare=False), fps=fps, jobs=jobs,
-                           workdir=workdir, record=record, export=ExportPaths(bvh=bvh, csv=csv, video=video))
+    settings = ProcessConfig(host=cfg.pipeline, fps=fps, jobs=jobs, workdir=workdir, record=record,
+                             export=ExportPaths(bvh=bvh, csv=csv, video=video))
     stop = threading.Event()
     progress = Progress(Path(takes[0]).parent, "processing the takes in")
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
         try:
-            result = process_takes([CameraTake(t, e) for t, e in zip(takes, configs)], rig_model, config,
+            result = process_takes([CameraTake(t, e) for t, e in zip(takes, configs)], rig_model, settings,
                                    stop=stop, progress=progress)
         finally:
             progress.end()

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """The host's real-time loop: groups of blob packets -> 3-D blobs -> body -> pose stream.
 
-    pipeline = Pipeline(rig, HostConfig())
+    pipeline = Pipeline(rig, PipelineConfig())
     with Receiver.open("udp://0.0.0.0:5005", camera_ids_of(rig), clock=clock) as receiver:
         stats = run(receiver, pipeline, clock=clock, stop=stop, sinks=[on_pose])
 
@@ -48,7 +48,7 @@ _FUSED, _PREDICTED = int(track3d.Status.FUSED), int(track3d.Status.PREDICTED)
 
 
 @dataclass(frozen=True)
-class HostConfig:
+class PipelineConfig:
     """How the host processes. fusion: the estimator that drives the body (and its thresholds).
     compare: also run every other estimator on the same rays, for side-by-side figures.
     subsets: extra camera subsets to fuse beside the full rig (e.g. ((1, 2),) reproduces the
@@ -140,7 +140,7 @@ def subset_name(cameras: Sequence[int]) -> str:
 class Pipeline:
     """The host's processing step with its memory (fusion's held positions per estimator)."""
 
-    def __init__(self, rig: Rig, config: HostConfig) -> None:
+    def __init__(self, rig: Rig, config: PipelineConfig) -> None:
         self.rig = rig
         self.config = config
         self.cache = RigCache.of(rig)

@@ -25,7 +25,7 @@ from hal.clock import SystemClock
 from hal.link import open_sender
 from hal.sim.world import SimConfig, World
 from hal.wire import Blob, BlobPacket, Status, encode
-from host.loop import HostConfig, Pipeline, PoseFrame, run
+from host.loop import PipelineConfig, Pipeline, PoseFrame, run
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
 
 FPS = 30.0
@@ -156,7 +156,7 @@ class LiveRun:
 
     def _loop(self) -> None:
         try:
-            run(self.receiver, Pipeline(self.rig, HostConfig(compare=False, receiver=ReceiverConfig(fps=FPS))),
+            run(self.receiver, Pipeline(self.rig, PipelineConfig(compare=False, receiver=ReceiverConfig(fps=FPS))),
                 clock=self.clock, stop=self.stop, sinks=self.sinks)
         except BaseException as exc:  # noqa: BLE001
             self.errors.append(exc)

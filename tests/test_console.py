@@ -17,12 +17,12 @@ import threading
 import time
 import urllib.error
 import urllib.request
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from console_helpers import AvatarFrames, LiveRun, synthetic_packets
+from helpers import REPO, free_tcp_port, free_udp_port, wait_until
 
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
@@ -33,10 +33,9 @@ from hal.wire import BLOB_NAMES, encode
 from host.space.console import (STAGES, ConsoleConfig, ConsoleServer, StatusBoard, TerminalStatus, console_session,
                           format_table)
 from host.space.console.server import _STATUS_MAX_AGE_S, BOUNDARY, Access, check_token, page_html
-from host.loop import HostConfig, Pipeline
+from host.loop import PipelineConfig, Pipeline
 from host.receiver import ReceiverConfig
 
-REPO = Path(__file__).resolve().parents[1]
 PERIOD_NS = round(1e9 / 30)
 
 
@@ -55,7 +54,7 @@ def fed():
     rig = arc_rig(3)
     world = World(SimConfig(motion="exercise"), rig=rig)
     asm = ReceiverConfig(fps=30).assembler(range(3), t_start_ns=1_000_000_000)
-    pipeline = Pipeline(rig, HostConfig(compare=False))
+    pipeline = Pipeline(rig, PipelineConfig(compare=False))
     board = StatusBoard(rig.names)
     now = [0]
     ticks = iter(range(10**9))
@@ -127,7 +126,7 @@ def test_lost_blob_status_and_robot_section():
     rig = arc_rig(2)
     world = World(SimConfig(motion="exercise"), rig=rig)
     asm = ReceiverConfig(fps=30).assembler(range(2), t_start_ns=1_000_000_000)
-    pipeline = Pipeline(rig, HostConfig(compare=False))
+    pipeline = Pipeline(rig, PipelineConfig(compare=False))
     board = StatusBoard(rig.names)
     for p in synthetic_packets(rig, 0, 1_000_000_000, world, lost=((1, 4),)):
         for g in asm.push(p, 1_003_000_000, "x"):
@@ -290,7 +289,7 @@ def test_a_stalled_client_blocks_nothing(served):
 
     # The board's writer is as fast as ever ...
     rig = arc_rig(2)
-    pipeline = Pipeline(rig, HostConfig(compare=False))
+    pipeline = Pipeline(rig, PipelineConfig(compare=False))
     asm = ReceiverConfig(fps=30).assembler(range(2), t_start_ns=0)
     world = World(SimConfig(motion="exercise"), rig=rig)
     groups = []
@@ -529,25 +528,13 @@ def test_page_needs_nothing_from_the_network():
 # -- the CLI ----------------------------------------------------------------------------------------------
 
 
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.parametrize("serve", [True, False], ids=["console", "no-console"])
 def test_run_command_serves_the_console_or_nothing(tmp_path, serve):
     rig = arc_rig(2)
     world = World(SimConfig(motion="exercise"), rig=rig)
     rig_path = tmp_path / "rig.toml"
     rig.dump(rig_path)
-    udp, http_port = _free_udp_port(), _free_tcp_port()
+    udp, http_port = free_udp_port(), free_tcp_port()
     args = [sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen", f"udp://127.0.0.1:{udp}",
             "--console", f"127.0.0.1:{http_port}", "--frames", "45"] + ([] if serve else ["--no-console"])
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)

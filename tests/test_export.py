@@ -7,7 +7,6 @@ import csv
 import math
 import sys
 import threading
-import time
 from types import MappingProxyType
 
 import numpy as np
@@ -22,7 +21,7 @@ from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, BodyDims, rot_x, rot_y, rot_z, torso_rotation
 from host.recording.export import (BVH_POINTS, CSV_COLUMNS, Z_UP_TO_BVH, BackgroundSink, BvhWriter, CsvWriter, ExportPaths,
                          VideoWriter, euler_zxy_deg, exporting, video_renderer)
-from host.loop import HostConfig, Pipeline
+from host.loop import PipelineConfig, Pipeline
 from host.receiver import Group
 from test_host_loop import synthetic_packets
 
@@ -49,7 +48,7 @@ def _groups(rig, world, frames: int, step: int = 1, skip=(), start: int = 0):
 def _poses(motion: str, frames: int, height_m: float = 1.75, pipeline: Pipeline | None = None, **kw):
     rig = arc_rig(4)
     world = World(SimConfig(motion=motion), rig=rig)
-    pipeline = pipeline or Pipeline(rig, HostConfig(height_m=height_m))
+    pipeline = pipeline or Pipeline(rig, PipelineConfig(height_m=height_m))
     clock = iter(range(10**18, 2 * 10**18, 1000))
     return rig, [pipeline.process(g, lambda: next(clock)) for g in _groups(rig, world, frames, **kw)]
 
@@ -58,7 +57,7 @@ def _poses(motion: str, frames: int, height_m: float = 1.75, pipeline: Pipeline 
 def poses():
     """Poses of two motions (arms over the head, kicks: far from the rest pose), 1.68 m subject."""
     rig = arc_rig(4)
-    pipeline = Pipeline(rig, HostConfig(height_m=1.68))
+    pipeline = Pipeline(rig, PipelineConfig(height_m=1.68))
     _, a = _poses("exercise", 45, pipeline=pipeline, step=4)
     _, b = _poses("kick", 45, pipeline=pipeline, step=4, start=45)
     return a + b
@@ -268,9 +267,11 @@ class _SlowWriter:
         self.written = []
         self.closed = False
         self.release = threading.Event()
+        self.writing = threading.Event()
 
     def write(self, pose):
-        self.release.wait(5)
+        self.writing.set()
+        assert self.release.wait(60), "the test never released the stalled writer"
         self.written.append(pose)
 
     def flush(self):
@@ -283,11 +284,14 @@ class _SlowWriter:
 def test_a_live_sink_never_blocks_the_loop_and_counts_what_it_drops():
     writer = _SlowWriter()
     sink = BackgroundSink(writer, "slow", depth=4)
-    t0 = time.perf_counter()
-    for k in range(50):
+    sink(0)
+    assert writer.writing.wait(60), "the sink never handed a pose to its writer"
+    for k in range(1, 50):
         sink(k)
-    assert time.perf_counter() - t0 < 0.1                 # the stalled disk costs the loop nothing
-    assert 40 <= sink.dropped <= 46
+    # Every call returned while the disk was still stalled (nothing written yet): the loop never
+    # waited for it (a causal check, not a stopwatch). What did not fit the queue was dropped.
+    assert writer.written == [] and not writer.release.is_set()
+    assert sink.dropped == 50 - 1 - 4                     # one in the writer, a queue of 4 waiting
     writer.release.set()
     sink.close()
     assert writer.closed and len(writer.written) == 50 - sink.dropped
@@ -307,7 +311,7 @@ def test_an_offline_sink_waits_and_loses_nothing():
 def test_exporting_writes_complete_files(tmp_path, poses):
     pybvh = pytest.importorskip("pybvh")
     paths = ExportPaths(bvh=tmp_path / "a" / "x.bvh", csv=tmp_path / "a" / "x.csv")
-    with exporting(paths, HostConfig(height_m=1.68)) as sinks:
+    with exporting(paths, PipelineConfig(height_m=1.68)) as sinks:
         assert len(sinks) == 2
         for p in poses:
             for s in sinks:
@@ -322,7 +326,7 @@ def test_an_unwritable_export_is_a_config_error(tmp_path):
 
     (tmp_path / "file").write_text("")
     with pytest.raises(ConfigError, match="CSV file"):
-        with exporting(ExportPaths(bvh=tmp_path / "ok.bvh", csv=tmp_path / "file" / "x.csv"), HostConfig()):
+        with exporting(ExportPaths(bvh=tmp_path / "ok.bvh", csv=tmp_path / "file" / "x.csv"), PipelineConfig()):
             pass
 
 
@@ -335,7 +339,7 @@ def test_video_export_reads_back(tmp_path):
     rig, poses = _poses("kick", 8)
     path = tmp_path / "view.mp4"
     try:
-        draw = video_renderer(rig, HostConfig())
+        draw = video_renderer(rig, PipelineConfig())
     except NotSupported as exc:
         pytest.skip(str(exc))
     writer = VideoWriter(path, FPS, draw)
@@ -378,4 +382,4 @@ def test_video_without_a_renderer_is_not_supported(monkeypatch):
 
     monkeypatch.delattr(host, "render", raising=False)
     with pytest.raises(NotSupported, match="not available yet"):
-        video_renderer(arc_rig(2), HostConfig())
+        video_renderer(arc_rig(2), PipelineConfig())

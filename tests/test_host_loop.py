@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO, free_udp_port
+from helpers import REPO, free_udp_port
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
 from hal.link import open_sender
 from hal.sim.world import SimConfig, World
 from hal.wire import Blob, BlobPacket, Status, encode
-from host.loop import HostConfig, Pipeline, run
+from host.loop import PipelineConfig, Pipeline, run
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
 
 
@@ -53,7 +53,7 @@ def test_pipeline_fuses_solves_and_stamps_every_stage(scene):
             for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
                 tx.send(encode(p))
         poses = []
-        stats = run(receiver, Pipeline(rig, HostConfig()), clock=clock, poses=20, sinks=[poses.append])
+        stats = run(receiver, Pipeline(rig, PipelineConfig()), clock=clock, poses=20, sinks=[poses.append])
     assert stats.poses == 20 and [p.seq for p in poses] == list(range(20))
     for p in poses:
         truth = world.truth_3d(p.seq / 30).blob_centres_m
@@ -79,7 +79,7 @@ def test_a_failing_sink_is_counted_and_the_loop_goes_on(scene):
         for k in range(5):
             for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
                 tx.send(encode(p))
-        stats = run(receiver, Pipeline(rig, HostConfig()), clock=clock, poses=5, sinks=[broken, good.append])
+        stats = run(receiver, Pipeline(rig, PipelineConfig()), clock=clock, poses=5, sinks=[broken, good.append])
     assert stats.poses == 5 and stats.sink_errors == 5 and len(good) == 5
 
 
@@ -92,11 +92,11 @@ def test_camera_subsets_are_fused_beside_the_rig(scene):
         for p in synthetic_packets(rig, 0, t0, world):
             tx.send(encode(p))
         poses = []
-        run(receiver, Pipeline(rig, HostConfig(subsets=((1, 2),))), clock=clock, poses=1, sinks=[poses.append])
+        run(receiver, Pipeline(rig, PipelineConfig(subsets=((1, 2),))), clock=clock, poses=1, sinks=[poses.append])
     sub = poses[0].alternatives["cams 1,2"]
     assert sub.used[:, [0, 3]].sum() == 0 and sub.used[:, [1, 2]].all()
     with pytest.raises(ValueError, match="at least 2"):
-        Pipeline(rig, HostConfig(subsets=((1,),)))
+        Pipeline(rig, PipelineConfig(subsets=((1,),)))
 
 
 def test_side_by_side_gives_the_alternatives_the_live_pipeline_would_have():
@@ -106,7 +106,7 @@ def test_side_by_side_gives_the_alternatives_the_live_pipeline_would_have():
     from host.demo.run import side_by_side
 
     rig, groups = _groups(4, 40, 0.5, 0)     # noisy views, some lost: rejection paths run too
-    full = HostConfig(compare=True, subsets=((1, 2),))
+    full = PipelineConfig(compare=True, subsets=((1, 2),))
     live = Pipeline(rig, dataclasses.replace(full, compare=False, subsets=()))
     poses = [live.process(g, time.monotonic_ns) for g in groups]
     assert all(not p.alternatives for p in poses)
@@ -254,7 +254,7 @@ def test_the_loop_ends_when_every_stream_has_ended_and_frames_count_frame_period
         for c in range(len(rig)):
             tx.send(wire.encode_message(wire.EndOfStream(c, 1, 10, 9, 10, t0, wire.EndReason.SOURCE_ENDED)))
         poses: list = []
-        stats = run(receiver, Pipeline(rig, HostConfig(compare=False)), clock=clock, until_end=True,
+        stats = run(receiver, Pipeline(rig, PipelineConfig(compare=False)), clock=clock, until_end=True,
                     sinks=[poses.append])
     assert stats.poses == 10 and [p.seq for p in poses] == list(range(10))
     with Receiver.open("mem://loop-frames", camera_ids_of(rig), ReceiverConfig(), clock) as receiver, \
@@ -264,7 +264,7 @@ def test_the_loop_ends_when_every_stream_has_ended_and_frames_count_frame_period
             for p in synthetic_packets(rig, k, t0 + k * 33_333_333, world):
                 tx.send(encode(p))
         poses = []
-        run(receiver, Pipeline(rig, HostConfig(compare=False)), clock=clock, frames=8, sinks=[poses.append])
+        run(receiver, Pipeline(rig, PipelineConfig(compare=False)), clock=clock, frames=8, sinks=[poses.append])
     assert [p.seq for p in poses] == [0, 1, 2, 5, 6, 7]          # the first 8 frame periods, not 8 poses
 
 

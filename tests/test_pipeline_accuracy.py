@@ -12,11 +12,11 @@ import pytest
 
 from hal.wire import BLOB_NAMES
 from host.fusion import FusionConfig
-from host.loop import HostConfig, Pipeline, subset_name
+from host.loop import PipelineConfig, Pipeline, subset_name
 from pipeline_scenes import packet_take
 
 
-def fused_errors_mm(take, config: HostConfig) -> dict[str, np.ndarray]:
+def fused_errors_mm(take, config: PipelineConfig) -> dict[str, np.ndarray]:
     """Per estimator / subset name: T×6 Euclidean errors (mm) against the truth."""
     pipeline = Pipeline(take.rig, config)
     tick = iter(range(10**9))
@@ -39,7 +39,7 @@ def table(errors: dict[str, np.ndarray]) -> str:
 @pytest.mark.slow
 def test_default_demo_meets_the_3d_targets_and_lsq_is_measured_beside_the_paper():
     take = packet_take(4, "exercise", 300)
-    errors = fused_errors_mm(take, HostConfig(fusion=FusionConfig(method="lsq"), compare=True))
+    errors = fused_errors_mm(take, PipelineConfig(fusion=FusionConfig(method="lsq"), compare=True))
     print("\n4 cameras, exercise, 300 frames\n" + table(errors))
     e = errors["lsq"]
     for i, blob in enumerate(BLOB_NAMES):
@@ -55,7 +55,7 @@ def test_five_views_halve_the_hand_spikes_of_cameras_1_and_2():
     alone (the paper counts from 1: rig cameras 0 and 1, at one end of the arc) see the far hand
     occluded; the fused hand is held and spikes. All five views keep both hands."""
     take = packet_take(5, "exercise", 600)
-    errors = fused_errors_mm(take, HostConfig(fusion=FusionConfig(method="lsq"), compare=False, subsets=((0, 1),)))
+    errors = fused_errors_mm(take, PipelineConfig(fusion=FusionConfig(method="lsq"), compare=False, subsets=((0, 1),)))
     print("\n5 cameras against the paper's cameras 1 and 2 (rig 0, 1), exercise, 600 frames\n" + table(errors))
     five, two = errors["lsq"], errors[subset_name((0, 1))]
     for i in (1, 2):
@@ -75,7 +75,7 @@ def test_free_running_cameras_fused_at_one_instant_are_nearly_as_accurate_as_tri
     def hand_medians(phase: str, align: bool = True) -> tuple[np.ndarray, list]:
         per_camera, world = camera_packets(4, motion, 150, phase, seed=1)
         groups = grouped(per_camera)
-        pipeline = Pipeline(take_rig(4), HostConfig(compare=False, align=AlignConfig(enabled=align)))
+        pipeline = Pipeline(take_rig(4), PipelineConfig(compare=False, align=AlignConfig(enabled=align)))
         poses = [pipeline.process(g, lambda: 0) for g in groups]
         truth, _ = world.truth_3d_at(np.array([p.t_capture_ns / 1e9 for p in poses]))
         err = np.linalg.norm(np.array([p.blobs_m for p in poses]) - truth, axis=2) * 1000.0

@@ -19,7 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import REPO, free_udp_port
+from helpers import REPO, free_udp_port
 from hal import tomlw
 from hal.calibration import arc_rig
 from hal.clock import FakeClock, SystemClock
@@ -28,7 +28,7 @@ from hal.link import open_sender
 from hal.sim.world import SimConfig, World
 from hal.wire import encode
 from host.fusion import FusionConfig
-from host.loop import HostConfig, Pipeline, run
+from host.loop import PipelineConfig, Pipeline, run
 from hal.packetlog import (HEADER_SIZE, Datagram, Header, PacketLogWriter, Tick, decode_log, encode_datagram,
                             encode_header, encode_tick, read_log)
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
@@ -235,15 +235,15 @@ def test_a_killed_recording_loses_at_most_the_last_second(tmp_path, scene):
 
 
 def test_host_settings_round_trip_exactly():
-    config = HostConfig(fusion=FusionConfig(method="paper", vl_3d_m=0.123456789), compare=False,
-                        subsets=((1, 2), (0, 3)), height_m=1.6180339887,
-                        receiver=ReceiverConfig(fps=29.97, deadline_ms=None, max_clock_error_s=None, dead_after_s=0.7))
+    config = PipelineConfig(fusion=FusionConfig(method="paper", vl_3d_m=0.123456789), compare=False,
+                            subsets=((1, 2), (0, 3)), height_m=1.6180339887,
+                            receiver=ReceiverConfig(fps=29.97, deadline_ms=None, max_clock_error_s=None, dead_after_s=0.7))
     text = tomlw.dumps(settings_dict(config, (0, 1, 2, 3), (0, 5, -7, 0)))
     data = tomllib.loads(text)
     assert host_config_from(data["host"]) == config
     assert data["camera_ids"] == [0, 1, 2, 3] and data["clock_offsets_ns"] == [0, 5, -7, 0]
-    assert host_config_from(settings_dict(HostConfig(), (0,))["host"]) == HostConfig()
-    with pytest.raises(ConfigError, match="unknown setting 'colour'"):
+    assert host_config_from(settings_dict(PipelineConfig(), (0,))["host"]) == PipelineConfig()
+    with pytest.raises(ConfigError, match=r"^host settings: host: unknown key 'colour' \(known: fusion, "):
         host_config_from({"colour": "red"})
     with pytest.raises(ConfigError, match="height_m"):
         host_config_from({"height_m": 9.0})
@@ -256,7 +256,7 @@ def _live_run(directory: Path, rig, world, seconds: float = 2.5):
     """A live host over real UDP with `recording`: 4 cameras at 30 fps, camera 2 skipping frames
     (deadline emissions on polls between datagrams), junk datagrams, camera 3 silent at the end."""
     clock = SystemClock()
-    config = HostConfig()
+    config = PipelineConfig()
     poses = []
     with Receiver.open("udp://127.0.0.1:0", camera_ids_of(rig), config.receiver, clock) as receiver, \
             recording(directory, receiver, rig, config, clock=clock):
@@ -314,7 +314,7 @@ def test_replay_at_max_rate_reproduces_the_live_poses_bit_identically(recorded):
     assert live_stats.groups_by_reason["deadline"] > 0          # some groups came from polls, not datagrams
     assert live_stats.malformed > 0
     rec = Recording.load(directory)
-    assert rec.config == HostConfig() and rec.rig.names == arc_rig(4).names and rec.camera_ids == (0, 1, 2, 3)
+    assert rec.config == PipelineConfig() and rec.rig.names == arc_rig(4).names and rec.camera_ids == (0, 1, 2, 3)
     assert rec.datagrams == live_stats.datagrams
     first, second = [], []
     r1 = replay(rec, rate="max", sinks=[first.append])
@@ -353,7 +353,7 @@ def test_replay_stops_when_asked(recorded):
 def test_a_folder_is_never_recorded_over(recorded, scene):
     directory, _, _ = recorded
     with pytest.raises(ConfigError, match="already holds a recording"):
-        Recorder.create(directory, scene[0], HostConfig(), clock=SystemClock())
+        Recorder.create(directory, scene[0], PipelineConfig(), clock=SystemClock())
 
 
 def test_recording_a_mem_link_and_frames_limit(tmp_path, scene):
@@ -362,13 +362,13 @@ def test_recording_a_mem_link_and_frames_limit(tmp_path, scene):
     clock = SystemClock()
     live = []
     with Receiver.open("mem://record-frames", camera_ids_of(rig), ReceiverConfig(), clock) as receiver, \
-            open_sender("mem://record-frames") as tx, recording(tmp_path / "r", receiver, rig, HostConfig(),
+            open_sender("mem://record-frames") as tx, recording(tmp_path / "r", receiver, rig, PipelineConfig(),
                                                                 clock=clock):
         t0 = clock.now_ns() - 20 * PERIOD_NS
         for k in range(20):
             for p in synthetic_packets(rig, k, t0 + k * PERIOD_NS, world):
                 tx.send(encode(p))
-        run(receiver, Pipeline(rig, HostConfig()), clock=clock, poses=20, sinks=[live.append])
+        run(receiver, Pipeline(rig, PipelineConfig()), clock=clock, poses=20, sinks=[live.append])
     replayed = []
     result = replay(Recording.load(tmp_path / "r"), poses=12, sinks=[replayed.append])
     assert result.loop.poses == 12

@@ -15,13 +15,13 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, free_udp_port
+from helpers import REPO, free_udp_port
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
 from hal.link import open_sender
 from hal.sim.world import SimConfig, World
 from hal.wire import encode
-from host.loop import HostConfig, Pipeline, run
+from host.loop import PipelineConfig, Pipeline, run
 from host.receiver import Receiver, ReceiverConfig, camera_ids_of
 from host.robot.retarget import SOURCE_NAMES, SafetyState, body_angles, load_profile
 from host.robot.link import RobotLink, open_robot_bus
@@ -83,7 +83,7 @@ def test_the_host_pipeline_drives_the_simulated_robot():
         for t in threads:
             t.start()
         start = _present_deg(OP3, device)
-        stats = run(receiver, Pipeline(rig, HostConfig(compare=False)), clock=clock,
+        stats = run(receiver, Pipeline(rig, PipelineConfig(compare=False)), clock=clock,
                     until_ns=clock.now_ns() + 9_000_000_000, sinks=[link.submit])
         stop.set()
         for t in threads:

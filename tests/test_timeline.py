@@ -16,7 +16,7 @@ from hal.clock import SystemClock
 from hal.take import Take
 from host.demo.run import DemoConfig, edge_configs, setup_steps
 from host.demo.edges import EdgeProcesses, EdgeStep, run_steps
-from host.loop import HostConfig, Pipeline, run
+from host.loop import PipelineConfig, Pipeline, run
 from host.receiver import Receiver, ReceiverConfig
 
 CAMERAS = 4
@@ -42,7 +42,7 @@ def takes(tmp_path_factory):
 
 def play(work: Path, rig, configs, stagger_s: float) -> list:
     """Start one replay edge per take, `stagger_s` apart, and run the host until every stream ends."""
-    config = HostConfig(receiver=ReceiverConfig(fps=FPS), compare=False)
+    config = PipelineConfig(receiver=ReceiverConfig(fps=FPS), compare=False)
     poses: list = []
     with Receiver.open("udp://127.0.0.1:0", range(CAMERAS), config.receiver) as receiver, EdgeProcesses() as edges:
         port = receiver.address[1]

@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 from hal.impair import ImpairConfig
 from host.demo.run import DemoConfig, run_demo
-from host.loop import HostConfig
+from host.loop import PipelineConfig
 from host.receiver import ReceiverConfig
 
 ROWS: tuple[tuple[str, ImpairConfig | None, bool], ...] = (
@@ -44,7 +44,7 @@ def impair(seconds: float = 20.0, cameras: int = 4, rows=ROWS, say: Callable[[st
     out: dict[str, Any] = {}
     for name, config, adaptive in rows:
         say(f"impairment: {name}, {seconds:g} s demo ...")
-        host = HostConfig(receiver=ReceiverConfig(adaptive_deadline=adaptive))
+        host = PipelineConfig(receiver=ReceiverConfig(adaptive_deadline=adaptive))
         out[name] = _row(run_demo(DemoConfig(cameras=cameras, seconds=seconds, render=None, impair=config,
                                              host=host)).report)
     base = out[rows[0][0]]

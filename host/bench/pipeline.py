@@ -22,7 +22,7 @@ import numpy as np
 from hal.calibration import arc_rig
 from hal.wire import Blob, BlobPacket, Status
 from host.fusion import FusionConfig
-from host.loop import HostConfig, Pipeline
+from host.loop import PipelineConfig, Pipeline
 from host.receiver import Group
 
 
@@ -52,7 +52,7 @@ def _groups(cameras: int, frames: int, noise_px: float, seed: int) -> tuple[Any,
     return rig, groups
 
 
-def _plain(config: HostConfig) -> HostConfig:
+def _plain(config: PipelineConfig) -> PipelineConfig:
     """`config` without the body stages (identity, 3-D tracking, heading, learned swivel, the
     measured torso): the pipeline as it was before them, so their cost is read off the same run."""
     from host.heading import HeadingConfig
@@ -75,9 +75,9 @@ def run(cameras: int = 8, frames: int = 600, noise_px: float = 0.5, seed: int = 
     frame, so a busy spell on the machine falls on all of them alike."""
     rig, groups = _groups(cameras, frames, noise_px, seed)
     clock = time.perf_counter_ns
-    configs = {"paper": HostConfig(fusion=FusionConfig(method="paper"), compare=False),
-               "lsq": HostConfig(fusion=FusionConfig(method="lsq"), compare=False),
-               "both": HostConfig(fusion=FusionConfig(method="lsq"), compare=True)}
+    configs = {"paper": PipelineConfig(fusion=FusionConfig(method="paper"), compare=False),
+               "lsq": PipelineConfig(fusion=FusionConfig(method="lsq"), compare=False),
+               "both": PipelineConfig(fusion=FusionConfig(method="lsq"), compare=True)}
     configs["lsq_plain"] = _plain(configs["lsq"])
     for config in configs.values():                  # warm-up: caches, the swivel model's load
         pipeline = Pipeline(rig, config)

@@ -131,7 +131,7 @@ def loop_bench(seconds: float = 10.0, cameras: int = 4, modes: tuple[str, ...] =
     worker's frames and render rate, and the 1-minute load average when each mode started.
     """
     from host.bench.pipeline import _groups
-    from host.loop import HostConfig, Pipeline
+    from host.loop import PipelineConfig, Pipeline
 
     rig, groups = _groups(cameras, max(30, round(seconds * fps)), 0.5, 0)
     dims = BodyDims.from_height(1.75)
@@ -144,7 +144,7 @@ def loop_bench(seconds: float = 10.0, cameras: int = 4, modes: tuple[str, ...] =
                 deadline = time.monotonic() + 60.0
                 while worker.latest_jpeg() is None and time.monotonic() < deadline:
                     time.sleep(0.05)
-            pipeline = Pipeline(rig, HostConfig())
+            pipeline = Pipeline(rig, PipelineConfig())
             load = os.getloadavg()[0]
             late, steps = [], []
             period = round(1e9 / fps)

@@ -48,7 +48,7 @@ from hal.calibration import Rig, arc_rig, ring_rig
 from hal.take import TRUTH
 from hal.wire import BLOB_NAMES
 from host.demo.edges import EdgeStep, run_steps
-from host.loop import HostConfig, PoseFrame
+from host.loop import PipelineConfig, PoseFrame
 from host.recording.process import CameraTake, ProcessConfig, process
 
 __all__ = ["Clip", "CLIPS", "RIGS", "SEEN_PX", "score", "run", "format_table"]
@@ -212,8 +212,8 @@ def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[
 
 
 def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work: Path, data: Path,
-            max_seconds: float | None, host: HostConfig, parallel: int,
-            variants: dict[str, HostConfig] | None = None) -> dict[str, Any]:
+            max_seconds: float | None, host: PipelineConfig, parallel: int,
+            variants: dict[str, PipelineConfig] | None = None) -> dict[str, Any]:
     """Record the clip's takes, process them, score: one row (and one per variant, fused from the
     same packets, under "variants")."""
     seconds = _clip_seconds(clip, data, max_seconds)
@@ -247,8 +247,8 @@ def _performer_height(motion: str) -> float:
 
 
 def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ring"), data: Path | None = None,
-        max_seconds: float | None = None, host: HostConfig | None = None, workdir: Path | None = None,
-        say: Callable[[str], None] = lambda _: None, variants: dict[str, HostConfig] | None = None) -> dict[str, Any]:
+        max_seconds: float | None = None, host: PipelineConfig | None = None, workdir: Path | None = None,
+        say: Callable[[str], None] = lambda _: None, variants: dict[str, PipelineConfig] | None = None) -> dict[str, Any]:
     """Every clip on every rig (module docstring). clips: names from CLIPS (None: all); clips
     from the shared data are skipped, and listed, when it is absent. variants: named host
     configurations also scored on the same packets (each row's "variants"). Returns {"rows":
@@ -259,7 +259,7 @@ def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ri
     from host.bench.swivel import default_data_dir
 
     data = Path(data) if data is not None else default_data_dir()
-    host = host or HostConfig(compare=False)
+    host = host or PipelineConfig(compare=False)
     wanted = [c for c in CLIPS if clips is None or c.name in clips]
     unknown = set(clips or ()) - {c.name for c in CLIPS}
     if unknown:
@@ -327,11 +327,11 @@ def rows_by_key(result: dict[str, Any]) -> dict[tuple[str, str], dict[str, Any]]
     return {(r["clip"], r["rig"]): r for r in result["rows"]}
 
 
-def with_host(config: HostConfig, **changes: Any) -> HostConfig:
+def with_host(config: PipelineConfig, **changes: Any) -> PipelineConfig:
     return dataclasses.replace(config, **changes)
 
 
-def ablations(base: HostConfig | None = None) -> dict[str, HostConfig]:
+def ablations(base: PipelineConfig | None = None) -> dict[str, PipelineConfig]:
     """The host's body stages turned off one at a time, and all of them: what each one moves."""
     from host.heading import HeadingConfig
     from host.identity import IdentityConfig
@@ -339,7 +339,7 @@ def ablations(base: HostConfig | None = None) -> dict[str, HostConfig]:
     from host.subject import SubjectConfig
     from host.track3d import TrackConfig
 
-    base = base or HostConfig(compare=False)
+    base = base or PipelineConfig(compare=False)
     return {
         "no identity": dataclasses.replace(base, identity=IdentityConfig(enabled=False)),
         "no tracking": dataclasses.replace(base, track=TrackConfig(enabled=False)),

@@ -46,22 +46,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hal import auth, tomlw
-from hal.impair import ImpairConfig, RelayProcess
+from hal.impair import ImpairConfig, RelayProcess, parse_spec
 from hal.calibration import Rig, arc_rig, view_deg
 from hal.clock import Clock, SystemClock
 from hal.errors import ConfigError
 from hal.url import build
 from hal.wire import BLOB_NAMES
-from host.body import BodyDims
 from hal.netns import Namespaces, check_available
 from host.demo.edges import EdgeProcesses, EdgeStep, run_steps
-from host.recording.export import ExportPaths, exporting
-from host.feedback import EdgeFeedback
-from host.loop import HostConfig, Pipeline, PoseFrame, run
-from host.receiver import Group, Receiver, camera_ids_of
-from host.recording.record import recording
-from host.space.worker import WorkerConfig, rendering
-from host.robot.link import RelayConfig, format_relay, relaying
+from host.recording.export import ExportPaths
+from host.compose import assemble
+from host.config import HostConfig
+from host.loop import PipelineConfig, Pipeline, PoseFrame, run
+from host.receiver import Group, Receiver
+from host.space.worker import WorkerConfig
+from host.robot.link import RelayConfig, format_relay
 
 if TYPE_CHECKING:
     from host.space.console import StatusBoard
@@ -99,7 +98,7 @@ class DemoConfig:
     training_frames: int = 20
     startup_s: float | None = None
     workdir: Path | None = None
-    host: HostConfig = field(default_factory=HostConfig)
+    host: PipelineConfig = field(default_factory=PipelineConfig)
     record: Path | None = None
     export: ExportPaths = field(default_factory=ExportPaths)
     render: WorkerConfig | None = field(default_factory=WorkerConfig)
@@ -117,6 +116,25 @@ class DemoConfig:
             raise ValueError(f"fps must be 1 to 240, not {self.fps}")
         if self.impair is not None and self.isolate:
             raise ValueError("impair and isolate do not go together: the relay listens on this machine's loopback")
+
+
+def demo_config(config: HostConfig) -> DemoConfig:
+    """The demo's settings from a host configuration: its ``[demo]`` table, its pipeline (with
+    every estimator compared side by side afterwards: that costs the live run nothing), its
+    console's render choice, outputs and robot. Raises ConfigError for a bad combination."""
+    d = config.demo
+    try:
+        return DemoConfig(cameras=d.cameras, motion=d.motion, seconds=d.seconds, fps=config.pipeline.receiver.fps,
+                          rig=config.rig, workdir=d.workdir,
+                          host=replace(config.pipeline, compare=True,
+                                       subsets=(d.compare_cameras,) if d.compare_cameras else ()),
+                          record=config.output.record,
+                          export=ExportPaths(bvh=config.output.bvh, csv=config.output.csv, video=config.output.video),
+                          render=config.render if config.console.render else None, robot=config.robot.relay(),
+                          isolate=d.isolate, phases=d.phases,
+                          impair=parse_spec(d.impair) if d.impair is not None else None)
+    except ValueError as exc:
+        raise ConfigError(f"demo: {exc}") from None
 
 
 @dataclass
@@ -326,7 +344,7 @@ def _read(path: Path) -> str:
 class _KeepingPipeline(Pipeline):
     """A Pipeline that keeps every group it processed, for `side_by_side`."""
 
-    def __init__(self, rig: Rig, config: HostConfig) -> None:
+    def __init__(self, rig: Rig, config: PipelineConfig) -> None:
         super().__init__(rig, config)
         self.groups: list[Group] = []
 
@@ -335,7 +353,7 @@ class _KeepingPipeline(Pipeline):
         return super().process(group, now_ns)
 
 
-def side_by_side(rig: Rig, config: HostConfig, groups: Sequence[Group], poses: Sequence[PoseFrame]) -> list[PoseFrame]:
+def side_by_side(rig: Rig, config: PipelineConfig, groups: Sequence[Group], poses: Sequence[PoseFrame]) -> list[PoseFrame]:
     """`poses` (a subset of what `groups` gave, by index) with the `alternatives` that `config`
     asks for (its other estimators, its camera subsets): the groups fused again, in order, by a
     Pipeline of `config`. Fusion is deterministic, so its driving estimator must give the same
@@ -390,16 +408,15 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         key_path = work / "rig.key"
         rig_key = auth.make(key_path, overwrite=True)
         poses: list[PoseFrame] = []
-        with relaying(config.robot, clock=clock, board=board, say=say) as relay, \
-                rendering(config.render, BodyDims.from_height(host_config.height_m), rig, board=board) as view, \
-                Receiver.open("udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", camera_ids_of(rig),
-                              host_config.receiver, clock, key=rig_key) as receiver, \
-                recording(config.record, receiver, rig, host_config, clock=clock), \
-                exporting(config.export, host_config, rig) as export_sinks, \
+        with assemble(rig, replace(host_config, compare=False, subsets=()), clock=clock,
+                      listen="udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", key=rig_key,
+                      relay=config.robot, render=config.render, record=config.record, export=config.export,
+                      board=board, say=say, pipeline_class=_KeepingPipeline) as host, \
                 (Namespaces(n) if config.isolate else contextlib.nullcontext(None)) as pcs, \
-                (RelayProcess(f"udp://127.0.0.1:{receiver.address[1]}", config.impair) if config.impair
+                (RelayProcess(f"udp://127.0.0.1:{host.receiver.address[1]}", config.impair) if config.impair
                  else contextlib.nullcontext(None)) as relay_net, \
                 EdgeProcesses() as edges:
+            receiver, relay, view, pipeline = host.receiver, host.relay, host.view, host.pipeline
             # The edges send to the impairment relay when there is one, which forwards to the host.
             port = relay_net.port if relay_net is not None else receiver.address[1]
             startup_s = config.startup_s if config.startup_s is not None else 2.0 + 0.75 * n
@@ -419,7 +436,6 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             # Live, only the driving estimator runs, as in `blobcap-host run`: the side-by-side
             # estimators and camera subsets are fused afterwards from the same groups (the same
             # numbers, `side_by_side`), so they do not add to the latency being measured.
-            pipeline = _KeepingPipeline(rig, replace(host_config, compare=False, subsets=()))
             end_ns = t0_ns + round(config.seconds * 1e9)
 
             def keep(pose: PoseFrame) -> None:
@@ -431,12 +447,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             def watch() -> str:
                 return receiver.stats().summary()
 
-            feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch)
-            live_sinks = [keep, feedback, *sinks, *export_sinks, *([view.submit] if view is not None else []),
-                          *([relay.submit] if relay is not None else [])]
-            if board is not None:
-                board.attach(stats=receiver.stats)
-                live_sinks.append(board.on_pose)
+            feedback = host.feedback
+            live_sinks = host.sinks(keep, *sinks)
             run(receiver, pipeline, clock=clock, stop=stop, until_ns=end_ns + round(0.5e9),
                 sinks=live_sinks, status=watch, tick=supervisor.tick)
             supervisor.tick(clock.now_ns())

@@ -73,7 +73,7 @@ import numpy as np
 from hal.errors import ConfigError, NotSupported
 from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, PART_NAMES, BodyDims, Pose, forward_kinematics, torso_rotation
-from host.loop import HostConfig, PoseFrame
+from host.loop import PipelineConfig, PoseFrame
 
 __all__ = ["BVH_JOINTS", "BVH_POINTS", "BVH_CHANNEL_ORDER", "Z_UP_TO_BVH", "CSV_COLUMNS", "BvhWriter", "CsvWriter",
            "VideoWriter", "BackgroundSink", "ExportPaths", "exporting", "euler_zxy_deg", "require_video",
@@ -459,7 +459,7 @@ def require_video() -> None:
     _render_modules()
 
 
-def video_renderer(rig: Any, config: HostConfig) -> Callable[[PoseFrame], np.ndarray]:
+def video_renderer(rig: Any, config: PipelineConfig) -> Callable[[PoseFrame], np.ndarray]:
     """A pose -> frame function for the video: the renderer's view (`host.space.render`, with the rig's
     frusta) of the avatar and the ball, the ball driven by the poses' feet through `host.space.scene`
     at their capture times, as live. Stateful (the scene), so one per video and one thread."""
@@ -488,7 +488,7 @@ def _open(path: Path, mode: str, what: str, **kwargs: Any) -> Any:
 
 
 @contextlib.contextmanager
-def exporting(paths: ExportPaths, config: HostConfig, rig: Any = None, *, block: bool = False
+def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, block: bool = False
               ) -> Iterator[list[BackgroundSink]]:
     """The pose sinks for `paths` while the block runs; closed (files completed) at its end.
     config: the host's (the subject's height, the capture rate). rig: for the video's renderer.

@@ -67,7 +67,7 @@ from hal.take import TRUTH, Take
 from hal.url import build
 from host.demo.edges import EdgeProcesses, EdgeStep, tail
 from host.recording.export import ExportPaths, exporting
-from host.loop import HostConfig, Pipeline, PoseFrame
+from host.loop import PipelineConfig, Pipeline, PoseFrame
 from host.receiver import Group, Receiver
 from host.recording.record import LOG_NAME, NoLink, recording
 
@@ -104,7 +104,7 @@ class CameraTake:
 class ProcessConfig:
     """How takes are processed.
 
-    host: grouping, fusion and IK (`HostConfig`; only the estimator that drives the body runs
+    host: grouping, fusion and IK (`PipelineConfig`; only the estimator that drives the body runs
     unless ``compare``). fps: the grouping period's rate; None: the takes' nominal rate (they
     must agree). jobs: edge workers at once; None: ``os.cpu_count()``. workdir: where the
     workers' logs and packet logs go (kept); None: a temporary folder, removed at the end.
@@ -113,18 +113,18 @@ class ProcessConfig:
     variants: other host configurations to fuse the same packets with, for comparisons (their
     poses in `ProcessResult.variant_poses`, in order; nothing is exported or recorded for them).
     renames: the host applies to each camera's packets the renames it would have told a live edge
-    (`HostConfig.renames`), so the poses are the live system's; False: the edges' labels as
+    (`PipelineConfig.renames`), so the poses are the live system's; False: the edges' labels as
     recorded, every crossing left for the host to find anew each frame.
     """
 
-    host: HostConfig = field(default_factory=lambda: HostConfig(compare=False))
+    host: PipelineConfig = field(default_factory=lambda: PipelineConfig(compare=False))
     fps: float | None = None
     jobs: int | None = None
     workdir: Path | None = None
     record: Path | None = None
     export: ExportPaths = field(default_factory=ExportPaths)
     keep_poses: bool = False
-    variants: tuple[HostConfig, ...] = ()
+    variants: tuple[PipelineConfig, ...] = ()
     renames: bool = True
 
     def __post_init__(self) -> None:
@@ -473,7 +473,7 @@ class _Tally:
             self.truth_m.append(self.truth.of(pose))
 
 
-def _fuse(streams: Sequence[_Stream], rig: Rig, host: HostConfig, offsets: dict[int, int], config: ProcessConfig,
+def _fuse(streams: Sequence[_Stream], rig: Rig, host: PipelineConfig, offsets: dict[int, int], config: ProcessConfig,
           sinks: Sequence[Callable[[PoseFrame], None]], stop: threading.Event) -> dict[str, Any]:
     """Stage 2 (module docstring): every pose to `sinks` (and the exports, the recording).
     Returns the receiver's grouping figures."""

@@ -6,7 +6,7 @@ A recording is a folder::
     packets.bclog   every datagram the receiver got, raw, with its arrival time and source, and a
                     tick for every poll between datagrams (byte format: `hal.packetlog`)
     rig.toml        the rig (hal.calibration.Rig, anipose TOML)
-    host.toml       the host settings: `HostConfig` with its fusion, IK and receiver tables, the
+    host.toml       the host settings: `PipelineConfig` with its fusion, IK and receiver tables, the
                     camera ids and the clock offsets the receiver started with (below)
 
 Recording (`Recorder`, a `host.receiver.ReceiverTap`): the receiver hands the tap each raw
@@ -33,7 +33,7 @@ the records by their logged times.
     camera_ids = [0, 1, 2, 3]
     clock_offsets_ns = [0, 0, 0, 0]   # constant offsets the receiver started with (clock sync
                                       # models travel in the log's sync requests)
-    [host]                # HostConfig's fields; `none` lists the ones that were None
+    [host]                # PipelineConfig's fields; `none` lists the ones that were None
     height_m = 1.75
     ...
     [host.fusion]         # FusionConfig
@@ -51,13 +51,11 @@ Floats are written with ``repr`` (`hal.tomlw`), so they read back bit-identical.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime as _dt
 import logging
 import threading
 import time
 import tomllib
-import typing
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,8 +65,9 @@ import hal
 from hal import tomlw
 from hal.calibration import Rig
 from hal.clock import Clock, FakeClock, SystemClock
+from hal.config import from_table, to_table
 from hal.errors import ConfigError
-from host.loop import HostConfig, LoopStats, Pipeline, PoseFrame, run
+from host.loop import PipelineConfig, LoopStats, Pipeline, PoseFrame, run
 from hal.packetlog import Datagram, PacketLog, PacketLogWriter, read_log
 from host.receiver import Group, Receiver, ReceiverStats
 
@@ -87,66 +86,19 @@ RATES = ("max", "realtime")
 # -- the settings file ----------------------------------------------------------------------------
 
 
-def _table(obj: Any) -> dict[str, Any]:
-    """A dataclass as a TOML table: nested dataclasses as sub-tables, None fields in `none`."""
-    out: dict[str, Any] = {}
-    none = []
-    for f in dataclasses.fields(obj):
-        if not f.init:
-            continue
-        value = getattr(obj, f.name)
-        if value is None:
-            none.append(f.name)
-        elif dataclasses.is_dataclass(value):
-            out[f.name] = _table(value)
-        else:
-            out[f.name] = value
-    if none:
-        out["none"] = none
-    return out
-
-
-def _tuples(value: Any) -> Any:
-    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
-
-
-def _from_table(cls: type, table: Mapping[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    kwargs: dict[str, Any] = {}
-    for key, value in table.items():
-        if key == "none":
-            for name in value:
-                if name not in names:
-                    raise ConfigError(f"{where}: unknown setting {name!r} in `none`")
-                kwargs[name] = None
-            continue
-        if key not in names:
-            raise ConfigError(f"{where}: unknown setting {key!r} (valid: {', '.join(sorted(names))})")
-        hint = hints.get(key)
-        if isinstance(value, dict) and isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            kwargs[key] = _from_table(hint, value, f"{where}.{key}")
-        else:
-            kwargs[key] = _tuples(value)
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from exc
-
-
-def settings_dict(config: HostConfig, camera_ids: Sequence[int], offsets_ns: Sequence[int] | None = None
+def settings_dict(config: PipelineConfig, camera_ids: Sequence[int], offsets_ns: Sequence[int] | None = None
                   ) -> dict[str, Any]:
     """What ``host.toml`` holds (module docstring)."""
     offsets = list(offsets_ns) if offsets_ns is not None else [0] * len(camera_ids)
     return {"recording_format": RECORDING_FORMAT, "blobcap": hal.__version__,
             "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z"),
             "camera_ids": [int(c) for c in camera_ids], "clock_offsets_ns": [int(o) for o in offsets],
-            "host": _table(config)}
+            "host": to_table(config)}
 
 
-def host_config_from(table: Mapping[str, Any], where: str = "host settings") -> HostConfig:
-    """The `HostConfig` of a ``[host]`` table (inverse of `settings_dict`'s). Raises ConfigError."""
-    return _from_table(HostConfig, table, where)
+def host_config_from(table: Mapping[str, Any], where: str = "host settings") -> PipelineConfig:
+    """The `PipelineConfig` of a ``[host]`` table (inverse of `settings_dict`'s). Raises ConfigError."""
+    return from_table(PipelineConfig, table, where, path="host")
 
 
 # -- recording ------------------------------------------------------------------------------------
@@ -171,7 +123,7 @@ class Recorder:
         self._thread: threading.Thread | None = None
 
     @classmethod
-    def create(cls, directory: str | Path, rig: Rig, config: HostConfig, *, clock: Clock,
+    def create(cls, directory: str | Path, rig: Rig, config: PipelineConfig, *, clock: Clock,
                camera_ids: Sequence[int] | None = None, offsets_ns: Sequence[int] | None = None,
                flush_interval_s: float = 0.5, fsync: bool = True) -> "Recorder":
         """Start a recording in `directory` (created; it must not already hold one)."""
@@ -236,7 +188,7 @@ class Recorder:
 
 
 @contextlib.contextmanager
-def recording(directory: str | Path | None, receiver: Receiver, rig: Rig, config: HostConfig, *,
+def recording(directory: str | Path | None, receiver: Receiver, rig: Rig, config: PipelineConfig, *,
               clock: Clock, flush_interval_s: float = 0.5) -> Iterator[Recorder | None]:
     """Record what `receiver` gets into `directory` while the block runs (None: do nothing).
     Attach before the receiver's first call, so the log starts with its first poll."""
@@ -280,7 +232,7 @@ class Recording:
 
     directory: Path
     rig: Rig
-    config: HostConfig
+    config: PipelineConfig
     camera_ids: tuple[int, ...]
     offsets_ns: dict[int, int]
     log: PacketLog
@@ -298,7 +250,6 @@ class Recording:
             raise ConfigError(f"host settings {settings_path}: not found; is {d} a recording?") from None
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"host settings {settings_path}: unreadable ({exc})") from exc
-        where = str(settings_path)
         if settings.get("recording_format") != RECORDING_FORMAT:
             raise ConfigError(f"host settings {settings_path}: recording_format {settings.get('recording_format')!r}, "
                               f"this host reads {RECORDING_FORMAT}")
@@ -310,7 +261,7 @@ class Recording:
             raise ConfigError(f"host settings {settings_path}: missing or bad key ({exc})") from exc
         if len(offsets) != len(ids):
             raise ConfigError(f"host settings {settings_path}: {len(offsets)} clock offsets for {len(ids)} cameras")
-        config = host_config_from(host_table, where)
+        config = host_config_from(host_table, f"host settings {settings_path}")
         rig = Rig.load(d / RIG_NAME)
         log = read_log(d / LOG_NAME)
         return cls(d, rig, config, ids, dict(zip(ids, offsets)), log)

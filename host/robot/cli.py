@@ -1,14 +1,14 @@
 # SPDX-License-Identifier: MIT
 """``blobcap-host robot``: the robot relay's commands (thin adapters over `host.robot.link`).
 
-    blobcap-host robot ping  --port URL --profile FILE
-    blobcap-host robot pose  --port URL --profile FILE --joint NAME=DEG [--joint ...] [--seconds S]
-    blobcap-host robot sim   --profile FILE
+    blobcap-host robot ping  --robot URL [--robot-profile FILE|NAME]
+    blobcap-host robot pose  --robot URL [--robot-profile FILE|NAME] --joint NAME=DEG [--joint ...] [--seconds S]
+    blobcap-host robot sim   [--robot-profile FILE|NAME]
     blobcap-host robot estop [--release] [--control PATH]
     blobcap-host robot bench [--json] [--frames N]
 
 ``run`` and ``demo`` relay live with ``--robot URL --robot-profile FILE [--dry-run]`` (``demo
---robot sim`` starts the simulated robot itself): `robot_options` / `relay_config` below.
+--robot sim`` starts the simulated robot itself): the options below, read into `host.config.RobotOptions`.
 """
 
 from __future__ import annotations
@@ -30,16 +30,16 @@ robot_app = typer.Typer(help="The robot relay: ping servos, pose the robot, simu
                         no_args_is_help=True, add_completion=False, rich_markup_mode=None)
 
 
-PortOpt = Annotated[str, typer.Option("--port", metavar="URL", help="The servo bus: a device path "
+PortOpt = Annotated[str, typer.Option("--robot", metavar="URL", help="The servo bus: a device path "
                                       "(/dev/ttyUSB0, the simulated robot's /dev/pts/N) or a pyserial URL.")]
-ProfileOpt = Annotated[Path, typer.Option("--profile", metavar="FILE", help="The robot profile TOML "
-                                          "(deploy/robots/).")]
+ProfileOpt = Annotated[Path, typer.Option("--robot-profile", metavar="FILE|NAME", help="The robot profile TOML "
+                                          "or a built-in one's name (deploy/robots/ links to them).")]
 ControlOpt = Annotated[Path | None, typer.Option("--control", metavar="PATH", help="The running link's e-stop "
                                                  "socket [default: $XDG_RUNTIME_DIR/blobcap-robot-UID.sock].")]
 
 
 @robot_app.command("ping")
-def ping(port: PortOpt, profile: ProfileOpt,
+def ping(port: PortOpt, profile: ProfileOpt = Path(DEFAULT_PROFILE),
          timeout: Annotated[float, typer.Option("--timeout", metavar="S", help="Reply timeout per servo.")] = 0.05,
          ) -> None:
     """Ping every servo of the profile: one line each; exit code 1 naming the ones that do not answer."""
@@ -91,10 +91,11 @@ def _parse_joints(prof, joints: list[str]) -> dict[str, float]:
 
 
 @robot_app.command("pose")
-def pose(port: PortOpt, profile: ProfileOpt,
+def pose(port: PortOpt,
          joint: Annotated[list[str], typer.Option("--joint", metavar="NAME=DEG", help="A servo (by its profile "
                                                   "name) and its angle in degrees, servo frame; repeat. Servos "
                                                   "not named stay where they are.")],
+         profile: ProfileOpt = Path(DEFAULT_PROFILE),
          seconds: Annotated[float | None, typer.Option("--seconds", metavar="S", help="Hold for S seconds after "
                                                        "arriving, then exit [default: until Ctrl-C].")] = None,
          control: ControlOpt = None,
@@ -140,14 +141,15 @@ def pose(port: PortOpt, profile: ProfileOpt,
 
 
 @robot_app.command("sim")
-def sim(profile: Annotated[Path, typer.Option("--profile", metavar="FILE", help="The robot profile TOML.")]
+def sim(profile: Annotated[Path, typer.Option("--robot-profile", metavar="FILE|NAME", help="The robot profile "
+                                               "TOML or a built-in one's name.")]
         = Path(DEFAULT_PROFILE),
         seconds: Annotated[float | None, typer.Option("--seconds", metavar="S", help="Run S seconds [default: "
                                                       "until Ctrl-C].")] = None,
         ) -> None:
     """Simulate the profile's robot on a pseudo-terminal and show its joints until Ctrl-C.
 
-    Prints the device path (give it to --port, or to `run --robot`), then a table of every servo
+    Prints the device path (give it to --robot), then a table of every servo
     (goal, present position, angle, torque) refreshed in place on a terminal, every 2 s otherwise.
     """
     from host.robot.retarget import load_profile
@@ -215,20 +217,9 @@ def bench(as_json: Annotated[bool, typer.Option("--json", help="One JSON object 
 RobotOpt = Annotated[str | None, typer.Option("--robot", metavar="URL", help="Relay the pose to a robot on this "
                                               "serial port (device path or pyserial URL; 'sim': a simulated "
                                               "robot on a pseudo-terminal).")]
-RobotProfileOpt = Annotated[Path | None, typer.Option("--robot-profile", metavar="FILE", help="The robot profile "
+RobotProfileOpt = Annotated[Path | None, typer.Option("--robot-profile", metavar="FILE|NAME", help="The robot profile "
                                                       "TOML or a built-in profile's name [default: op3-xm430].")]
-DryRunOpt = Annotated[bool, typer.Option("--dry-run", help="With --robot: log the command frames (hex) instead of "
+DryRunOpt = Annotated[bool | None, typer.Option("--dry-run", help="With --robot: log the command frames (hex) instead of "
                                          "opening the port.")]
-RobotTorqueOffOpt = Annotated[bool, typer.Option("--robot-torque-off", help="At the end, after parking the robot "
+RobotTorqueOffOpt = Annotated[bool | None, typer.Option("--robot-torque-off", help="At the end, after parking the robot "
                                                  "in its safe pose, switch its torque off.")]
-
-
-def relay_config(robot: str | None, robot_profile: Path | None, dry_run: bool, torque_off: bool = False):
-    """The `host.robot.link.RelayConfig` of the run/demo options (None without --robot)."""
-    from host.robot.link import RelayConfig
-
-    if robot is None:
-        if dry_run or robot_profile is not None:
-            raise typer.BadParameter("--dry-run and --robot-profile need --robot URL (or --robot sim)")
-        return None
-    return RelayConfig(port=robot, profile=robot_profile or DEFAULT_PROFILE, dry_run=dry_run, torque_off=torque_off)
