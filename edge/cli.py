@@ -425,7 +425,7 @@ def config_from_rig(
     for f in files:
         note = "  (camera URL is a placeholder: edit it)" if f.placeholder else ""
         typer.echo(f"{out / f.file_name}: camera {f.name}{note}")
-    typer.echo(f"copy each to /etc/blobcap/ on its camera's PC, then: systemctl enable --now blobcap-edge@NAME",
+    typer.echo("copy each to /etc/blobcap/ on its camera's PC, then: systemctl enable --now blobcap-edge@NAME",
                err=True)
 
 

@@ -18,12 +18,13 @@ from pathlib import Path, PurePosixPath
 import pytest
 from typer.testing import CliRunner
 
+from helpers import REPO
+
 from edge.cli import app
 from edge.config import load_config
 from edge.deploy import PLACEHOLDER_CAMERA, edge_configs
 from hal.calibration import Rig
 from hal.errors import ConfigError
-from helpers import REPO
 
 runner = CliRunner()
 RIGS = sorted((REPO / "deploy/rigs").glob("*.toml"))
