@@ -83,9 +83,9 @@ def port_error(port: str, exc: BaseException, doing: str) -> HalError:
 def _open_error(url: str, exc: BaseException) -> HalError:
     code = _errno(exc)
     if code == errno.ENOENT or code == errno.ENODEV or code == errno.ENXIO:
-        return DeviceNotFound(f"serial port {url}: not found; plug the adapter in or give --port")
+        return DeviceNotFound(f"serial port {url}: not found; plug the adapter in, or name the port it is on (ls /dev/serial/by-id)")
     if code == errno.ECONNREFUSED:
-        return DeviceNotFound(f"serial port {url}: connection refused; is the server running? or give --port")
+        return DeviceNotFound(f"serial port {url}: connection refused; is the server running, or is it another port?")
     if code in (errno.EACCES, errno.EPERM):
         return DeviceError(f"serial port {url}: permission denied; add your user to the dialout group "
                            f"(or a udev rule) and log in again")

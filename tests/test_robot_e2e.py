@@ -200,19 +200,19 @@ def test_ping_command_names_missing_servos():
 
     ids = tuple(i for i in OP3.ids if i not in (7, 13))
     with PtyServoDevice(SimBusConfig("dynamixel2", ids=ids)) as device:
-        r = _cli("robot", "ping", "--port", device.port, "--profile", str(REPO / "deploy/robots/op3-xm430.toml"))
+        r = _cli("robot", "ping", "--robot", device.port, "--robot-profile", str(REPO / "deploy/robots/op3-xm430.toml"))
     assert r.returncode == 1
     lines = r.stdout.splitlines()
     assert len(lines) == 20 and "servo   7 r_hip_yaw      no answer" in lines
     assert r.stderr.strip().splitlines()[-1].startswith("blobcap-host: error: servo 7, 13 of ")
-    r = _cli("robot", "ping", "--port", "/dev/ttyUSB-nope", "--profile", str(REPO / "deploy/robots/op3-xm430.toml"))
+    r = _cli("robot", "ping", "--robot", "/dev/ttyUSB-nope", "--robot-profile", str(REPO / "deploy/robots/op3-xm430.toml"))
     assert r.returncode == 1 and "/dev/ttyUSB-nope: not found" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_invalid_profile_from_the_command_line(tmp_path):
     bad = tmp_path / "x.toml"
     bad.write_text((REPO / "deploy/robots/op3-xm430.toml").read_text().replace("max_deg = 45", "max_deg = -300", 1))
-    r = _cli("robot", "ping", "--port", "loop://", "--profile", str(bad))
+    r = _cli("robot", "ping", "--robot", "loop://", "--robot-profile", str(bad))
     assert r.returncode == 1
     assert r.stderr.strip() == (f"blobcap-host: error: robot profile {bad}: servos[0].max_deg: must be > min_deg "
                                 f"(-300 <= -170)")
@@ -221,7 +221,7 @@ def test_invalid_profile_from_the_command_line(tmp_path):
 def test_pose_command_ramps_and_holds():
     device = start_sim(OP3)
     try:
-        r = _cli("robot", "pose", "--port", device.port, "--profile", str(REPO / "deploy/robots/op3-xm430.toml"),
+        r = _cli("robot", "pose", "--robot", device.port, "--robot-profile", str(REPO / "deploy/robots/op3-xm430.toml"),
                  "--joint", "r_sho_pitch=-30", "--joint", "l_el=-45", "--seconds", "0.3")
         assert r.returncode == 0, r.stderr
         snap = device.snapshot()

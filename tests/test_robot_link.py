@@ -140,7 +140,7 @@ def test_write_failure_reconnects_with_backoff_and_capture_goes_on():
     def opener():
         attempts.append(r.clock.now_ns())
         if fail["open"]:
-            raise DeviceNotFound("serial port /dev/pts/99: not found; plug the adapter in or give --port")
+            raise DeviceNotFound("serial port /dev/pts/99: not found; plug the adapter in, or name the port it is on (ls /dev/serial/by-id)")
         bus.fail_writes = False
         return bus
 

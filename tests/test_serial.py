@@ -28,7 +28,7 @@ def test_loop_url_is_a_loopback():
 def test_missing_port_is_device_not_found_with_a_one_line_message():
     with pytest.raises(DeviceNotFound) as info:
         open_serial("/dev/ttyUSB9", 57_600)
-    assert str(info.value) == "serial port /dev/ttyUSB9: not found; plug the adapter in or give --port"
+    assert str(info.value) == "serial port /dev/ttyUSB9: not found; plug the adapter in, or name the port it is on (ls /dev/serial/by-id)"
     assert isinstance(info.value.__cause__, serial.SerialException)
     assert isinstance(info.value, LookupError)
 

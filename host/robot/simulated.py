@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: MIT
 """The simulated robot of a profile: `hal.servo.sim.PtyServoDevice` built from it, and its table.
 
-    device = start_sim(profile)           # device.port: the /dev/pts/N path to give --port / --robot
+    device = start_sim(profile)           # device.port: the /dev/pts/N path to give --robot
     print(format_sim_table(profile, device.snapshot()))
 
 The device is built from the profile as plain data (`sim_config`): its protocol and servo ids,
