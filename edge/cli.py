@@ -35,12 +35,24 @@ if TYPE_CHECKING:
 app = make_app("blobcap edge agent: one camera's capture and 2-D blob extraction.")
 app.add_typer(devices, name="devices")
 
-CameraOpt = Annotated[str, typer.Option("--camera", "-c", metavar="URL",
+
+def _camera_url(url: str | None) -> str | None:
+    """The camera URL's scheme and options checked as the command line is parsed, before anything
+    opens: a typo is one line naming the URL and the option (BadURL), not a later failure."""
+    if url is not None:
+        from hal.camera import parse_camera_url
+
+        parse_camera_url(url)
+    return url
+
+
+CameraOpt = Annotated[str, typer.Option("--camera", "-c", metavar="URL", callback=_camera_url,
                                         help="Camera URL, e.g. 'sim://?camera=0' (see: devices list).")]
 KeyOpt = Annotated[Path | None, typer.Option(
     "--key", metavar="FILE", help="The rig key (from: blobcap-host key new): sign every datagram to the host and "
                                   "take only its signed answers. Needed when the host has one.")]
-FramesOpt = Annotated[int | None, typer.Option("--frames", "-n", min=0, metavar="N",
+# N >= 1, as the host's: 0 frames would record an empty take or start an agent that sends nothing.
+FramesOpt = Annotated[int | None, typer.Option("--frames", "-n", min=1, metavar="N",
                                                   help="Stop after N frames (default: at the end or on Ctrl-C).")]
 
 

@@ -40,7 +40,8 @@ from edge.blobs import TrackerConfig
 from hal import link, tomlw
 from hal.config import from_table
 from hal.errors import ConfigError
-from hal.url import parse, split
+from hal.camera import parse_camera_url
+from hal.url import parse
 
 __all__ = ["EdgeConfig", "load_config", "override", "parse_size", "DEFAULT_PROCESSING_SIZE"]
 
@@ -142,7 +143,7 @@ class EdgeConfig:
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"{name} = {getattr(self, name)!r} is not a URL string")
         if self.camera:
-            split(self.camera)  # the syntax now; the backend checks its options when opening
+            parse_camera_url(self.camera)  # its options too: a typo is named before anything loads
         if self.host:
             parse(self.host, link.SENDER_SCHEMES, kind="host link")
         if self.camera_id is not None and (isinstance(self.camera_id, bool) or not isinstance(self.camera_id, int)

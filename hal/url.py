@@ -9,11 +9,15 @@ The target is everything between ``://`` and ``?`` (netloc and path joined, as p
 Each backend declares its options once, as a `Scheme`: names, types, defaults, choices and one
 line of help. That declaration is both the validator and the text of every error message, so the
 documentation and the errors cannot drift apart. An unknown scheme, an unknown option, a repeated
-option or a value of the wrong type raises `BadURL` with the expected form and the valid options.
+option or a value of the wrong type raises `BadURL` with the expected form and the valid options;
+an unknown option is one line naming the URL, the option and the nearest known one::
+
+    camera sim://?camra=0: unknown option 'camra' (did you mean 'camera'?)
 """
 
 from __future__ import annotations
 
+import difflib
 import urllib.parse
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -176,7 +180,11 @@ def parse(text: str, schemes: Mapping[str, Scheme], kind: str = "device") -> Dev
     for name, raw in pairs:
         opt = scheme.options.get(name)
         if opt is None:
-            raise fail(f"unknown option {name!r}")
+            # One line naming the URL, the key and the nearest known key: a typo is the usual
+            # cause, and the whole form would bury the one word to fix.
+            near = difflib.get_close_matches(name, list(scheme.options), n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"known: {', '.join(scheme.options) or 'none'}"
+            raise BadURL(f"{kind} {text}: unknown option {name!r} ({hint})")
         if name in given:
             raise fail(f"option {name!r} given twice")
         try:

@@ -46,11 +46,20 @@ def test_unknown_scheme_lists_known_schemes():
         parse("nope://x", SCHEMES)
 
 
-def test_unknown_option_gives_form_and_options():
+def test_unknown_option_names_the_url_and_the_nearest_known_option():
+    # One line with the one word to fix; the whole form would bury it (issue 13).
     with pytest.raises(BadURL) as exc:
-        parse("cam:///dev/video0?widht=3", SCHEMES)
+        parse("cam:///dev/video0?widht=3", SCHEMES, kind="camera")
+    assert str(exc.value) == "camera cam:///dev/video0?widht=3: unknown option 'widht' (did you mean 'width'?)"
+    with pytest.raises(BadURL) as exc:
+        parse("sim://?zzz=3", SCHEMES)
+    assert str(exc.value) == "device sim://?zzz=3: unknown option 'zzz' (known: camera)"
+
+
+def test_a_bad_value_gives_form_and_options():
+    with pytest.raises(BadURL) as exc:
+        parse("cam:///dev/video0?width=abc", SCHEMES)
     msg = str(exc.value)
-    assert "unknown option 'widht'" in msg
     assert "expected cam:///dev/videoN[?width=INT&fps=NUM&rate=realtime|max&loop=0|1]" in msg
     assert "width (image width px, default 640)" in msg
     assert "\n" not in msg
