@@ -19,6 +19,7 @@ from hal.clock import FakeClock, SystemClock
 from hal.link import open_sender
 from hal.wire import FLAG_FRAMES_LOST, Blob, BlobPacket, Status, encode
 from host.receiver import REASONS, Assembler, Group, Receiver, ReceiverConfig
+from helpers import wait_until
 
 P = 33_333_333           # 30 fps frame period, ns
 HALF = P // 2
@@ -395,7 +396,7 @@ def _udp(port: int) -> socket.socket:
     return s
 
 
-def _collect(rx: Receiver, n: int, timeout_s: float = 5.0) -> list[Group]:
+def _collect(rx: Receiver, n: int, timeout_s: float = 60.0) -> list[Group]:
     got: list[Group] = []
     t_end = time.monotonic() + timeout_s
     while len(got) < n and time.monotonic() < t_end:
@@ -473,9 +474,7 @@ def test_receiver_thread_hands_off_through_a_bounded_queue():
         t = clock.now_ns() - 5 * P
         for k in range(5):   # a one-camera rig: every packet completes its group at once
             tx.send(encode(dataclasses.replace(pkt(0, k), t_capture_ns=t + k * P)))
-        deadline = time.monotonic() + 5
-        while rx.stats().groups < 5 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: rx.stats().groups >= 5, "the receiver thread to assemble 5 groups")
         got = rx.drain()
         s = rx.stats()
         rx.stop()
@@ -498,20 +497,30 @@ def test_receiver_thread_get_returns_groups_in_order():
     assert [g.packets[0].seq for g in got] == [0, 1, 2] and all(g.complete for g in got)
 
 
+class _WaitingLink(_NullLink):
+    """Nothing ever arrives; each receive lets the time it was asked to wait pass on a FakeClock."""
+
+    def __init__(self, clock: FakeClock) -> None:
+        self.fake, self.waits = clock, []
+
+    def recv(self, timeout_s: float):
+        self.waits.append(timeout_s)
+        self.fake.advance(round(timeout_s * 1e9))
+        return None
+
+
 def test_next_groups_honours_a_deadline_without_new_packets():
-    clock = SystemClock()
-    cfg = ReceiverConfig(fps=30, deadline_ms=30)
-    with Receiver.open("mem://receiver-deadline", [0, 1], cfg, clock=clock) as rx, \
-            open_sender("mem://receiver-deadline") as tx:
-        tx.send(encode(dataclasses.replace(pkt(0, 0), t_capture_ns=clock.now_ns())))
-        t0 = time.monotonic()
-        got = []
-        while not got and time.monotonic() - t0 < 2:
-            got = rx.next_groups(1.0)
-        waited = time.monotonic() - t0
+    clock = FakeClock(T0)
+    link = _WaitingLink(clock)
+    rx = Receiver(link, [0, 1], ReceiverConfig(fps=30, deadline_ms=30), clock=clock)
+    rx.handle(encode(dataclasses.replace(pkt(0, 0), t_capture_ns=T0)), T0)
+    got = rx.next_groups(10.0)
     (g,) = got
     assert g.reason == "deadline" and g.cameras == (0,)
-    assert 0.02 <= waited < 0.5  # one deadline, not the whole timeout
+    # One receive, as long as the group's deadline, not the whole 10 s timeout (the wait it asked
+    # for, not a stopwatch: it holds on a loaded machine).
+    (wait_s,) = link.waits
+    assert 0.02 <= wait_s < 0.5
 
 
 def test_receiver_lock_allows_stats_from_another_thread():
