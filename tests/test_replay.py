@@ -140,7 +140,7 @@ def test_unreadable_sources_are_device_not_found(tmp_path):
         open_camera(f"replay://{tmp_path / 'junk.mp4'}")
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "take.toml").write_text("take_format = 1\n")
-    with pytest.raises(DeviceNotFound, match=r"replay://.*broken.*take.toml has no 'camera'"):
+    with pytest.raises(DeviceNotFound, match=r"replay://.*broken: take .*broken: take.toml: width: missing"):
         open_camera(f"replay://{tmp_path / 'broken'}")
 
 
