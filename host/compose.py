@@ -105,7 +105,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
                 raise ValueError("assemble: give listen or an open receiver")
             receiver = stack.enter_context(Receiver.open(listen, camera_ids_of(rig), pipeline.receiver, clock, key=key))
         recorder = stack.enter_context(recording(record, receiver, rig, pipeline, clock=clock))
-        export_sinks = stack.enter_context(exporting(export, pipeline, rig))
+        export_sinks = stack.enter_context(exporting(export, pipeline, rig, dims=pipe.model_dims))
         edge_feedback = (EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch)
                          if feedback and hasattr(receiver, "send_to_camera") else None)
         if board is not None:
@@ -160,7 +160,14 @@ def run_host(config: HostConfig, *, stop: threading.Event, clock: Clock | None =
         tick = None
         if notify is not None:
             notify.ready(line)
-            tick = notify.watchdog
+            status_every_ns = round(config.pipeline.stats_interval_s * 1e9)
+            next_status = [0]
+
+            def tick(now_ns: int) -> None:      # the loop's idle hook: it must not block
+                notify.watchdog(now_ns)
+                if now_ns >= next_status[0]:    # `systemctl status` shows the last stats line
+                    next_status[0] = now_ns + status_every_ns
+                    notify.status(host.receiver.stats().summary())
         stats = run_loop(host.receiver, host.pipeline, clock=clock, frames=config.frames, until_end=config.until_end,
                          stop=stop, sinks=host.sinks(lambda pose: latencies.append(pose.latency_ns)), tick=tick)
         rstats = host.receiver.stats()

@@ -378,8 +378,8 @@ def test_video_writer_with_any_draw_function(tmp_path):
 
 def test_video_without_a_renderer_is_not_supported(monkeypatch):
     monkeypatch.setitem(sys.modules, "host.space.render", None)      # as if host/space/render.py did not exist
-    import host
+    import host.space
 
-    monkeypatch.delattr(host, "render", raising=False)
+    monkeypatch.delattr(host.space, "render", raising=False)
     with pytest.raises(NotSupported, match="not available yet"):
         video_renderer(arc_rig(2), PipelineConfig())

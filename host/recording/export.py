@@ -459,12 +459,13 @@ def require_video() -> None:
     _render_modules()
 
 
-def video_renderer(rig: Any, config: PipelineConfig) -> Callable[[PoseFrame], np.ndarray]:
+def video_renderer(rig: Any, config: PipelineConfig, dims: BodyDims | None = None
+                   ) -> Callable[[PoseFrame], np.ndarray]:
     """A pose -> frame function for the video: the renderer's view (`host.space.render`, with the rig's
     frusta) of the avatar and the ball, the ball driven by the poses' feet through `host.space.scene`
     at their capture times, as live. Stateful (the scene), so one per video and one thread."""
     render, scene = _render_modules()
-    dims = BodyDims.from_height(config.height_m)
+    dims = dims or BodyDims.from_height(config.height_m)
     renderer = render.Renderer(rig=rig, dims=dims)
     scene_config = scene.SceneConfig()
     state = [scene.SceneState.initial(scene_config)]
@@ -488,22 +489,24 @@ def _open(path: Path, mode: str, what: str, **kwargs: Any) -> Any:
 
 
 @contextlib.contextmanager
-def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, block: bool = False
-              ) -> Iterator[list[BackgroundSink]]:
+def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, block: bool = False,
+              dims: BodyDims | None = None) -> Iterator[list[BackgroundSink]]:
     """The pose sinks for `paths` while the block runs; closed (files completed) at its end.
     config: the host's (the subject's height, the capture rate). rig: for the video's renderer.
-    block: see `BackgroundSink` (False live, True offline)."""
+    block: see `BackgroundSink` (False live, True offline). dims: the skeleton the files are
+    written with (the pipeline's model; default: from the config's height)."""
     fps = config.receiver.fps
+    dims = dims or BodyDims.from_height(config.height_m)
     sinks: list[BackgroundSink] = []
     with contextlib.ExitStack() as stack:
-        draw = video_renderer(rig, config) if paths.video is not None else None  # fail before any file
+        draw = video_renderer(rig, config, dims) if paths.video is not None else None  # fail before any file
 
         def add(sink: BackgroundSink) -> None:
             sinks.append(sink)
             stack.callback(sink.close)   # closed in reverse order, also when a later one fails to open
 
         if paths.bvh is not None:
-            writer = BvhWriter(_open(paths.bvh, "w+b", "BVH file"), BodyDims.from_height(config.height_m), fps)
+            writer = BvhWriter(_open(paths.bvh, "w+b", "BVH file"), dims, fps)
             add(BackgroundSink(writer, "BVH", block=block))
         if paths.csv is not None:
             add(BackgroundSink(CsvWriter(_open(paths.csv, "w", "CSV file", newline="", encoding="utf-8")), "CSV",
