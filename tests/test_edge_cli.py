@@ -22,7 +22,7 @@ import pytest
 from typer.testing import CliRunner
 
 from camera_helpers import write_png_folder
-from conftest import REPO
+from helpers import REPO
 from edge.cli import app
 from edge.colour import load_colours
 from hal import wire
@@ -217,7 +217,10 @@ def test_background_capture_ctrl_c_writes_nothing(tmp_path):
     out = tmp_path / "bg.npz"
     proc = start_edge("background", "capture", "--camera", "sim://?camera=0&performer=off", "--frames", "300",
                       "--out", str(out))
-    first = proc.stderr.readline()  # the first progress line: capturing has begun
+    # The first progress line: frame 1 is captured, inside the block that turns Ctrl-C into "nothing
+    # written". (It used to run to 300/300 when the suite was started with SIGINT ignored, which the
+    # child inherited: conftest.py restores it, as a terminal gives it.)
+    first = proc.stderr.readline()
     assert "capturing background" in first, first
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
