@@ -36,7 +36,6 @@ import logging
 import math
 import shutil
 import tempfile
-import tomllib
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -167,13 +166,18 @@ def setup_steps(config: DemoConfig, rig_path: Path, n: int, work: Path) -> tuple
     return first, second
 
 
+def _edge_table(cam: Any, i: int) -> dict[str, Any]:
+    # The camera's view of the subject (`[tracker] view_deg`, from the rig) is what the 2DPM's
+    # start-up naming needs.
+    return {"camera_id": i, "tracker": {"view_deg": round(view_deg(cam), 3)}}
+
+
 def edge_configs(rig: Rig, work: Path) -> list[Path]:
-    """One edge config per camera, as an operator would deploy them: the camera's view of the
-    subject (`[tracker] view_deg`, from the rig) is what the 2DPM's start-up naming needs."""
+    """One edge config per camera, as an operator would deploy them (`_edge_table`)."""
     paths = []
     for i, cam in enumerate(rig):
         path = work / f"edge_{i}.toml"
-        path.write_text(tomlw.dumps({"camera_id": i, "tracker": {"view_deg": round(view_deg(cam), 3)}}))
+        path.write_text(tomlw.dumps(_edge_table(cam, i)), encoding="utf-8")
         paths.append(path)
     return paths
 
@@ -183,8 +187,9 @@ def deployed_edge_configs(rig: Rig, work: Path) -> list[Path]:
     (``background_K.npz``, ``colours_K.toml`` beside the config, as `setup_steps` writes them),
     so a config alone runs its camera: what ``blobcap-host process`` and the benches hand on."""
     out = []
-    for k, path in enumerate(edge_configs(rig, work)):
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    for k, cam in enumerate(rig):
+        path = work / f"edge_{k}.toml"
+        data = _edge_table(cam, k)
         # Paths relative to the config, as an operator keeps a camera's files together.
         data = {"camera_id": data.pop("camera_id"), "background": f"background_{k}.npz",
                 "colours": f"colours_{k}.toml", **data}
