@@ -9,7 +9,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 import tomllib
 import zlib
 from pathlib import Path
@@ -19,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from helpers import REPO, free_udp_port
+from helpers import REPO, Child, free_udp_port, wait_until
 from hal import tomlw
 from hal.calibration import arc_rig
 from hal.clock import FakeClock, SystemClock
@@ -199,14 +198,14 @@ def test_a_killed_recording_loses_at_most_the_last_second(tmp_path, scene):
     rig_path = tmp_path / "rig.toml"
     rig.dump(rig_path)
     port, out = free_udp_port(), tmp_path / "rec"
-    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
-                             f"udp://127.0.0.1:{port}", "--record", str(out), "--no-console", "--no-table"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
+    host = Child([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
+                  f"udp://127.0.0.1:{port}", "--record", str(out), "--no-console", "--no-table"],
+                 stdout=subprocess.DEVNULL)
+    proc = host.proc
     try:
-        deadline = time.monotonic() + 30
-        while not (out / LOG_NAME).exists() and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        assert (out / LOG_NAME).exists(), proc.stderr.read().decode() if proc.poll() is not None else "no log"
+        host.wait_for("listening on")                         # bound: nothing sent from here on is lost
+        wait_until(lambda: (out / LOG_NAME).exists() or proc.poll() is not None, "the recording's log file")
+        assert (out / LOG_NAME).exists(), host.err.text
         clock = SystemClock()
         sent: list[tuple[int, int]] = []          # (send time, counter)
         with open_sender(f"udp://127.0.0.1:{port}") as tx:
@@ -220,9 +219,7 @@ def test_a_killed_recording_loses_at_most_the_last_second(tmp_path, scene):
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.stderr.close()
+        host.kill()
     from hal.wire import decode
 
     logged = {decode(r.data).counter for r in read_log(out / LOG_NAME).records if isinstance(r, Datagram)}
@@ -443,5 +440,7 @@ def test_demo_record_then_replay_gives_the_live_poses(tmp_path):
         return table
 
     live, replayed = rows(live_csv), rows(replay_csv)
-    assert len(live) >= 60
+    # What the test is about: the replay gives the live poses, row for row. How many a 3 s demo
+    # gives depends on the machine (~90 quiet, 43 seen with both cores loaded); some there must be.
+    assert live, "the live demo wrote no poses"
     assert replayed == live
