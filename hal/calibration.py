@@ -18,10 +18,17 @@ TOML schema, so rigs calibrated with anipose, Pose2Sim, FreeMoCap or Caliscope l
     rotation = [rx, ry, rz]                    # Rodrigues, world -> camera (a 3×3 matrix also read)
     translation = [tx, ty, tz]                 # metres, world -> camera
 
-Tables without ``matrix`` (``[metadata]``, Caliscope's ``[charuco]``), unknown keys inside camera
-tables, the form of the rotation (vector or matrix), the number of distortion values and whether
-sizes were written as floats are all kept, so a loaded file writes back without loss. New rigs get
+Tables without any of ``matrix``, ``distortions``, ``rotation``, ``translation`` (``[metadata]``,
+Caliscope's ``[charuco]``), unknown keys inside camera tables (``fisheye``, Caliscope's ``port``),
+the form of the rotation (vector or matrix), the number of distortion values and whether sizes
+were written as floats are all kept, so a loaded file writes back without loss. New rigs get
 zero-padded keys (``cam_00``, ``cam_01``, ...) because anipose sorts table names as strings.
+
+A camera table is read by `hal.config.from_table` (its file form is `_CameraTable`), so what is
+wrong is one line naming the file and the dotted key, as for every other blobcap file::
+
+    rig file studio.toml: cam_00.rotation: missing (a Rodrigues vector or a 3×3 matrix, world -> camera)
+    rig file studio.toml: cam_00.matrix: must be a 3×3 camera matrix with fx, fy > 0
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ import cv2
 import numpy as np
 
 from hal import tomlw
+from hal.config import from_table
 from hal.errors import ConfigError
 
 # Iterate undistortion to convergence: OpenCV's default is a fixed 5 iterations, which leaves
@@ -64,24 +72,34 @@ def _shown(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-def _numbers(value: Any, what: str, expected: str) -> np.ndarray:
-    """`value` as a float64 array, or ValueError "`what` must be `expected`, got ...". A file can
-    hold anything where numbers belong (a string, a table, a ragged or nested list, true, an
-    integer beyond 64 bits), and numpy's own errors for those neither name the key nor say what
-    was wanted."""
+class _Invalid(ValueError):
+    """A `CameraModel` check that failed: "camera NAME: KEY PROBLEM", with the rig file's key
+    (``matrix``, ``distortions``, ``size``, ``rotation``, ``translation``) and the problem kept
+    apart, so that a rig file's error can put the problem at its dotted key."""
+
+    def __init__(self, camera: str, key: str, problem: str) -> None:
+        super().__init__(f"camera {camera!r}: {key} {problem}")
+        self.key, self.problem = key, problem
+
+
+def _numbers(value: Any, camera: str, key: str, expected: str) -> np.ndarray:
+    """`value` as a float64 array, or `_Invalid` "`key` must be `expected`, got ...". Code can
+    pass anything where numbers belong (a string, a table, a ragged or nested list, an integer
+    beyond 64 bits), and numpy's own errors for those neither name the key nor say what was
+    wanted."""
     try:
         raw = np.asarray(value) if not isinstance(value, Mapping) else None
     except (TypeError, ValueError, OverflowError):   # ragged lists
         raw = None
     if raw is None or raw.dtype.kind not in "iuf":
-        raise ValueError(f"{what} must be {expected}, got {_shown(value)}")
+        raise _Invalid(camera, key, f"must be {expected}, got {_shown(value)}")
     return raw.astype(np.float64, copy=False)
 
 
-def _vec(value: Any, n: int, what: str) -> np.ndarray:
-    arr = _numbers(value, what, f"{n} finite numbers").reshape(-1)
+def _vec(value: Any, n: int, camera: str, key: str) -> np.ndarray:
+    arr = _numbers(value, camera, key, f"{n} finite numbers").reshape(-1)
     if arr.size != n or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{what} must be {n} finite numbers, got {_shown(value)}")
+        raise _Invalid(camera, key, f"must be {n} finite numbers, got {_shown(value)}")
     return arr
 
 
@@ -106,23 +124,24 @@ class CameraModel:
     form: TableForm | None = None
 
     def __post_init__(self) -> None:
-        K = _numbers(self.matrix, f"camera {self.name!r}: matrix", "a 3×3 camera matrix")
+        name = self.name
+        K = _numbers(self.matrix, name, "matrix", "a 3×3 camera matrix")
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"camera {self.name!r}: matrix must be a 3×3 camera matrix with fx, fy > 0")
-        dist = _numbers(self.dist, f"camera {self.name!r}: distortions", "a list of numbers").reshape(-1)
+            raise _Invalid(name, "matrix", "must be a 3×3 camera matrix with fx, fy > 0")
+        dist = _numbers(self.dist, name, "distortions", "a list of numbers").reshape(-1)
         if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
-            raise ValueError(f"camera {self.name!r}: distortions must have 4, 5, 8, 12 or 14 values")
+            raise _Invalid(name, "distortions", "must have 4, 5, 8, 12 or 14 values")
         size = tuple(self.size) if isinstance(self.size, (tuple, list, np.ndarray)) else ()
         if (len(size) != 2 or not all(isinstance(s, numbers.Real) and not isinstance(s, bool)
                                       and math.isfinite(s) for s in size)):
-            raise ValueError(f"camera {self.name!r}: size must be [width, height] in pixels, got {_shown(self.size)}")
+            raise _Invalid(name, "size", f"must be [width, height] in pixels, got {_shown(self.size)}")
         w, h = (int(round(float(s))) for s in size)
         if w <= 0 or h <= 0:
-            raise ValueError(f"camera {self.name!r}: size must be [width, height] > 0")
+            raise _Invalid(name, "size", "must be [width, height] > 0")
         object.__setattr__(self, "matrix", K)
         object.__setattr__(self, "dist", dist)
-        object.__setattr__(self, "rvec", _vec(self.rvec, 3, f"camera {self.name!r} rotation"))
-        object.__setattr__(self, "tvec", _vec(self.tvec, 3, f"camera {self.name!r} translation"))
+        object.__setattr__(self, "rvec", _vec(self.rvec, 3, name, "rotation"))
+        object.__setattr__(self, "tvec", _vec(self.tvec, 3, name, "translation"))
         object.__setattr__(self, "size", (w, h))
         object.__setattr__(self, "key", self.key or self.name)
         for arr in (self.matrix, self.dist, self.rvec, self.tvec):
@@ -242,34 +261,51 @@ class CameraModel:
         return table
 
     @classmethod
-    def from_table(cls, key: str, table: Mapping[str, Any]) -> "CameraModel":
-        """Build from one TOML camera table; raises ValueError naming the bad key."""
-        for required in ("size", "matrix", "rotation", "translation"):
-            if required not in table:
-                raise ValueError(f"camera [{key}] has no {required!r} key")
-        rotation = _numbers(table["rotation"], f"camera [{key}]: 'rotation'", "a Rodrigues vector or a 3×3 matrix")
-        raw_matrix = None
+    def from_table(cls, key: str, table: Mapping[str, Any], source: str = "rig file <table>") -> "CameraModel":
+        """Build from the camera table `key` of a rig file (`source`, as errors name it); raises
+        ConfigError "`source`: `key`.KEY: problem" (`hal.config.from_table`)."""
+        return from_table(_CameraTable, table, source, path=key, key=key, order=tuple(table)).camera
+
+
+@dataclass(frozen=True, eq=False)
+class _CameraTable:
+    """One camera table as a rig file holds it (the anipose/Pose2Sim schema, module docstring),
+    read by `hal.config.from_table`; `camera` is the `CameraModel` it makes. rotation and
+    translation have no default here, though a CameraModel's do: a camera without its pose is a
+    broken file, not a camera at the origin. The table's other keys are kept in `extra`; `key`
+    (the table's name) and `order` (its keys in file order) are given by the loader."""
+
+    size: tuple[int | float, int | float] = field(metadata={"doc": "[width, height] px"})
+    matrix: np.ndarray = field(metadata={"shape": (3, 3), "doc": "the 3×3 camera matrix"})
+    rotation: np.ndarray = field(metadata={"doc": "a Rodrigues vector or a 3×3 matrix, world -> camera"})
+    translation: np.ndarray = field(metadata={"doc": "[tx, ty, tz] m, world -> camera"})
+    name: str | None = None                   # the table's key when absent (Caliscope)
+    distortions: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    extra: dict[str, Any] = field(default_factory=dict, metadata={"rest": True})
+    key: str = ""
+    order: tuple[str, ...] = ()
+    camera: CameraModel = field(init=False)
+
+    def __post_init__(self) -> None:
+        rotation, raw_matrix = self.rotation, None
         if rotation.shape == (3, 3):
             if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
-                raise ValueError(f"camera [{key}]: 'rotation' is a 3×3 matrix but not a rotation")
+                raise ValueError("rotation: a 3×3 matrix but not a rotation (not orthonormal, or a mirror)")
             rvec = cv2.Rodrigues(rotation)[0].reshape(3)
             raw_matrix = tuple(tuple(float(x) for x in row) for row in rotation)
         elif rotation.size == 3:
             rvec = rotation.reshape(3)
         else:
-            raise ValueError(f"camera [{key}]: 'rotation' must be a Rodrigues vector or a 3×3 matrix")
-        size = table["size"]
-        if not (isinstance(size, (list, tuple)) and len(size) == 2):
-            raise ValueError(f"camera [{key}]: 'size' must be [width, height]")
-        known = {"name", "size", "matrix", "distortions", "rotation", "translation"}
-        form = TableForm(order=tuple(table.keys()), rotation_matrix=raw_matrix,
-                         size_as_float=any(isinstance(s, float) for s in size))
+            raise ValueError(f"rotation: must be a Rodrigues vector or a 3×3 matrix, got {_shown(rotation)}")
+        form = TableForm(order=self.order, rotation_matrix=raw_matrix,
+                         size_as_float=any(isinstance(s, float) for s in self.size))
         try:
-            return cls(name=str(table.get("name", key)), size=(size[0], size[1]), matrix=table["matrix"],
-                       dist=table.get("distortions", [0.0] * 5), rvec=rvec, tvec=table["translation"], key=key,
-                       extra={k: v for k, v in table.items() if k not in known}, form=form)
-        except ValueError as exc:
-            raise ValueError(f"camera [{key}]: {exc}") from None
+            camera = CameraModel(name=self.key if self.name is None else self.name, size=self.size,
+                                 matrix=self.matrix, dist=self.distortions, rvec=rvec, tvec=self.translation,
+                                 key=self.key, extra=self.extra, form=form)
+        except _Invalid as exc:             # the camera's own check, at the file's key
+            raise ValueError(f"{exc.key}: {exc.problem}") from None
+        object.__setattr__(self, "camera", camera)
 
 
 @dataclass(frozen=True, eq=False)
@@ -342,10 +378,7 @@ class Rig:
         for key, value in data.items():
             order.append(key)
             if isinstance(value, Mapping) and _CAMERA_KEYS & value.keys():
-                try:
-                    cameras.append(CameraModel.from_table(key, value))
-                except ValueError as exc:
-                    raise ConfigError(f"rig file {source}: {exc}") from None
+                cameras.append(CameraModel.from_table(key, value, f"rig file {source}"))
             else:
                 extra[key] = value
         if not cameras:

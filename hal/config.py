@@ -85,7 +85,10 @@ def describe(tp: Any) -> str:
     if origin is typing.Literal:
         return "one of " + ", ".join(str(a) for a in typing.get_args(tp))
     if origin in (types.UnionType, typing.Union):
-        return " or ".join(describe(a) for a in typing.get_args(tp) if a is not _NONE)
+        args = [a for a in typing.get_args(tp) if a is not _NONE]
+        if float in args and int in args:   # an integer is a number: "a number", not "an integer or a number"
+            args.remove(int)
+        return " or ".join(describe(a) for a in args)
     if origin is tuple:
         return "an array"
     if origin in (dict, Mapping) or (isinstance(tp, type) and dataclasses.is_dataclass(tp)):

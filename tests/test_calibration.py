@@ -139,21 +139,49 @@ def test_new_rigs_get_zero_padded_keys_and_round_trip(tmp_path):
         np.testing.assert_array_equal(a.tvec, b.tvec)
 
 
+GOOD_CAMERA = "size=[640,480]\nmatrix=[[500,0,320],[0,500,240],[0,0,1]]\nrotation=[0,0,0]\ntranslation=[0,0,0]\n"
+
+
 @pytest.mark.parametrize("text, why", [
-    ("[cam_0]\nsize = [640, 480]\nrotation = [0, 0, 0]\n", "camera \\[cam_0\\] has no 'matrix' key"),
+    ("[cam_0]\nsize = [640, 480]\nrotation = [0, 0, 0]\n", "cam_0.matrix: missing (the 3×3 camera matrix)"),
     ("[cam_0]\nname='a'\nsize=[640,480]\nmatrix=[[1,0,0],[0,1,0],[0,0,1]]\nrotation=[0,0]\ntranslation=[0,0,0]\n",
-     "'rotation' must be a Rodrigues vector or a 3×3 matrix"),
+     "cam_0.rotation: must be a Rodrigues vector or a 3×3 matrix, got [0.0, 0.0]"),
     ("[cam_0]\nsize=[640,480]\nmatrix=[[0,0,0],[0,1,0],[0,0,1]]\nrotation=[0,0,0]\ntranslation=[0,0,0]\n",
-     "fx, fy > 0"),
-    ("[metadata]\nerror = 0.0\n", "no camera tables"),
+     "cam_0.matrix: must be a 3×3 camera matrix with fx, fy > 0"),
+    # rotation and translation are required in the file, though a CameraModel has defaults for them
+    ("[cam_0]\nsize=[640,480]\nmatrix=[[500,0,320],[0,500,240],[0,0,1]]\ntranslation=[0,0,0]\n",
+     "cam_0.rotation: missing (a Rodrigues vector or a 3×3 matrix, world -> camera)"),
+    ("[cam_0]\nsize=[640,480]\nmatrix=[[500,0,320],[0,500,240],[0,0,1]]\nrotation=[0,0,0]\n",
+     "cam_0.translation: missing ([tx, ty, tz] m, world -> camera)"),
+    ("[cam_0]\n" + GOOD_CAMERA.replace("[640,480]", "[640,true]"), "cam_0.size[1]: expected a number, got True"),
+    ("[cam_0]\n" + GOOD_CAMERA.replace("[640,480]", "[640,0]"), "cam_0.size: must be [width, height] > 0"),
+    ("[cam_0]\n" + GOOD_CAMERA + "name = 3\n", "cam_0.name: expected a string, got 3"),
+    ("[cam_0]\n" + GOOD_CAMERA + "distortions = [0.1, 0]\n", "cam_0.distortions: must have 4, 5, 8, 12 or 14 values"),
+    ("[cam_0]\n" + GOOD_CAMERA.replace("translation=[0,0,0]", "translation=[0,0]"),
+     "cam_0.translation: must be 3 finite numbers, got [0.0, 0.0]"),
+    ("[cam_0]\n" + GOOD_CAMERA.replace("rotation=[0,0,0]", "rotation=[[1,0,0],[0,1,0],[0,0,-1]]"),
+     "cam_0.rotation: a 3×3 matrix but not a rotation (not orthonormal, or a mirror)"),
+    ("[cam_0]\n" + GOOD_CAMERA + "[cam_1]\nname = 'cam_0'\n" + GOOD_CAMERA,
+     "rig has duplicate camera names: ['cam_0', 'cam_0']"),
+    ("[metadata]\nerror = 0.0\n", "no camera tables (tables with matrix, rotation, translation)"),
     ("[cam_0\n", "not valid TOML"),
 ])
-def test_bad_rig_files_name_the_file_and_the_problem(tmp_path, text, why):
+def test_bad_rig_files_are_one_line_naming_the_file_and_the_dotted_key(tmp_path, text, why):
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    with pytest.raises(ConfigError, match=why) as exc:
+    with pytest.raises(ConfigError) as exc:
         Rig.load(path)
-    assert str(path) in str(exc.value)
+    assert str(exc.value).startswith(f"rig file {path}: {why}"), str(exc.value)
+
+
+def test_a_camera_tables_other_keys_are_kept_and_written_back(tmp_path):
+    text = "[cam_0]\nfisheye = false\nport = 3\nnone = 1\nkey = 'k'\n" + GOOD_CAMERA + "distortions = [0, 0, 0, 0]\n"
+    rig = Rig.loads(text, "r.toml")
+    cam = rig["cam_0"]
+    assert cam.name == "cam_0" and cam.key == "cam_0" and cam.size == (640, 480)
+    assert dict(cam.extra) == {"fisheye": False, "port": 3, "none": 1, "key": "k"}
+    assert tomllib.loads(rig.dumps()) == tomllib.loads(text)
+    assert list(tomllib.loads(rig.dumps())["cam_0"]) == list(tomllib.loads(text)["cam_0"])
 
 
 def test_missing_rig_file_is_one_line(tmp_path):

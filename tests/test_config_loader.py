@@ -169,3 +169,14 @@ def test_source_path_and_base_may_also_be_field_names():
         path: str = ""
 
     assert from_table(Named, {"path": "p"}, "f.toml", source="given") == Named("given", "p")
+
+
+def test_an_integer_or_a_number_is_a_number():
+    @dataclass(frozen=True)
+    class Sized:
+        size: tuple[int | float, int | float] = (640, 480)
+
+    assert from_table(Sized, {"size": [1088.0, 1920]}, "f.toml").size == (1088.0, 1920)
+    assert isinstance(from_table(Sized, {"size": [1, 2]}, "f.toml").size[0], int)
+    with pytest.raises(ConfigError, match=r"^f.toml: size\[1\]: expected a number, got True$"):
+        from_table(Sized, {"size": [1, True]}, "f.toml")

@@ -212,7 +212,7 @@ def test_rig_seen_in_issue_12(work, text):
     key = text.split(" =")[0]
     lines = [text if line.startswith(f"{key} =") else line for line in RIG_TEXT.splitlines()]
     (work / "issue.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    with pytest.raises(ConfigError, match=r"rig file .*issue\.toml: camera \[cam_00\]"):
+    with pytest.raises(ConfigError, match=rf"^rig file .*issue\.toml: cam_00\.{key}(\[\d\])?: [^\n]+$"):
         Rig.load(work / "issue.toml")
 
 
