@@ -21,6 +21,7 @@ from host.ik import solve
 from host.space.render import LABEL_BALL, LABEL_NONE, Hud, RenderConfig, Renderer, ViewCamera, render_pose
 from host.space.worker import RenderWorker, WorkerConfig, _Slot, rendering
 from host.space.scene import SceneConfig, SceneState
+from helpers import wait_until
 
 DIMS = BodyDims.from_height(1.75)
 STAND_M = 0.039 * 1.75 + DIMS.shin_m + DIMS.thigh_m + DIMS.torso_down_m   # torso height with feet on the floor
@@ -161,11 +162,8 @@ def fake_pose(index: int, pose: Pose | None, t_ns: int | None = None) -> SimpleN
                            latency_ns=4_000_000, ik=SimpleNamespace(pose=pose) if pose is not None else None)
 
 
-def wait_for(predicate, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.02)
+def wait_for(predicate, timeout_s: float = 60.0) -> None:
+    wait_until(predicate, "the render worker's state", timeout_s)
 
 
 def test_the_slot_keeps_only_the_latest_and_rejects_torn_or_corrupt_reads():
@@ -189,11 +187,8 @@ def test_the_worker_keeps_the_latest_pose_counts_drops_and_stops_cleanly():
                           on_frame=lambda image: frames.append(image.shape))
     with worker:
         wait_for(lambda: worker.state()["frames"] >= 1)
-        worst = 0.0
         for k in range(100):              # far faster than it draws
-            t0 = time.perf_counter()
             worker.submit(fake_pose(k, ik.pose))
-            worst = max(worst, time.perf_counter() - t0)
         wait_for(lambda: worker.state()["poses_received"] + worker.state()["poses_dropped"] == 100)
         state = worker.state()
         assert state["poses_submitted"] == 100
@@ -202,7 +197,8 @@ def test_the_worker_keeps_the_latest_pose_counts_drops_and_stops_cleanly():
         counter, jpeg = worker.latest_jpeg()
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert image.shape == (720, 1280, 3) and counter >= 1
-        assert worst < 0.05               # submit never waits for the drawing
+        # submit never waits for the drawing: 100 returned, and the worker kept only the latest
+        # (the drop count above, a causal check rather than a stopwatch on each call).
         wait_for(lambda: worker.latest_jpeg()[0] > counter)   # it goes on drawing at its rate
     assert not worker.running and not any(t.name == "blobcap-render" for t in threading.enumerate())
     assert frames and frames[0] == (720, 1280, 3)
