@@ -91,7 +91,7 @@ RenderOpt = Annotated[bool | None, typer.Option("--render/--no-render", help="Dr
                                                                              "console [default: render].")]
 HeightOpt = Annotated[float | None, typer.Option("--height", metavar="M", min=0.5, max=2.5,
                                                  help="The subject's height, metres [default: 1.75].")]
-FpsOpt = Annotated[float | None, typer.Option("--fps", min=0.001, help="The cameras' frame rate (the grouping period) "
+FpsOpt = Annotated[float | None, typer.Option("--fps", min=0.001, metavar="HZ", help="The cameras' frame rate (the grouping period) "
                                                                        "[default: 30].")]
 
 
@@ -119,7 +119,8 @@ def _configured(config: Path | None, options: dict[str, object], *, print_config
 # The option that sets each config key, where its name is not the key's last part.
 FLAGS = {"pipeline.fusion.method": "--fusion", "pipeline.height_m": "--height", "console.address": "--console",
          "console.token": "--console-token", "console.serve": "--no-console", "robot.port": "--robot",
-         "robot.profile": "--robot-profile", "robot.torque_off": "--robot-torque-off", "output.report": "--report"}
+         "robot.profile": "--robot-profile", "robot.torque_off": "--robot-torque-off", "output.report": "--report",
+         "pipeline.stats_interval_s": "--stats-interval"}
 
 
 def _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render, robot,
@@ -263,6 +264,9 @@ def run(
     key: KeyOpt = None,
     insecure: InsecureOpt = None,
     adaptive_deadline: AdaptiveDeadlineOpt = None,
+    stats_interval: Annotated[float | None, typer.Option(
+        "--stats-interval", metavar="S", min=0.1, help="Seconds between stats lines, as on the edge [default: "
+                                                       "5].")] = None,
     print_config: PrintConfigOpt = False,
 ) -> None:
     """Receive blob packets, group the views of each instant, fuse them, solve the body.
@@ -289,7 +293,8 @@ def run(
     options = _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render,
                       robot, robot_profile, dry_run, adaptive_deadline, report)
     options.update({"rig": rig, "listen": listen, "frames": frames, "until_end": until_end, "key": key,
-                    "insecure": insecure, "robot.torque_off": robot_torque_off})
+                    "insecure": insecure, "robot.torque_off": robot_torque_off,
+                    "pipeline.stats_interval_s": stats_interval})
     cfg = _configured(config, options, print_config=print_config)
     _check_robot(cfg)
     stop = threading.Event()
