@@ -244,12 +244,7 @@ class Recording:
         if not d.is_dir():
             raise ConfigError(f"recording {d}: not a folder; give the folder written by --record DIR")
         settings_path = d / SETTINGS_NAME
-        try:
-            settings = tomllib.loads(settings_path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"host settings {settings_path}: not found; is {d} a recording?") from None
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"host settings {settings_path}: unreadable ({exc})") from exc
+        settings = tomlw.load_file(settings_path, "host settings", f"is {d} a recording?")
         if settings.get("recording_format") != RECORDING_FORMAT:
             raise ConfigError(f"host settings {settings_path}: recording_format {settings.get('recording_format')!r}, "
                               f"this host reads {RECORDING_FORMAT}")
