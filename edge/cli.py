@@ -249,24 +249,34 @@ def background_capture(
     from hal.camera import open_camera
 
     progress = _Progress(out, "capturing background")
-    try:
+    stop = threading.Event()
+    # Its own handlers, as `record` and `run` have: Ctrl-C (or a service manager's SIGTERM) ends
+    # the capture between frames, also when the shell started this with SIGINT ignored.
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
         with open_camera(camera) as cam:
             try:
-                model = build_background(_images(cam, frames, progress), camera=camera)
+                model = build_background(_images(cam, frames, progress, stop), camera=camera)
+            except Exception:
+                if not caught:      # too few frames because it was stopped is not an error
+                    raise
             finally:
                 progress.end()
-    except KeyboardInterrupt:
-        typer.echo(f"blobcap-edge: stopped by Ctrl-C; nothing written to {out}", err=True)
-        raise typer.Exit(130) from None
+    if caught:
+        typer.echo(f"blobcap-edge: stopped by {'Ctrl-C' if signal.SIGINT in caught else 'SIGTERM'}; nothing "
+                   f"written to {out}", err=True)
+        raise typer.Exit(130 if signal.SIGINT in caught else 143)
     save_background(model, out)  # atomically: a crash or Ctrl-C now leaves no half file
     typer.echo(f"background of {model.frames} frames {model.size[0]}×{model.size[1]} from {camera} "
                f"written to {out}", err=True)
 
 
-def _images(cam: Camera, frames: int, progress: _Progress) -> Iterator[np.ndarray]:
+def _images(cam: Camera, frames: int, progress: _Progress, stop: threading.Event | None = None
+            ) -> Iterator[np.ndarray]:
     from hal.errors import EndOfStream
 
     for done in range(1, frames + 1):
+        if stop is not None and stop.is_set():
+            return
         try:
             yield cam.read().image
         except EndOfStream:
