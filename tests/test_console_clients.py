@@ -20,20 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 from console_helpers import AvatarFrames, LiveRun, stream_clients
+from helpers import wait_until
 
 from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
 
 HELPERS = Path(__file__).resolve().parent / "console_helpers.py"
-
-
-def wait_for(predicate, what: str, timeout_s: float = 60.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
 
 
 class Watched:
@@ -66,7 +57,7 @@ class Counted:
 
     def missing(self, first: int, end: int) -> list[int]:
         """The frames in [first, end) the loop has not solved, once it has solved a later one."""
-        wait_for(lambda: self.seqs and self.seqs[-1] >= end, f"the loop to solve frame {end}")
+        wait_until(lambda: self.seqs and self.seqs[-1] >= end, f"the loop to solve frame {end}")
         return sorted(set(range(first, end)) - set(self.seqs))
 
 
@@ -102,9 +93,9 @@ def test_fifty_stream_clients_are_all_served_and_the_host_keeps_its_pose_rate():
             board.attach(stats=live.receiver.stats, camera_names=live.rig.names)
 
             # Without viewers: the reference pose count per frame sent, over 60 frames.
-            wait_for(lambda: poses.n >= 30 and avatar.latest_jpeg() is not None, "the run to produce poses and frames")
+            wait_until(lambda: poses.n >= 30 and avatar.latest_jpeg() is not None, "the run to produce poses and frames")
             sent_0, poses_0, t_0, drawn_0 = live.sent, poses.n, time.monotonic(), avatar.latest_jpeg()[0]
-            wait_for(lambda: live.sent >= sent_0 + 60, "60 more frames sent")
+            wait_until(lambda: live.sent >= sent_0 + 60, "60 more frames sent")
             sent_1, poses_1, t_1, drawn_1 = live.sent, poses.n, time.monotonic(), avatar.latest_jpeg()[0]
             assert frames.calls == 0                # nobody watching: the provider is not asked
 
@@ -158,7 +149,7 @@ def test_clients_beyond_the_bound_get_a_clear_503_and_a_freed_slot_is_reused():
         assert sorted(c["status"] for c in clients) == [200, 200, 200, 503, 503], clients
         refusal = next(c["body"] for c in clients if c["status"] == 503)
         assert "max_streams" in refusal and refusal.count("\n") == 1, refusal
-        wait_for(lambda: server.fanout.counters().streams == 0, "the closed streams to end")
+        wait_until(lambda: server.fanout.counters().streams == 0, "the closed streams to end")
         again = stream_clients(server.address, 3, 2)
         assert [c["status"] for c in again] == [200] * 3 and all(c["frames"] >= 2 for c in again), again
         status = server.status()["video"]
@@ -174,10 +165,10 @@ def test_a_stalled_client_is_dropped_at_its_send_timeout_and_the_others_stream_o
         stalled.connect(server.address)
         stalled.sendall(b"GET /stream.mjpg HTTP/1.1\r\nHost: x\r\n\r\n")   # ... and never reads
         try:
-            wait_for(lambda: server.fanout.counters().streams == 1, "the stalled client's stream")
+            wait_until(lambda: server.fanout.counters().streams == 1, "the stalled client's stream")
             healthy = stream_clients(server.address, 2, 5)
             assert [c["status"] for c in healthy] == [200, 200] and min(c["frames"] for c in healthy) >= 5
-            wait_for(lambda: server.fanout.counters().dropped == 1, "the stalled client to be dropped")
-            wait_for(lambda: server.fanout.counters().streams == 0, "no stream left")
+            wait_until(lambda: server.fanout.counters().dropped == 1, "the stalled client to be dropped")
+            wait_until(lambda: server.fanout.counters().streams == 0, "no stream left")
         finally:
             stalled.close()
