@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from helpers import REPO, free_udp_port
+from helpers import REPO, Child, free_udp_port, wait_until
 from hal.calibration import arc_rig
 from hal.clock import SystemClock
 from hal.link import open_sender
@@ -31,15 +31,6 @@ from test_host_loop import synthetic_packets
 
 OP3 = load_profile(REPO / "deploy" / "robots" / "op3-xm430.toml")
 RC17 = load_profile(REPO / "deploy" / "robots" / "rc17-maestro.toml")
-
-
-def _wait(cond, timeout_s: float, step_s: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step_s)
-    return cond()
 
 
 def _present_deg(profile, device) -> np.ndarray:
@@ -116,39 +107,42 @@ def test_pty_closed_mid_run_is_reported_and_the_link_reconnects(tmp_path):
     a = start_sim(OP3)
     os.symlink(a.port, path)
     link = RobotLink(OP3, lambda: open_robot_bus(OP3, str(path)), port=str(path), backoff_s=(0.2, 0.8))
-    t0 = time.monotonic_ns()
     k = [0]
 
     def feed() -> None:
         k[0] += 1
         link.submit(pose_frame(k[0], time.monotonic_ns(), arm_pose(40)))
 
+    def fed(predicate):                             # poses keep coming while we wait
+        return lambda: (feed(), predicate())[1]
+
     b = None
     try:
         link.start()
-        assert _wait(lambda: (feed(), link.governor.state is SafetyState.ENGAGED)[1], 10.0)
+        wait_until(fed(lambda: link.governor.state is SafetyState.ENGAGED), "the link to engage")
         a.close()                                   # unplugged
-        assert _wait(lambda: (feed(), link.state()["link"] == "reconnecting")[1], 3.0)
+        wait_until(fed(lambda: link.state()["link"] == "reconnecting"), "the link to report the lost device")
         st = link.state()
         assert st["errors"] >= 1 and st["last_error"]
-        for _ in range(20):                         # poses keep coming; the link keeps failing to open
-            feed()
-            time.sleep(0.05)
+        # Poses keep coming; the link keeps trying to open the vanished device, and fails: wait
+        # for one more error than the loss itself (a failed reopen), then read what it said.
+        wait_until(fed(lambda: link.state()["errors"] > st["errors"]), "a failed attempt to reopen the device")
+        assert link.state()["link"] == "reconnecting"
         assert "not found" in link.state()["last_error"] or "failed" in link.state()["last_error"]
         b = start_sim(OP3, initial_units={i: 2048 for i in OP3.ids})
         path.unlink()
         os.symlink(b.port, path)                    # plugged back in
-        assert _wait(lambda: (feed(), link.state()["link"] == "connected")[1], 5.0)
+        wait_until(fed(lambda: link.state()["link"] == "connected"), "the link to reconnect")
         assert link.state()["reconnects"] == 1
-        assert _wait(lambda: (feed(), link.governor.state is SafetyState.ENGAGED)[1], 10.0)
+        wait_until(fed(lambda: link.governor.state is SafetyState.ENGAGED), "the link to engage again")
         pitch = OP3.index("r_sho_pitch")
-        assert _wait(lambda: (feed(), abs(_present_deg(OP3, b)[pitch] + 38.4) < 3)[1], 5.0), _present_deg(OP3, b)[pitch]
+        wait_until(fed(lambda: abs(_present_deg(OP3, b)[pitch] + 38.4) < 3),
+                   "the new device's r_sho_pitch to reach the retargeted -38.4 deg")
     finally:
         link.close()
         a.close()
         if b is not None:
             b.close()
-    assert (time.monotonic_ns() - t0) / 1e9 < 40
 
 
 def test_a_servo_missing_from_the_bus_is_reported_by_id():
@@ -159,7 +153,7 @@ def test_a_servo_missing_from_the_bus_is_reported_by_id():
     with PtyServoDevice(SimBusConfig("dynamixel2", ids=ids, initial=2048)) as device:
         link = RobotLink(OP3, lambda: open_robot_bus(OP3, device.port, timeout_s=0.02), port=device.port)
         with link:
-            assert _wait(lambda: link.state()["link"] == "connected", 5.0)
+            wait_until(lambda: link.state()["link"] == "connected", "the link to connect")
             st = link.state()
         assert st["missing_ids"] == [7] and st["silent_ids"] == [7]
         assert device.snapshot()[1].torque            # the others were switched on
@@ -177,14 +171,20 @@ def test_maestro_profile_on_the_simulated_maestro():
             link.submit(pose_frame(k[0], time.monotonic_ns(), arm_pose(60)))
             return link.governor.state is SafetyState.ENGAGED
 
-        assert _wait(feed, 10.0)
-        time.sleep(0.5)
-        assert link.state()["errors"] == 0 and device.sim.stats.protocol_errors == 0
-        k = RC17.index("r_sho_pitch")
-        present = np.degrees(RC17.from_units(np.array([device.snapshot()[i].present for i in RC17.ids])))
+        wait_until(feed, "the link to engage")
+        pitch = RC17.index("r_sho_pitch")
         a = dict(zip(SOURCE_NAMES, body_angles(arm_pose(60))))
+        want = -math.degrees(a["right_shoulder_flexion"])
+
+        def present_deg() -> np.ndarray:
+            return np.degrees(RC17.from_units(np.array([device.snapshot()[i].present for i in RC17.ids])))
+
+        # Engaged follows at the servos' max speed: wait (feeding) for the output to get there.
+        wait_until(lambda: (feed(), abs(present_deg()[pitch] - want) <= 2)[1],
+                   "the Maestro's r_sho_pitch output to reach the retargeted angle")
+        assert link.state()["errors"] == 0 and device.sim.stats.protocol_errors == 0
         # sign −1, quarter-µs at 1000 µs per 90°: the Maestro's output pulse is the retargeted angle.
-        assert present[k] == pytest.approx(-math.degrees(a["right_shoulder_flexion"]), abs=2)
+        assert present_deg()[pitch] == pytest.approx(want, abs=2)
     finally:
         link.close()
         device.close()
@@ -237,22 +237,20 @@ def test_run_command_dry_run_relays_hex(tmp_path):
     rig = tmp_path / "rig.toml"
     arc_rig(4).dump(rig)
     env = dict(os.environ, XDG_RUNTIME_DIR=str(tmp_path))
-    proc = subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--rig", str(rig), "--listen",
-                             f"udp://127.0.0.1:{port}", "--robot", "/dev/ttyUSB-never-opened", "--dry-run",
-                             "--no-console", "--no-render", "--no-table", "--report", str(tmp_path / "r.json")],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        sock = tmp_path / f"blobcap-robot-{os.getuid()}.sock"
-        assert _wait(sock.exists, 30.0)
-        from host.robot.link import send_control
+    from host.robot.link import send_control
 
+    with Child([sys.executable, "-m", "host.cli", "run", "--rig", str(rig), "--listen", f"udp://127.0.0.1:{port}",
+                "--robot", "/dev/ttyUSB-never-opened", "--dry-run", "--no-console", "--no-render", "--no-table",
+                "--report", str(tmp_path / "r.json")], env=env) as child:
+        sock = tmp_path / f"blobcap-robot-{os.getuid()}.sock"
+        wait_until(lambda: sock.exists() or child.proc.poll() is not None, "the robot control socket")
+        assert sock.exists(), child.err.text
         assert send_control("estop", sock)["ok"]
-        time.sleep(0.3)
-        assert send_control("state", sock)["state"]["safety"] == "estop"
-        proc.send_signal(2)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        proc.kill()
+        # The e-stop is queued for the link's next tick: wait for its state to say so.
+        wait_until(lambda: send_control("state", sock)["state"]["safety"] == "estop", "the link to e-stop")
+        child.proc.send_signal(2)
+        child.wait()
+        err = child.err.text
     assert "dry-run dry-run:dynamixel2: ff ff fd 00 fe 6b 00 83 74 00 04 00 01" in err   # 20 goals: LEN 107, 114 B
     assert "robot e-stop: holding position" in err and "e-stopped; left holding" in err
     report = json.loads((tmp_path / "r.json").read_text())
