@@ -18,13 +18,13 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from console_helpers import AvatarFrames, LiveRun, draw_avatar
+from helpers import wait_until
 
 from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
 
@@ -83,14 +83,9 @@ def browser(tmp_path, monkeypatch):
         driver.quit()
 
 
-def _wait(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+# Polled every 0.1 s (helpers.wait_until's interval_s): each poll is a script call into the
+# browser or a screenshot, not worth making a hundred times a second.
+POLL_S = 0.1
 
 
 def _shot(driver) -> np.ndarray:
@@ -118,8 +113,8 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
                     "return Array.from(document.querySelectorAll(arguments[0])).map(r => r.innerText);", selector)
 
             # The numbers: fetched and refreshed without a reload.
-            _wait(lambda: text("conn") == "live" and text("poses").isdigit() and int(text("poses")) > 0, 15,
-                  "the page to show poses")
+            wait_until(lambda: text("conn") == "live" and text("poses").isdigit() and int(text("poses")) > 0,
+                       "the page to show poses", 15, POLL_S)
             poses_1, head_1 = int(text("poses")), text("blobs")
             cams = rows("#cams tr")
             assert len(cams) == 3 and all("alive" in row for row in cams), cams
@@ -131,16 +126,16 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
                 seen.add(text("poses"))
                 return len(seen) >= 5
 
-            _wait(refreshed, 15, "the numbers to refresh 5 times")
-            _wait(lambda: int(text("poses")) >= poses_1 + 15, 15, "15 more poses")
-            _wait(lambda: text("blobs") != head_1, 15, "the blob positions to move")
+            wait_until(refreshed, "the numbers to refresh 5 times", 15, POLL_S)
+            wait_until(lambda: int(text("poses")) >= poses_1 + 15, "15 more poses", 15, POLL_S)
+            wait_until(lambda: text("blobs") != head_1, "the blob positions to move", 15, POLL_S)
             assert text("kicks").isdigit() and text("p50") not in ("", "–")
             assert [r.split()[0] for r in rows("#stages tr")] == ["edge", "send", "network", "fuse", "ik"]
 
             # The image: decoded, shown, not blank, and moving.
-            _wait(lambda: browser.execute_script(
-                "const i = document.getElementById('view'); return i.complete && i.naturalWidth > 0;"), 10,
-                "the MJPEG stream to show a frame")
+            wait_until(lambda: browser.execute_script(
+                "const i = document.getElementById('view'); return i.complete && i.naturalWidth > 0;"),
+                "the MJPEG stream to show a frame", 10, POLL_S)
             assert not browser.find_element("id", "noview").is_displayed()
             first = _shot(browser)
             shots = []
@@ -150,7 +145,7 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
                 changed = np.abs(first.astype(np.int16) - shots[-1].astype(np.int16)).max(axis=2) > 40
                 return changed.mean() > 0.002
 
-            _wait(moved, 15, "the view to change")
+            wait_until(moved, "the view to change", 15, POLL_S)
             second = shots[-1]
             snap = board.snapshot()
     assert first.shape[0] > 100 and first.shape[1] > 100
