@@ -8,14 +8,18 @@
     blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
     blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--video ...]
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
-    blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE [--dry-run]]
+    blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE|NAME [--dry-run]]
     blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot.cli)
     blobcap-host bench [--json] [--render | --process | --isolate | --phases] | swivel [--json] | devices list
 
-Each command is an adapter over one library call (`host.demo.run.run_demo`, `host.loop.run`,
-`host.recording.record.replay`, `host.recording.process.process`, `host.bench.pipeline.run`, `host.bench.swivel.run_study`); known errors become one line
-and exit code 1 in `hal.cli.run_app`. Recording is `host.recording.record.recording` around the receiver,
-exports are `host.recording.export.exporting`'s pose sinks.
+    blobcap-host run|demo|process --config HOST.toml [options] [--print-config]
+
+Each command is an adapter over one library call: `run` over `host.compose.run_host`, `demo`
+over `host.demo.run.run_demo` (whose host `host.compose.assemble` builds), `replay` and `export`
+over `host.compose.replay`, `process` over `host.recording.process.process` (the same
+`assemble`), `bench` and `swivel` over `host.bench`. Options become `host.config.HostConfig`
+keys (`_configured`: the file, then the options given); known errors become one line and exit
+code 1 in `hal.cli.run_app`, bad options Typer's usage error and exit code 2.
 """
 
 from __future__ import annotations
@@ -347,10 +351,10 @@ def replay(
     same poses (bit-identical). Prints the summary `run` prints (its latency is capture → arrival
     or deadline: the replay's clock is the log's, without processing time); --bvh / --csv /
     --video export the poses."""
+    from host.compose import replay as replay_recording
     from host.compose import summary, write_report
-    from host.recording.export import ExportPaths, exporting, require_video
+    from host.recording.export import ExportPaths, require_video
     from host.recording.record import Recording
-    from host.recording.record import replay as replay_recording
 
     if video is not None:
         require_video()
@@ -358,9 +362,9 @@ def replay(
     logger.info("replaying %s: %d datagrams over %.1f s, %d cameras, at %s rate", recording, rec.datagrams,
                 rec.duration_ns / 1e9, len(rec.camera_ids), rate.value)
     stop = threading.Event()
-    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
-            exporting(ExportPaths(bvh=bvh, csv=csv, video=video), rec.config, rec.rig, block=True) as sinks:
-        result = replay_recording(rec, rate=rate.value, sinks=sinks, stop=stop, frames=frames)
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
+        result = replay_recording(rec, rate=rate.value, export=ExportPaths(bvh=bvh, csv=csv, video=video), stop=stop,
+                                  frames=frames)
     data = summary(result.loop, result.latencies_ns, result.receiver,
                    {"replay": {"records": result.records, "played": result.records_played,
                                "recorded_s": result.recorded_s, "wall_s": result.wall_s, "rate": rate.value}})
@@ -456,18 +460,17 @@ def export_command(
     video: VideoOpt = None,
 ) -> None:
     """Replay a recording at full speed and write its poses as BVH, CSV and/or MP4."""
-    from host.recording.export import ExportPaths, exporting
+    from host.compose import replay as replay_recording
+    from host.recording.export import ExportPaths
     from host.recording.record import Recording
-    from host.recording.record import replay as replay_recording
 
     paths = ExportPaths(bvh=bvh, csv=csv, video=video)
     if not paths:
         raise typer.BadParameter("give at least one of --bvh, --csv, --video")
     rec = Recording.load(recording)
     stop = threading.Event()
-    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, \
-            exporting(paths, rec.config, rec.rig, block=True) as sinks:
-        result = replay_recording(rec, rate="max", sinks=sinks, stop=stop)
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
+        result = replay_recording(rec, rate="max", export=paths, stop=stop)
     written = ", ".join(str(p) for p in (bvh, csv, video) if p is not None)
     typer.echo(f"exported {result.loop.poses} poses from {recording} ({result.recorded_s:.1f} s recorded) to {written}")
     if signal.SIGINT in caught:

@@ -45,7 +45,8 @@ from host.receiver import Receiver, ReceiverStats, camera_ids_of, listen_key
 from host.robot.link import RelayConfig, relaying
 from host.space.worker import WorkerConfig, rendering
 
-__all__ = ["Host", "assemble", "run_host", "RunResult", "summary", "write_report", "export_paths", "check"]
+__all__ = ["Host", "assemble", "run_host", "RunResult", "replay", "summary", "write_report", "export_paths",
+           "check"]
 
 logger = logging.getLogger("blobcap-host")
 
@@ -90,11 +91,13 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
              receiver: Any = None, relay: RelayConfig | None = None, render: WorkerConfig | None = None,
              record: Path | None = None, export: ExportPaths = ExportPaths(), board: Any = None,
              say: Callable[[str], None] | None = None, pipeline_class: type[Pipeline] = Pipeline,
-             feedback: bool = True) -> Iterator[Host]:
+             feedback: bool = True, offline: bool = False) -> Iterator[Host]:
     """Start the host's parts (module docstring) for the block and stop them after it.
-    `receiver`: one already open (then `listen` and `key` are not used); else a Receiver bound
-    to `listen`, verifying with `key` (a `hal.auth.RigKey` or None). `pipeline_class`: the
-    demo's keeps every group it processed."""
+    `receiver`: one already open, or fed by the caller (a replayed log, offline takes; then
+    `listen` and `key` are not used); else a Receiver bound to `listen`, verifying with `key` (a
+    `hal.auth.RigKey` or None). `pipeline_class`: the demo's keeps every group it processed.
+    `feedback`: tell the edges their corrections (live only). `offline`: the exporters wait for
+    their files instead of dropping poses (nothing is live to be kept waiting)."""
     say = say or (lambda text: logger.info("%s", text))
     pipe = pipeline_class(rig, pipeline)      # its body dimensions are the view's too
     with contextlib.ExitStack() as stack:
@@ -105,7 +108,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
                 raise ValueError("assemble: give listen or an open receiver")
             receiver = stack.enter_context(Receiver.open(listen, camera_ids_of(rig), pipeline.receiver, clock, key=key))
         recorder = stack.enter_context(recording(record, receiver, rig, pipeline, clock=clock))
-        export_sinks = stack.enter_context(exporting(export, pipeline, rig, dims=pipe.model_dims))
+        export_sinks = stack.enter_context(exporting(export, pipeline, rig, block=offline, dims=pipe.model_dims))
         edge_feedback = (EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch)
                          if feedback and hasattr(receiver, "send_to_camera") else None)
         if board is not None:
@@ -115,14 +118,27 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
                    board=board)
 
 
-def check(config: HostConfig) -> None:
-    """What `run` needs, checked before anything starts (ConfigError, one line)."""
-    if config.rig is None:
+def check(config: HostConfig, *, need_rig: bool = True) -> None:
+    """What a run needs, checked before anything starts (ConfigError, one line): the rig, the
+    robot profile, that --video can work and that the output files' folders exist (not found
+    out after an hour's capture)."""
+    if need_rig and config.rig is None:
         raise ConfigError("no rig: give --rig FILE (the rig calibration TOML) or rig = \"FILE\" in the host config")
-    if config.output.video is not None:
+    if config.rig is not None:
+        Rig.load(config.rig)
+    if config.robot.port is not None:
+        from host.robot.retarget import load_profile
+
+        load_profile(config.robot.profile)
+    out = config.output
+    if out.video is not None:
         from host.recording.export import require_video
 
         require_video()
+    for what, path in (("report file", out.report), ("BVH file", out.bvh), ("CSV file", out.csv),
+                       ("video", out.video)):
+        if path is not None and not Path(path).absolute().parent.is_dir():
+            raise ConfigError(f"{what} {path}: its folder does not exist; create it or choose another path")
 
 
 @dataclass
@@ -174,6 +190,17 @@ def run_host(config: HostConfig, *, stop: threading.Event, clock: Clock | None =
         if notify is not None:
             notify.stopping()
     return RunResult(stats, latencies, rstats, None if host.relay is None else host.relay.summary())
+
+
+def replay(rec: Any, *, rate: str, export: ExportPaths = ExportPaths(), stop: threading.Event | None = None,
+           frames: int | None = None) -> Any:
+    """`blobcap-host replay` and `export`: a recording (`host.recording.record.Recording`)
+    through the same pipeline as live, its poses to the exporters (waited for: offline).
+    Returns the `ReplayResult`."""
+    from host.recording.record import replay as replay_log
+
+    with exporting(export, rec.config, rec.rig, block=True, dims=Pipeline(rec.rig, rec.config).model_dims) as sinks:
+        return replay_log(rec, rate=rate, sinks=sinks, stop=stop, frames=frames)
 
 
 def summary(stats: LoopStats, latencies_ns: Sequence[int], rstats: ReceiverStats,

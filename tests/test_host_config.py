@@ -121,3 +121,17 @@ def test_host_config_defaults_are_the_live_ones():
     cfg = HostConfig()
     assert cfg.pipeline.compare is False and cfg.pipeline.fusion.method == "lsq"   # live: one estimator
     assert cfg.key is None and cfg.console.serve and cfg.robot.relay() is None
+
+
+@pytest.mark.parametrize("args, line", [
+    (["demo", "--report", "/nonexistent-dir/r.json"], "report file /nonexistent-dir/r.json: its folder does not exist"),
+    (["run", "--rig", str(REPO / "deploy/rigs/sim-4cam.toml"), "--robot", "sim", "--robot-profile", "nope"],
+     "robot profile nope: not found; give a profile TOML or a built-in one's name (op3-xm430, rc17-maestro)"),
+    (["demo", "--rig", "nope.toml"], "nope.toml: not found"),
+    (["run", "--rig", str(REPO / "deploy/rigs/sim-4cam.toml"), "--bvh", "/nonexistent-dir/a.bvh"],
+     "BVH file /nonexistent-dir/a.bvh: its folder does not exist"),
+])
+def test_files_a_run_needs_are_checked_before_it_starts(args, line, tmp_path):
+    out = cli(*args, "--no-console", cwd=tmp_path)
+    assert out.returncode == 1 and line in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert list(tmp_path.iterdir()) == []

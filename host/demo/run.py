@@ -121,6 +121,9 @@ def demo_config(config: HostConfig) -> DemoConfig:
     """The demo's settings from a host configuration: its ``[demo]`` table, its pipeline (with
     every estimator compared side by side afterwards: that costs the live run nothing), its
     console's render choice, outputs and robot. Raises ConfigError for a bad combination."""
+    from host.compose import check
+
+    check(config, need_rig=False)
     d = config.demo
     try:
         return DemoConfig(cameras=d.cameras, motion=d.motion, seconds=d.seconds, fps=config.pipeline.receiver.fps,

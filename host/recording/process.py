@@ -66,10 +66,10 @@ from hal.packetlog import HEADER_SIZE, Datagram, iter_records, read_log, record_
 from hal.take import TRUTH, Take
 from hal.url import build
 from host.demo.edges import EdgeProcesses, EdgeStep, tail
-from host.recording.export import ExportPaths, exporting
-from host.loop import PipelineConfig, Pipeline, PoseFrame
+from host.recording.export import ExportPaths
+from host.loop import PipelineConfig, PoseFrame
 from host.receiver import Group, Receiver
-from host.recording.record import LOG_NAME, NoLink, recording
+from host.recording.record import LOG_NAME, NoLink
 
 __all__ = ["CameraTake", "ProcessConfig", "ProcessResult", "process", "rig_from_takes", "format_report"]
 
@@ -480,15 +480,16 @@ def _fuse(streams: Sequence[_Stream], rig: Rig, host: PipelineConfig, offsets: d
     merged = _merged(streams)
     clock = FakeClock(merged[0][0] if merged else 0)
     ids = [s.camera_id for s in streams]
+    from host.compose import assemble
+
     receiver = Receiver(NoLink(), ids, host.receiver, clock, offsets_ns={c: offsets[c] for c in ids})
-    pipeline = Pipeline(rig, host)
-    with recording(config.record, receiver, rig, host, clock=clock), \
-            exporting(config.export, host, rig, block=True) as export_sinks:
-        all_sinks = [*sinks, *export_sinks]
+    with assemble(rig, host, clock=clock, receiver=receiver, record=config.record, export=config.export,
+                  feedback=False, offline=True) as built:
+        all_sinks = built.sinks(*sinks)
 
         def emit(groups: list[Group]) -> None:
             for group in groups:
-                pose = pipeline.process(group, clock.now_ns)
+                pose = built.pipeline.process(group, clock.now_ns)
                 for sink in all_sinks:
                     sink(pose)
 
