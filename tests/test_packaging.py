@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -15,8 +16,12 @@ DATA = {"host/space/console/page.html", "host/models/swivel.toml", "host/robot/p
 
 
 def test_the_wheel_has_every_module_and_the_package_data(tmp_path):
+    # Built from a copy: pip builds in the source tree, and the checkout should not grow build/.
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis"))
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
-                           str(tmp_path), str(REPO)], capture_output=True, text=True, timeout=600)
+                           str(tmp_path), str(src)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     (wheel,) = tmp_path.glob("blobcap-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
