@@ -244,28 +244,42 @@ def test_the_worker_process_serves_frames_and_stops_cleanly():
 def test_unwatched_the_worker_steps_the_scene_but_draws_once_a_second_and_a_viewer_restores_the_rate():
     """Nobody asking for frames (no console viewer, no video sink): the scene still follows
     every pose, but only a frame a second is drawn, leaving the CPU to the edges and fusion; a
-    viewer calling latest_jpeg() brings the full rate back at once."""
+    viewer calling latest_jpeg() brings the full rate back: a frame for every pose again.
+
+    No drawing rate is measured (a loaded machine draws fewer frames): unwatched, the frames are
+    bounded from above by the worker's one-a-second rule over the time since it started; watched,
+    it draws a frame in every step, so at least one per pose it takes."""
     ik, _ = posed_body()
-    config = WorkerConfig(mode="thread", idle_after_s=0.3, render=RenderConfig(view=ViewCamera(size=(320, 180))))
+    # idle_after_s: long beside this test's gaps between latest_jpeg() calls, so that a loaded
+    # machine's pause does not make the watched worker look unwatched.
+    config = WorkerConfig(mode="thread", idle_after_s=2.0, render=RenderConfig(view=ViewCamera(size=(320, 180))))
+    t0 = time.monotonic()                             # before its clock starts: every frame is drawn after
     with rendering(config, DIMS) as worker:
-        time.sleep(0.6)                               # past idle_after_s with no viewer
-        before = worker.state()["frames"]
-        t_end = time.monotonic() + 2.0
+        state = wait_until(lambda: (s := worker.state()) and "watched" in s and s, "the worker's first state")
+        assert state["watched"] is False              # nobody has asked for a frame yet
         k = 0
-        while time.monotonic() < t_end:               # 2 s of poses at ~30 Hz, nobody watching
+
+        def feed(viewer: bool) -> dict:
+            nonlocal k
             worker.submit(fake_pose(k, ik.pose))
             k += 1
-            time.sleep(1 / 30)
-        state = worker.state()
+            if viewer:
+                worker.latest_jpeg()                  # what asks for frames
+            time.sleep(1 / 30)                        # the behaviour: poses (and a viewer) at a camera's rate
+            return worker.state()
+
+        wait_until(lambda: (s := feed(False))["poses_received"] >= 30 and s["frames"] >= 2,
+                   "30 poses taken and 2 frames drawn, nobody watching", interval_s=0)
+        state, elapsed_s = worker.state(), time.monotonic() - t0
         assert state["watched"] is False
-        assert state["frames"] - before <= 3          # about one a second
-        assert state["poses_received"] >= 0.8 * k     # ... while the scene took the poses
-        drawn = state["frames"]
-        t_end = time.monotonic() + 1.0
-        while time.monotonic() < t_end:               # a viewer now
-            worker.submit(fake_pose(k, ik.pose))
-            k += 1
-            worker.latest_jpeg()
-            time.sleep(1 / 30)
-        state = worker.state()
-        assert state["watched"] is True and state["frames"] - drawn >= 15
+        # One frame at the start, then one a second at most (the worker's own rule, on its clock).
+        assert state["frames"] <= 1 + elapsed_s, (state["frames"], elapsed_s)
+        assert state["poses_received"] > state["frames"]    # ... while the scene took the poses
+
+        # A viewer now: once the worker has seen it, 15 frames.
+        before = wait_until(lambda: (s := feed(True))["watched"] and s, "the worker to see its viewer", interval_s=0)
+        after = wait_until(lambda: (s := feed(True))["frames"] >= before["frames"] + 15 and s,
+                           "15 frames drawn for the viewer", interval_s=0)
+    assert after["watched"] is True
+    # Watched, every step of the worker draws, and a step takes at most one new pose.
+    assert after["frames"] - before["frames"] >= after["poses_received"] - before["poses_received"], (before, after)
