@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from helpers import REPO
+from helpers import REPO, wait_until
 from hal.clock import FakeClock
 from hal.errors import DeviceError, DeviceNotFound
 from host.robot.retarget import SafetyState, load_profile
@@ -288,8 +288,9 @@ def test_sigusr1_estops():
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("signals need the main thread")
     with estop_on_signal(r.link):
+        # Sent to this process from its main thread: the handler has run when os.kill returns
+        # (the kernel delivers it to the sender, and os.kill runs pending Python handlers).
         os.kill(os.getpid(), signal.SIGUSR1)
-        time.sleep(0.01)
         r.run(0.04)
     assert r.link.governor.state is SafetyState.ESTOP
 
@@ -304,13 +305,18 @@ def test_relaying_feeds_the_console_board_and_parks_at_the_end(tmp_path):
                       control=tmp_path / "c.sock", park_timeout_s=10)
     with relaying(cfg, board=board, say=said.append) as relay:
         assert (tmp_path / "c.sock").exists()
-        t_end = time.monotonic() + 0.5
         k = 0
-        while time.monotonic() < t_end:
+
+        def relayed() -> dict | None:
+            nonlocal k
             k += 1
             relay.submit(pose_frame(k, time.monotonic_ns(), arm_pose(20)))
-            time.sleep(0.02)
-        snap = board.snapshot()
+            time.sleep(0.02)                     # the behaviour: poses at 50 Hz
+            snap = board.snapshot()
+            return snap if (snap.get("robot") or {}).get("commands", 0) > 10 else None
+
+        # Until the board shows more than 10 command frames (waited for, not a count in 0.5 s).
+        snap = wait_until(relayed, "more than 10 command frames on the board", interval_s=0)
     robot = snap["robot"]
     assert robot["link"] == "dry-run" and robot["port"] == "dry-run" and robot["commands"] > 10
     assert set(robot["servos"]) == set(OP3.names) and isinstance(robot["servos"]["r_sho_pitch"], float)
