@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import enum
+import os
 import types
 import typing
 from collections.abc import Mapping
@@ -153,7 +154,8 @@ def _convert(value: Any, tp: Any, source: str, path: str, base: Path | None) -> 
         except RuntimeError:        # ~user of no user
             raise ConfigError(f"{source}: {path}: {_shown(value)}: no such user's home directory; "
                               f"give a full path") from None
-        return p if p.is_absolute() or base is None else base / p
+        # Normalised: a config's "../rigs/r.toml" prints as the folder it names.
+        return p if p.is_absolute() or base is None else Path(os.path.normpath(base / p))
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         for member in tp:
             if value == member.value:
@@ -280,8 +282,8 @@ def from_table(cls: type[T], table: Mapping[str, Any], source: str, /, *, path: 
 
 def to_table(obj: Any) -> Any:
     """The TOML-ready form of a dataclass instance (a dict; None fields left out, or listed in
-    ``none`` when their default is not None; enums by value, paths as strings, tuples as arrays): ``from_table(type(x), to_table(x), ...) == x`` for the
-    fields `from_table` reads."""
+    ``none`` when their default is not None; enums by value, paths as strings, tuples as
+    arrays): ``from_table(type(x), to_table(x), ...) == x`` for the fields `from_table` reads."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         out, nulled = {}, []
         for f in dataclasses.fields(obj):
