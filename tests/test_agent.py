@@ -478,6 +478,31 @@ class NotifySocket:
         self.sock.close()
 
 
+def watch_pings(notifier, on_ping=None) -> list[int]:
+    """Wrap `notifier.watchdog` to note the agent-clock time (ns) of every WATCHDOG=1 it sent
+    (`on_ping(now_ns)` after each): the rate limit is then seen on the agent's own clock, not
+    guessed from the test's stopwatch."""
+    sent: list[int] = []
+    real = notifier.watchdog
+
+    def watchdog(now_ns: int) -> bool:
+        ok = real(now_ns)
+        if ok:
+            sent.append(now_ns)
+            if on_ping is not None:
+                on_ping(now_ns)
+        return ok
+
+    notifier.watchdog = watchdog
+    return sent
+
+
+def assert_rate_limited(sent: list[int], watchdog_usec: int = 100_000) -> None:
+    """Pings at most once per half the watchdog interval (systemd's advice, as configured)."""
+    gaps = np.diff(sent)
+    assert (gaps >= watchdog_usec * 1000 // 2).all(), gaps
+
+
 @pytest.fixture
 def notify_socket(tmp_path):
     sock = NotifySocket(tmp_path / "notify")
@@ -489,15 +514,20 @@ def test_the_agent_says_ready_after_its_first_packet_pings_and_says_stopping(mod
     clock = FakeClock(T0_NS)
     cfg = config(host="mem://agent-notify", stats_interval_s=0.2)
     with open_sender(cfg.host) as sender, open_receiver(cfg.host), notify_socket.notifier() as notifier:
-        # 30 fps on the fake clock: 12 frames span 0.4 s, the watchdog (100 ms) wants a ping per 50 ms.
+        # 30 fps on the fake clock: 12 frames span at least 11/30 s of it, the watchdog (100 ms)
+        # wants a ping per 50 ms.
+        sent = watch_pings(notifier)
         stats = agent.run(lambda: open_camera(f"{CAMERA}&rate=realtime", clock=clock), sender,
                           perception(models, cfg), cfg, clock=clock, frames=12, notifier=notifier)
+    span_ns = clock.now_ns() - T0_NS
     messages = notify_socket.messages()
     assert stats.frames == 12
     assert messages[0] == f"READY=1\nSTATUS=camera 7: {CAMERA}&rate=realtime -> mem://agent-notify".encode()
     assert messages[-1] == b"STOPPING=1"
     pings = messages.count(b"WATCHDOG=1")
-    assert 4 <= pings <= 12, messages                  # about one per 50 ms of frames, never one per frame
+    assert pings == len(sent) >= 2, (sent, messages)     # it pings (11 frame periods are > 50 ms) ...
+    assert_rate_limited(sent)                           # ... at most once per 50 ms of its clock
+    assert pings <= 1 + span_ns // 50_000_000, (pings, span_ns)
     statuses = [m for m in messages if m.startswith(b"STATUS=") and b"fps" in m]
     assert statuses and statuses[0].startswith(b"STATUS=") and b"send errors 0" in statuses[0], messages
 
@@ -512,13 +542,32 @@ def test_a_camera_being_reopened_keeps_the_watchdog_fed(models, notify_socket):
 
     cfg = config(host="mem://agent-notify-dead", reopen_initial_s=0.05, reopen_max_s=0.1)
     stop = threading.Event()
-    threading.Timer(0.8, stop.set).start()
-    with open_sender(cfg.host) as sender, notify_socket.notifier() as notifier:
-        stats = agent.run(reopen, sender, perception(models, cfg), cfg, clock=clock, camera=first, stop=stop,
-                          notifier=notifier)
-    assert stats.frames == 1
-    # 0.8 s of a dead camera at a ping per 50 ms: ~15; a loaded machine polls less often.
-    assert notify_socket.messages().count(b"WATCHDOG=1") >= 4
+    dead: list[int] = []                 # the pings sent once the camera's read had failed
+
+    def on_ping(now_ns: int) -> None:
+        if first.reads >= 2:
+            dead.append(now_ns)
+            if len(dead) >= 4:           # enough to show the pings go on: stop the run
+                stop.set()
+
+    hang = threading.Timer(60.0, stop.set)   # only a bound on a hang: the pings stop the run
+    hang.start()
+    t0 = time.monotonic_ns()
+    try:
+        with open_sender(cfg.host) as sender, notify_socket.notifier() as notifier:
+            sent = watch_pings(notifier, on_ping)
+            stats = agent.run(reopen, sender, perception(models, cfg), cfg, clock=clock, camera=first, stop=stop,
+                              notifier=notifier)
+    finally:
+        hang.cancel()
+    elapsed_ns = time.monotonic_ns() - t0
+    assert stats.frames == 1 and stats.camera_failures >= 1, stats
+    # The dead camera's reopening kept the watchdog fed: 4 pings while it was down (waited for,
+    # not counted in a fixed time), at most one per 50 ms.
+    assert len(dead) >= 4, (dead, sent)
+    assert notify_socket.messages().count(b"WATCHDOG=1") == len(sent)
+    assert_rate_limited(sent)
+    assert len(sent) <= 1 + elapsed_ns // 50_000_000
 
 
 def test_a_camera_stuck_in_read_stops_the_watchdog(models, notify_socket, monkeypatch):
@@ -531,23 +580,54 @@ def test_a_camera_stuck_in_read_stops_the_watchdog(models, notify_socket, monkey
 
         def read(self) -> Frame:
             if self.reads >= 2:
+                stuck.set()
                 self.release.wait()  # the third read hangs (a wedged driver) until the test ends
                 raise DeviceError("sim://stuck: released")
             return super().read()
 
     monkeypatch.setattr(agent, "_HUNG_S", 0.0)  # any camera call in progress counts as stuck
-    clock, release, stop = SystemClock(), threading.Event(), threading.Event()
+    clock, release, stop, stuck = SystemClock(), threading.Event(), threading.Event(), threading.Event()
     cam = Stuck(open_camera(f"{CAMERA}&rate=max", clock=clock), release)
-    cfg = config(host="mem://agent-notify-stuck")
-    timer = threading.Timer(0.8, lambda: (stop.set(), release.set()))
-    timer.start()
-    with open_sender(cfg.host) as sender, notify_socket.notifier() as notifier:
-        stats = agent.run(lambda: pytest.fail("no reopen expected"), sender, perception(models, cfg), cfg,
-                          clock=clock, camera=cam, stop=stop, notifier=notifier)
-    timer.join()
+    # A status line every 0.2 s, also while waiting for frames: each one while stuck is a moment
+    # a ping (one per 50 ms) would have been due had the watchdog still been fed. The first one
+    # once the read hangs may still be the second frame's (its ping comes just before it, the
+    # frame's own); from it on, the agent only waits, and a ping would be the wait loop's.
+    cfg = config(host="mem://agent-notify-stuck", stats_interval_s=0.2)
+    stuck_pings: list[int] = []
+    stuck_reports = 0
+
+    def end() -> None:
+        stop.set()
+        release.set()
+
+    hang = threading.Timer(60.0, end)   # only a bound on a hang: the status reports end the run
+    hang.start()
+    try:
+        with open_sender(cfg.host) as sender, notify_socket.notifier() as notifier:
+            # (Not once released: the read returns, and the agent may ping again at once.)
+            watch_pings(notifier, lambda now_ns: stuck_pings.append(now_ns)
+                        if stuck_reports and not release.is_set() else None)
+            status = notifier.status
+
+            def counted_status(text: str) -> bool:
+                nonlocal stuck_reports
+                if stuck.is_set():
+                    stuck_reports += 1
+                    if stuck_reports >= 4:   # 0.6 s and more of the hang: long enough to see no ping
+                        end()
+                return status(text)
+
+            notifier.status = counted_status
+            stats = agent.run(lambda: pytest.fail("no reopen expected"), sender, perception(models, cfg), cfg,
+                              clock=clock, camera=cam, stop=stop, notifier=notifier)
+    finally:
+        hang.cancel()
+        release.set()
     assert stats.frames == 2
-    # The two frames' pings (at most one each), none during the 0.8 s hang (it would be ~15).
-    assert notify_socket.messages().count(b"WATCHDOG=1") <= 2
+    assert stuck_reports >= 4, stuck_reports
+    # None during the hang, while the loop went on reporting (it pings for the frames before it).
+    assert stuck_pings == [], stuck_pings
+    assert notify_socket.messages().count(b"WATCHDOG=1") >= 1
 
 
 def test_responsive_is_alive_and_no_camera_call_older_than_hung_s():
