@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 
 import pytest
+from helpers import wait_until
 
 from hal import auth, wire
 from hal.clock import ClockModel, FakeClock
@@ -215,7 +216,6 @@ def test_a_flood_of_junk_and_forgeries_is_refused_cheaply_and_the_cameras_stay_a
     """Through the real socket and receiver thread: junk the kernel filter drops, forgeries the
     key refuses, and the camera's packets among them, every one of which gets through."""
     import random
-    import time as time_
 
     from hal.clock import SystemClock
 
@@ -239,12 +239,9 @@ def test_a_flood_of_junk_and_forgeries_is_refused_cheaply_and_the_cameras_stay_a
                 sent += 301
                 # Wait (not sleep) until the receiver has seen this burst's forgeries, so a small
                 # socket buffer on another machine is never what is being measured.
-                deadline = time_.monotonic() + 30
-                while sum(r.stats().auth_failed.values()) < 150 * (burst + 1) and time_.monotonic() < deadline:
-                    time_.sleep(0.001)
-            deadline = time_.monotonic() + 30
-            while r.stats().camera(0).received < 20 and time_.monotonic() < deadline:
-                time_.sleep(0.001)
+                wait_until(lambda n=150 * (burst + 1): sum(r.stats().auth_failed.values()) >= n,
+                           f"the receiver to see burst {burst}'s forgeries", interval_s=0.001)
+            wait_until(lambda: r.stats().camera(0).received >= 20, "the 20 legitimate packets", interval_s=0.001)
         s = r.stats()
     assert s.auth_failed == {"bad tag": 3000}
     assert s.kernel_dropped >= 3000 and s.malformed == 0          # junk never reached Python
