@@ -149,7 +149,7 @@ class SlowSender:
         self.inner, self.delay_s = inner, delay_s
 
     def send(self, data: bytes) -> bool:
-        time.sleep(self.delay_s)
+        time.sleep(self.delay_s)   # the behaviour: a processing step slower than the camera
         return self.inner.send(data)
 
 
@@ -210,7 +210,7 @@ class FlakyCamera(CameraBase):
 
     def read(self) -> Frame:
         self.reads += 1
-        time.sleep(self.period_s)
+        time.sleep(self.period_s)  # the behaviour: a camera read taking its frame period
         if self.reads in self.errors:
             raise self.errors[self.reads]
         return self.inner.read()

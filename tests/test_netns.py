@@ -79,7 +79,7 @@ def wait_gone(pid: int, prefix: str = PREFIX) -> list[str]:
     """Poll until nothing of `pid` is left (namespace removal is asynchronous); what is left."""
     deadline = time.monotonic() + HANG_GUARD_S
     while (left := leftovers(pid, prefix)) and time.monotonic() < deadline:
-        time.sleep(0.01)
+        time.sleep(0.01)      # the polling interval inside the deadline (kept: it returns what is left)
     return left
 
 
