@@ -384,6 +384,108 @@ def _region_samples(images: list[Path], regions: list) -> Iterator[tuple[str, np
 
 # -- config -----------------------------------------------------------------------------------
 
+calibrate_app = typer.Typer(help="Calibrate this camera: its intrinsics from views of a board.", no_args_is_help=True,
+                            add_completion=False, rich_markup_mode=None)
+app.add_typer(calibrate_app, name="calibrate")
+
+
+@calibrate_app.command("intrinsics")
+def calibrate_intrinsics(
+    board: Annotated[str, typer.Option("--board", metavar="SPEC", help="The board: chessboard:9x6:0.025 (inner "
+                                                                       "corners, square in m) or "
+                                                                       "charuco:5x7:0.04:0.03[:DICT_4X4_50] (squares, "
+                                                                       "square and marker in m).")],
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="FILE", help="The camera's intrinsics, as a one-camera "
+                                                                          "rig TOML.")],
+    camera: Annotated[str | None, typer.Option("--camera", "-c", metavar="URL", callback=_camera_url,
+                                               help="Take the views from this camera (live, or replay:// a take or "
+                                                    "video) while the board is moved in front of it.")] = None,
+    images: Annotated[list[str] | None, typer.Option("--images", "-i", metavar="GLOB", help="Take the views from "
+                                                     "these image files (a glob, e.g. 'calib/left*.jpg'; "
+                                                     "repeat).")] = None,
+    views: Annotated[int, typer.Option("--views", min=4, max=200, metavar="N", help="With --camera: stop once N "
+                                                                                    "views are kept.")] = 20,
+    name: Annotated[str, typer.Option("--name", help="The camera's name in the file.")] = "cam0",
+    fix_aspect: Annotated[bool, typer.Option("--fix-aspect", help="Square pixels: fx = fy.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing FILE.")] = False,
+) -> None:
+    """Calibrate one camera's intrinsics (focal length, principal point, lens distortion).
+
+    Hold a printed board in front of the camera and move it: near and far, tilted each way, into
+    the image's corners. A view is kept when the whole board (a chessboard) or at least 6 ChArUco
+    corners are found, it is sharp (not motion-blurred) and not a near copy of a kept one; each
+    kept view is shown with the image coverage so far. Ctrl-C calibrates with the views kept. The
+    result (RMS reprojection error, per-view errors, coverage) is printed and written as a
+    one-camera rig TOML (pose at the origin).
+    """
+    import glob
+
+    import cv2
+
+    from hal.camera import open_camera
+    from hal.errors import ConfigError, EndOfStream
+    from hal.intrinsics import Board, Views, calibrate, intrinsics_rig
+
+    if (camera is None) == (not images):
+        raise typer.BadParameter("give the views with --camera URL or with --images GLOB (one of them)",
+                                 param_hint="'--camera' / '--images'")
+    if out.exists() and not force:
+        raise ConfigError(f"intrinsics file {out}: exists; give --force to replace it")
+    spec = Board.parse(board)
+    kept: Views | None = None
+
+    def offered(image, where: str) -> None:
+        nonlocal kept
+        if kept is None:
+            kept = Views(spec, (image.shape[1], image.shape[0]))
+        verdict = kept.offer(image)
+        if verdict == "used":
+            c = kept.counts
+            typer.echo(f"view {len(kept.used)}{f'/{views}' if camera else ''} kept from {where} (coverage "
+                       f"{kept.coverage():.0%}); so far {c['blurred']} blurred, {c['duplicate']} near copies, "
+                       f"{c['no board']} without the board", err=True)
+
+    stop = threading.Event()
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
+        if camera is not None:
+            with open_camera(camera) as cam:
+                frame = 0
+                while not stop.is_set() and (kept is None or len(kept.used) < views):
+                    try:
+                        image = cam.read().image
+                    except EndOfStream:
+                        break
+                    frame += 1
+                    offered(image, f"frame {frame}")
+        else:
+            files = sorted({f for pattern in images for f in glob.glob(pattern)})
+            if not files:
+                raise ConfigError(f"--images {' '.join(images)}: no such files")
+            for f in files:
+                if stop.is_set():
+                    break
+                image = cv2.imread(f)
+                if image is None:
+                    raise ConfigError(f"image {f}: not an image OpenCV can read")
+                offered(image, Path(f).name)
+    if kept is None:
+        raise ConfigError("no image was read: nothing to calibrate")
+    if caught:
+        typer.echo(f"stopped: calibrating with the {len(kept.used)} views kept", err=True)
+    result = calibrate(kept.used, kept.size, fix_aspect=fix_aspect)
+    intrinsics_rig(result, name).dump(out)
+    K, d = result.matrix, result.dist
+    worst = int(result.per_view_px.argmax())
+    typer.echo(f"{name}: fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px; distortion "
+               f"{', '.join(f'{v:.4f}' for v in d)}; RMS {result.rms_px:.3f} px over {result.views} views (worst: "
+               f"view {worst + 1}, {result.per_view_px[worst]:.3f} px); coverage {result.coverage:.0%}; left out: "
+               f"{kept.counts['blurred']} blurred, {kept.counts['duplicate']} near copies, {kept.counts['no board']} "
+               f"without the board; written to {out}", err=True)
+    if result.coverage < 0.5:
+        typer.echo(f"warning: the board's corners covered {result.coverage:.0%} of the image: the distortion at "
+                   f"the edges is extrapolated; move the board into the image's corners too", err=True)
+
+
 config_app = typer.Typer(help="Edge config files: made from a rig calibration.", no_args_is_help=True,
                          add_completion=False, rich_markup_mode=None)
 app.add_typer(config_app, name="config")

@@ -1,0 +1,283 @@
+# SPDX-License-Identifier: MIT
+"""One camera's intrinsics from views of a calibration board: chessboard or ChArUco.
+
+    board = Board.parse("chessboard:9x6:0.025")          # inner corners, square side in metres
+    views = Views(board, (640, 480))
+    for image in frames:
+        verdict = views.offer(image)                      # "used", "no board", "blurred", "duplicate"
+    result = calibrate(views.used, (640, 480))            # K, distortion, RMS, per-view errors
+
+Every step is a function of its inputs (no clock, no camera): `detect` finds the board's corners
+in one grey image (sub-pixel: `findChessboardCorners` and `cornerSubPix` with a window sized
+from the corners' spacing for a chessboard, OpenCV's `CharucoDetector` and `matchImagePoints`
+for a ChArUco board); `Views.offer` keeps a view only
+when it is sharp enough (the variance of the Laplacian over the board's region, after the
+corners were found: motion blur drags it down) and not a near copy of one already kept (the mean
+corner distance to every kept view is above `min_new_px`: a board held still gives the same view
+30 times a second, which weighs that pose 30 times and says nothing new); `coverage` is the
+fraction of the image's cells (8 × 6) some kept corner fell in (calibrations whose corners cover
+only the centre extrapolate distortion to the edges); `calibrate` is `cv2.calibrateCamera` with
+the per-view reprojection errors. The result is written as a one-camera rig TOML
+(`hal.calibration`, pose at the origin), which the rig's extrinsic calibration starts from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from hal.calibration import CameraModel, Rig
+from hal.errors import ConfigError
+
+__all__ = ["Board", "Detection", "ViewPolicy", "Views", "Intrinsics", "detect", "sharpness", "coverage",
+           "calibrate", "intrinsics_rig"]
+
+
+@dataclass(frozen=True)
+class Board:
+    """A calibration board. kind: "chessboard" (cols × rows inner corners) or "charuco" (cols ×
+    rows squares, markers of `marker_m` from `dictionary`; `legacy`: the layout boards printed
+    with OpenCV < 4.6 have). square_m: a square's side, metres (the unit of the extrinsics)."""
+
+    kind: str
+    cols: int
+    rows: int
+    square_m: float
+    marker_m: float | None = None
+    dictionary: str = "DICT_4X4_50"
+    legacy: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("chessboard", "charuco"):
+            raise ValueError(f"board kind {self.kind!r}: give chessboard or charuco")
+        if not (2 <= self.cols <= 100 and 2 <= self.rows <= 100):
+            raise ValueError(f"board {self.cols}x{self.rows}: give 2 to 100 corners (squares) each way")
+        if not self.square_m > 0:
+            raise ValueError(f"board square {self.square_m!r} m: must be > 0")
+        if self.kind == "charuco":
+            if self.marker_m is None or not 0 < self.marker_m < self.square_m:
+                raise ValueError(f"ChArUco marker {self.marker_m!r} m: must be > 0 and smaller than the square")
+            if not hasattr(cv2.aruco, self.dictionary):
+                raise ValueError(f"ArUco dictionary {self.dictionary!r}: not one of OpenCV's (e.g. DICT_4X4_50)")
+
+    @classmethod
+    def parse(cls, text: str) -> "Board":
+        """``chessboard:COLSxROWS:SQUARE_M`` or ``charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT][:legacy]``;
+        ConfigError naming the form when it is not one."""
+        form = "chessboard:9x6:0.025 (inner corners, square in m) or charuco:5x7:0.04:0.03[:DICT_4X4_50]"
+        parts = text.split(":")
+        try:
+            kind, dims, square = parts[0], parts[1], float(parts[2])
+            cols, rows = (int(v) for v in dims.lower().split("x"))
+            rest = parts[3:]
+            if kind == "chessboard":
+                if rest:
+                    raise ValueError
+                return cls(kind, cols, rows, square)
+            if kind == "charuco":
+                marker = float(rest[0])
+                legacy = "legacy" in rest[1:]
+                names = [r for r in rest[1:] if r != "legacy"]
+                return cls(kind, cols, rows, square, marker, names[0] if names else "DICT_4X4_50", legacy)
+            raise ValueError
+        except (ValueError, IndexError) as exc:
+            detail = f": {exc}" if str(exc) else ""
+            raise ConfigError(f"board {text!r}{detail}; give {form}") from None
+
+    def charuco(self):
+        """The cv2.aruco.CharucoBoard (charuco boards only)."""
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        board = cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_m, self.marker_m, d)
+        board.setLegacyPattern(self.legacy)
+        return board
+
+    def object_points(self) -> np.ndarray:
+        """All the board's corners, N×3 float32 metres (z = 0), in detection order."""
+        if self.kind == "charuco":
+            return np.asarray(self.charuco().getChessboardCorners(), np.float32).reshape(-1, 3)
+        grid = np.mgrid[0:self.cols, 0:self.rows].T.reshape(-1, 2)
+        return np.hstack([grid * self.square_m, np.zeros((len(grid), 1))]).astype(np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """A board found in one image: image_px N×2 and object_m N×3 (float32, matching rows),
+    ids N corner indices into `Board.object_points` (all of them for a chessboard), sharpness
+    (variance of the Laplacian over the board's region)."""
+
+    image_px: np.ndarray
+    object_m: np.ndarray
+    ids: np.ndarray
+    sharpness: float
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def sharpness(grey: np.ndarray, corners_px: np.ndarray) -> float:
+    """Variance of the Laplacian over the corners' bounding box: high for a crisp board, low for
+    motion blur or defocus (in grey levels², comparable between views of one camera)."""
+    x0, y0 = np.floor(corners_px.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(corners_px.max(axis=0)).astype(int)
+    h, w = grey.shape[:2]
+    region = grey[max(0, y0):min(h, y1 + 1), max(0, x0):min(w, x1 + 1)]
+    if region.size < 16:
+        return 0.0
+    return float(cv2.Laplacian(region, cv2.CV_64F).var())
+
+
+def detect(image: np.ndarray, board: Board, min_corners: int = 6) -> Detection | None:
+    """The board's corners in `image` (BGR or grey), sub-pixel, or None when it is not there (or
+    fewer than `min_corners` ChArUco corners are: too few to constrain a view)."""
+    grey = _grey(image)
+    if board.kind == "chessboard":
+        px = _chessboard(grey, board)
+        if px is None:
+            return None
+        ids = np.arange(len(px))
+        obj = board.object_points()
+    else:
+        charuco = board.charuco()
+        corners, ids, _, _ = cv2.aruco.CharucoDetector(charuco).detectBoard(grey)
+        if corners is None or ids is None or len(ids) < min_corners:
+            return None
+        obj, px = charuco.matchImagePoints(corners, ids)
+        obj, px = obj.reshape(-1, 3).astype(np.float32), px.reshape(-1, 2).astype(np.float32)
+        ids = ids.reshape(-1)
+    return Detection(px, obj, ids, sharpness(grey, px))
+
+
+def _chessboard(grey: np.ndarray, board: Board) -> np.ndarray | None:
+    """A chessboard's inner corners, N×2 float32 px, row by row, or None.
+
+    The classic detector, then `cornerSubPix` with a window sized from the corners' own spacing:
+    its half-width is 0.35 of the nearest two corners' distance (at most 11 px), so the window
+    never reaches a neighbouring corner, which would pull the estimate towards it (a fixed 11 px
+    half-width, OpenCV's sample's, does that on boards whose squares are under ~30 px). When the
+    classic detector fails (low contrast, a corner near the border) the sector-based
+    `findChessboardCornersSB`, sub-pixel itself, is tried."""
+    pattern = (board.cols, board.rows)
+    found, corners = cv2.findChessboardCorners(grey, pattern, cv2.CALIB_CB_ADAPTIVE_THRESH |
+                                               cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if found:
+        grid = corners.reshape(board.rows, board.cols, 2)
+        spacing = min(float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
+                      float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
+        half = int(max(2, min(11, 0.35 * spacing)))
+        corners = cv2.cornerSubPix(grey, corners, (half, half), (-1, -1),
+                                   (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001))
+        return corners.reshape(-1, 2).astype(np.float32)
+    found, corners = cv2.findChessboardCornersSB(grey, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
+                                                 cv2.CALIB_CB_EXHAUSTIVE)
+    return corners.reshape(-1, 2).astype(np.float32) if found else None
+
+
+@dataclass(frozen=True)
+class ViewPolicy:
+    """Which views are kept. min_sharpness: the Laplacian variance below which a view is blurred
+    (grey levels²; a printed board held still in room light is in the hundreds). min_new_px: the
+    mean corner distance a view must have from every kept one (a near copy adds weight, not
+    information). max_views: stop keeping beyond this many."""
+
+    min_sharpness: float = 20.0
+    min_new_px: float = 15.0
+    max_views: int = 40
+
+
+class Views:
+    """The views kept so far for one camera, and why each offered one was or was not."""
+
+    def __init__(self, board: Board, size: tuple[int, int], policy: ViewPolicy = ViewPolicy()) -> None:
+        self.board, self.size, self.policy = board, (int(size[0]), int(size[1])), policy
+        self.used: list[Detection] = []
+        self.counts: dict[str, int] = {"used": 0, "no board": 0, "blurred": 0, "duplicate": 0, "full": 0}
+
+    def offer(self, image: np.ndarray) -> str:
+        """Detect the board in `image` and keep the view if it is new and sharp; returns the
+        verdict: "used", "no board", "blurred", "duplicate" or "full"."""
+        h, w = image.shape[:2]
+        if (w, h) != self.size:
+            raise ConfigError(f"image of {w}×{h} px among views of {self.size[0]}×{self.size[1]}: one camera's "
+                              f"views must share their size")
+        verdict = self._judge(detect(image, self.board))
+        self.counts[verdict] += 1
+        return verdict
+
+    def _judge(self, det: Detection | None) -> str:
+        if det is None:
+            return "no board"
+        if len(self.used) >= self.policy.max_views:
+            return "full"
+        if det.sharpness < self.policy.min_sharpness:
+            return "blurred"
+        if any(_distance_px(det, kept) < self.policy.min_new_px for kept in self.used):
+            return "duplicate"
+        self.used.append(det)
+        return "used"
+
+    def coverage(self) -> float:
+        return coverage(self.used, self.size)
+
+
+def _distance_px(a: Detection, b: Detection) -> float:
+    """Mean distance of the corners both views saw (inf when they share fewer than 4)."""
+    common, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    if len(common) < 4:
+        return math.inf
+    return float(np.linalg.norm(a.image_px[ia] - b.image_px[ib], axis=1).mean())
+
+
+def coverage(views: Sequence[Detection], size: tuple[int, int], cells: tuple[int, int] = (8, 6)) -> float:
+    """The fraction of the image's `cells` (columns × rows) that a kept corner fell in."""
+    if not views:
+        return 0.0
+    px = np.vstack([v.image_px for v in views])
+    cx = np.clip((px[:, 0] / size[0] * cells[0]).astype(int), 0, cells[0] - 1)
+    cy = np.clip((px[:, 1] / size[1] * cells[1]).astype(int), 0, cells[1] - 1)
+    return len(set(zip(cx.tolist(), cy.tolist()))) / (cells[0] * cells[1])
+
+
+@dataclass(frozen=True, eq=False)
+class Intrinsics:
+    """A calibration's result. matrix 3×3 px, dist (k1, k2, p1, p2, k3), rms_px (over all
+    corners), per_view_px (each view's RMS), size (w, h), views, coverage (0-1)."""
+
+    matrix: np.ndarray
+    dist: np.ndarray
+    rms_px: float
+    per_view_px: np.ndarray
+    size: tuple[int, int]
+    views: int
+    coverage: float = field(default=0.0)
+
+
+def calibrate(views: Sequence[Detection], size: tuple[int, int], *, fix_aspect: bool = False,
+              min_views: int = 4) -> Intrinsics:
+    """`cv2.calibrateCamera` over `views` (5 distortion coefficients). fix_aspect: fx = fy (square
+    pixels; what OpenCV's sample calibration does with aspectRatio 1). ConfigError with fewer
+    than `min_views` views (too few poses to separate focal length from distance)."""
+    if len(views) < min_views:
+        raise ConfigError(f"{len(views)} usable views of the board; at least {min_views} are needed (tilt the board "
+                          f"in different directions, near the image's corners too)")
+    obj = [v.object_m for v in views]
+    img = [v.image_px for v in views]
+    flags = cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect else 0
+    K0 = np.eye(3) if fix_aspect else None
+    rms, K, dist, _rvecs, _tvecs, _sd_i, _sd_e, per_view = cv2.calibrateCameraExtended(
+        obj, img, (int(size[0]), int(size[1])), K0, None, flags=flags)
+    return Intrinsics(np.asarray(K, np.float64), np.asarray(dist, np.float64).reshape(-1), float(rms),
+                      np.asarray(per_view, np.float64).reshape(-1), (int(size[0]), int(size[1])), len(views),
+                      coverage(views, size))
+
+
+def intrinsics_rig(result: Intrinsics, name: str) -> Rig:
+    """A one-camera rig (pose at the origin) holding `result`, with its figures as metadata: what
+    `blobcap-edge calibrate intrinsics` writes and the rig's extrinsic calibration reads."""
+    cam = CameraModel(name=name, size=result.size, matrix=result.matrix, dist=result.dist)
+    return Rig.of([cam], intrinsics_rms_px=round(result.rms_px, 4), intrinsics_views=result.views,
+                  intrinsics_coverage=round(result.coverage, 3))
