@@ -109,8 +109,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
             receiver = stack.enter_context(Receiver.open(listen, camera_ids_of(rig), pipeline.receiver, clock, key=key))
         recorder = stack.enter_context(recording(record, receiver, rig, pipeline, clock=clock))
         export_sinks = stack.enter_context(exporting(export, pipeline, rig, block=offline, dims=pipe.model_dims))
-        edge_feedback = (EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch)
-                         if feedback and hasattr(receiver, "send_to_camera") else None)
+        edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
             board.attach(stats=receiver.stats)
         yield Host(rig=rig, config=pipeline, receiver=receiver, pipeline=pipe,
@@ -199,7 +198,7 @@ def replay(rec: Any, *, rate: str, export: ExportPaths = ExportPaths(), stop: th
     Returns the `ReplayResult`."""
     from host.recording.record import replay as replay_log
 
-    with exporting(export, rec.config, rec.rig, block=True, dims=Pipeline(rec.rig, rec.config).model_dims) as sinks:
+    with exporting(export, rec.config, rec.rig, block=True) as sinks:     # the pipeline's dims: from the height
         return replay_log(rec, rate=rate, sinks=sinks, stop=stop, frames=frames)
 
 

@@ -77,10 +77,6 @@ class ConsoleOptions:
     table: bool = True
     render: bool = True
 
-    def __post_init__(self) -> None:
-        if self.address is not None:
-            object.__setattr__(self, "address", self.address.removeprefix("http://").rstrip("/"))
-
 
 @dataclass(frozen=True)
 class OutputPaths:

@@ -135,3 +135,11 @@ def test_files_a_run_needs_are_checked_before_it_starts(args, line, tmp_path):
     out = cli(*args, "--no-console", cwd=tmp_path)
     assert out.returncode == 1 and line in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_console_address_may_be_given_as_the_url_a_browser_opens():
+    from host.space.console.server import ConsoleConfig
+
+    cfg = ConsoleConfig.parse("http://0.0.0.0:8081/")
+    assert (cfg.host, cfg.port) == ("0.0.0.0", 8081)
+    assert (ConsoleConfig.parse("0.0.0.0:8081").host, ConsoleConfig.parse("0.0.0.0:8081").port) == ("0.0.0.0", 8081)

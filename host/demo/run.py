@@ -192,10 +192,8 @@ def deployed_edge_configs(rig: Rig, work: Path) -> list[Path]:
     out = []
     for k, cam in enumerate(rig):
         path = work / f"edge_{k}.toml"
-        data = _edge_table(cam, k)
         # Paths relative to the config, as an operator keeps a camera's files together.
-        data = {"camera_id": data.pop("camera_id"), "background": f"background_{k}.npz",
-                "colours": f"colours_{k}.toml", **data}
+        data = {**_edge_table(cam, k), "background": f"background_{k}.npz", "colours": f"colours_{k}.toml"}
         path.write_text(tomlw.dumps(data), encoding="utf-8")
         out.append(path)
     return out

@@ -114,8 +114,9 @@ class ConsoleConfig:
 
     @classmethod
     def parse(cls, address: str, **options: Any) -> "ConsoleConfig":
-        """``HOST:PORT``, ``[IPV6]:PORT``, ``:PORT`` (loopback) or ``PORT``. Raises ConfigError."""
-        text = address.strip()
+        """``HOST:PORT``, ``[IPV6]:PORT``, ``:PORT`` (loopback) or ``PORT``, each optionally as an
+        ``http://`` URL (what a browser is given). Raises ConfigError."""
+        text = address.strip().removeprefix("http://").rstrip("/")
         host, port = "127.0.0.1", text
         if text.startswith("["):
             head, sep, port = text[1:].partition("]:")
