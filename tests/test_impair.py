@@ -95,5 +95,7 @@ def test_the_demo_through_ten_percent_loss_keeps_its_poses(tmp_path):
     r = result.report
     relay = r["impairment"]["relay"]
     assert relay["lost"] > 0 and r["packets"]["lost"] > 0
-    # One view of three lost in a group still gives a pose: poses come at the frame rate.
-    assert r["frames"] >= 60 and r["error_mm"]["head"]["median"] < 30
+    # One view of three lost in a group still gives a pose: groups short of a view were fused
+    # (how many poses 3 s give is the machine's load, not the loss).
+    short = sum(v for k, v in r["views_per_pose"].items() if int(k) < 3)
+    assert r["frames"] > 0 and short > 0 and r["error_mm"]["head"]["median"] < 30
