@@ -16,7 +16,23 @@ p̂ = p + v·Δt:
 * one ray, or a fused point refused: the point nearest to p̂ of the ray that passes nearest to
   it, when that is within the gate ("one view"; along the ray the point is the prediction
   itself, so the velocity is not updated from it, only halved each frame);
-* no ray: p̂ for up to `max_bridge_s` ("predicted"), then held in place ("held").
+* no ray: p̂ for up to `max_bridge_s` ("predicted"), then held in place ("held");
+* a blob lost for longer than that (or never seen) is not taken back from a point of fewer than
+  three rays when one of its rays is explained by another blob: it passes within
+  `explained_m` of that blob's fused point, itself `apart_m` or more away (`EXPLAINERS`: a hand
+  by the other hand or the head, the head by a hand, a foot by the other foot). Two rays always
+  pass near each other somewhere; when a hidden hand's trackers sit on the other hand in one
+  view and on a shin in another (CMU 131_01), their crossing is a ghost, which was believed and
+  then kept by the one view still through it (the left hand 1.07 m off for half a second, and
+  the identity search thrown off when the hand came back). A view on the other hand is no
+  evidence for this one;
+* a hand whose fused point is nearer the head's than `head_clearance` × the subject's height
+  is the head seen as a hand (a hand on the cheek keeps its centre a head's half-width plus
+  half its own thickness away: about 0.09 m on an adult): the hand's rays that pass that near
+  the head's point are left out and the hand placed from the others (`_place`: two or more
+  that agree within `gate_m`/3), else it is refused, however long that lasts. In CMU 14_14
+  two edges' left-hand trackers sat on the face for seconds while two others saw the hand,
+  and fusion took the face pair (p95 776 mm).
 
 Status per blob (`STATUS`): fused, one_view, predicted, held, none (never seen). The cost is a
 few vector operations per blob per frame (`blobcap-host bench`); nothing waits for a later frame.
@@ -37,6 +53,8 @@ from host.fusion import Fused3D, Rays
 __all__ = ["Status", "TrackConfig", "TrackState", "TrackResult", "update"]
 
 HEAD, LH, RH, LF, RF, TORSO = range(6)
+# The blobs whose point may explain a blob's ray (the same colour, by default: skin, socks).
+EXPLAINERS: tuple[tuple[int, ...], ...] = ((LH, RH), (RH, HEAD), (LH, HEAD), (RF,), (LF,), ())
 
 
 class Status(enum.IntEnum):
@@ -58,7 +76,10 @@ class TrackConfig:
     share of the subject's height (arm span: 0.6 H covers an arm raised straight up or stretched
     out; a leg: 0.72 H covers a high kick). max_bridge_s: longest a blob is predicted on.
     velocity_gain: α–β gain of the velocity. reacquire_frames: refusals in a row after which the
-    fused point is believed. enabled: False passes fusion's points through."""
+    fused point is believed. explained_m, apart_m: when a lost blob's ray belongs to another
+    blob (docstring); explained_m 0 turns the test off. head_clearance: the nearest a hand's
+    centre comes to the head's, a share of the height (0.045: 79 mm at 1.75 m; 0 turns the test
+    off). enabled: False passes fusion's points through."""
 
     gate_m: float = 0.15
     max_speed_m_s: tuple[float, ...] = (4.0, 14.0, 14.0, 14.0, 14.0, 4.0)
@@ -66,13 +87,18 @@ class TrackConfig:
     max_bridge_s: float = 0.3
     velocity_gain: float = 0.5
     reacquire_frames: int = 4
+    explained_m: float = 0.05
+    apart_m: float = 0.2
+    head_clearance: float = 0.045
     enabled: bool = True
 
     def __post_init__(self) -> None:
         if len(self.max_speed_m_s) != len(BLOB_NAMES) or min(self.max_speed_m_s) <= 0:
             raise ValueError("max_speed_m_s must hold 6 positive speeds (head, hands, feet, torso)")
-        if not (self.gate_m > 0 and self.max_bridge_s >= 0 and 0 < self.velocity_gain <= 1 and self.reacquire_frames >= 1):
-            raise ValueError("gate_m > 0, max_bridge_s >= 0, 0 < velocity_gain <= 1, reacquire_frames >= 1")
+        if not (self.gate_m > 0 and self.max_bridge_s >= 0 and 0 < self.velocity_gain <= 1 and self.reacquire_frames >= 1
+                and self.explained_m >= 0 and self.apart_m >= 0 and 0 <= self.head_clearance < 0.2):
+            raise ValueError("gate_m > 0, max_bridge_s >= 0, 0 < velocity_gain <= 1, reacquire_frames >= 1, "
+                             "explained_m >= 0, apart_m >= 0, 0 <= head_clearance < 0.2")
         object.__setattr__(self, "max_speed_m_s", tuple(float(v) for v in self.max_speed_m_s))
 
 
@@ -132,6 +158,47 @@ def _nearest_on_ray(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
     return o + t * d
 
 
+def _explained(b: int, x, xs: list, ok_x: list, fused: Fused3D, r: Rays, config: TrackConfig) -> bool:
+    """Whether one of the rays blob `b`'s point `x` was fused from passes within `explained_m`
+    of another blob's fused point (`EXPLAINERS`) that is `apart_m` or more from `x`."""
+    others = [xs[k] for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2 and math.dist(x, xs[k]) >= config.apart_m]
+    if not others:
+        return False
+    for c in np.flatnonzero(fused.used[b]).tolist():
+        o, d = r.o[:, c], r.d[:, b, c]
+        for q in others:
+            if math.dist(_nearest_on_ray(o, d, np.array(q)).tolist(), q) <= config.explained_m:
+                return True
+    return False
+
+
+def _place(b: int, r: Rays, away_from, clearance_m: float, tol_m: float):
+    """Blob `b`'s least-squares point from its rays (R > 0) that pass farther than
+    `clearance_m` from `away_from`; the worst dropped while one is more than `tol_m` off. None
+    unless two or more remain."""
+    cams = []
+    q = np.array(away_from)
+    for c in np.flatnonzero(r.reliability[b] > 0).tolist():
+        o, d = r.o[:, c], r.d[:, b, c]
+        if np.linalg.norm(_nearest_on_ray(o, d, q) - q) > clearance_m:
+            cams.append(c)
+    while len(cams) >= 2:
+        d = r.d[:, b, cams]                                   # 3×k
+        o = r.o[:, cams]
+        P = np.eye(3)[None] - np.einsum("ik,jk->kij", d, d)   # k×3×3: I − d dᵀ
+        A, rhs = P.sum(axis=0), np.einsum("kij,jk->i", P, o)
+        try:
+            x = np.linalg.solve(A, rhs)
+        except np.linalg.LinAlgError:
+            return None
+        off = np.linalg.norm(np.einsum("kij,jk->ki", P, x[:, None] - o), axis=1)
+        depth = np.einsum("ik,ik->k", d, x[:, None] - o)
+        if off.max() <= tol_m and depth.min() > 0:
+            return x.tolist()
+        del cams[int(np.argmax(off + (depth <= 0) * 1e9))]
+    return None
+
+
 def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_m: float,
            config: TrackConfig = TrackConfig(), predicted: list | None = None) -> tuple[TrackResult, TrackState]:
     """One frame (module docstring). `r`: the rays fusion saw (for the one-view case).
@@ -160,6 +227,7 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
     torso = xs[TORSO] if ok_x[TORSO] else pred[TORSO]
     torso_ok = _finite(torso)
     reach = (math.inf, config.reach[0], config.reach[0], config.reach[1], config.reach[1], math.inf)
+    clearance = config.head_clearance * height_m if ok_x[HEAD] else 0.0
     out = [_NAN3] * n
     status = [_NONE] * n
     for b in range(n):
@@ -170,7 +238,16 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             far = recent and math.dist(x, pred[b]) > gate + max_speed[b] * max(dt[b], 0.0)
             if not far and torso_ok and reach[b] != math.inf:
                 far = math.dist(x, torso) > reach[b] * height_m
-            if not far or not known[b] or refused[b] + 1 >= reacquire:
+            if clearance and (b == LH or b == RH) and math.dist(x, xs[HEAD]) < clearance:
+                # The head, seen as a hand (docstring): the views that see the hand elsewhere.
+                x = _place(b, r, xs[HEAD], clearance, gate / 3) if r is not None else None
+                if x is not None and math.dist(x, xs[HEAD]) >= clearance and \
+                        not (recent and math.dist(x, pred[b]) > gate + max_speed[b] * max(dt[b], 0.0)):
+                    new, refused[b], status[b] = x, 0, _FUSED
+            elif not recent and r is not None and config.explained_m > 0 and fused.n_rays[b] < 3 \
+                    and _explained(b, x, xs, ok_x, fused, r, config):
+                pass                         # a ghost: kept lost (docstring)
+            elif not far or not known[b] or refused[b] + 1 >= reacquire:
                 new, refused[b], status[b] = x, 0, _FUSED
             else:
                 refused[b] += 1

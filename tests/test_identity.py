@@ -193,6 +193,106 @@ def test_a_refused_point_gives_way_to_the_view_that_still_sees_the_blob():
     assert res.status[2] == Status.ONE_VIEW and np.linalg.norm(res.points_m[2] - BLOBS[2]) < 0.01
 
 
+def _ghost_views(rig, ghost_depth_m=0.6):
+    """Both hands' observations while the left hand is hidden from every camera, but for two
+    views whose left-hand trackers sit on other things (CMU 131_01's case): camera 0's on the
+    right hand, camera 1's on a point of camera 0's ray through it, `ghost_depth_m` beyond the
+    right hand. Their two rays meet there exactly: a ghost. Returns (observations, ghost)."""
+    obs = observe(rig, BLOBS, hidden=[(c, 1) for c in range(len(rig))])
+    px, rel = obs.px.copy(), obs.reliability.copy()
+    c0 = rig[0].centre
+    ray = (BLOBS[2] - c0) / np.linalg.norm(BLOBS[2] - c0)
+    ghost = BLOBS[2] + ghost_depth_m * ray
+    px[0, 1] = rig[0].project(BLOBS[2][None])[0]
+    px[1, 1] = rig[1].project(ghost[None])[0]
+    rel[[0, 1], 1] = 300.0
+    return Observations(px, rel), ghost
+
+
+@pytest.mark.parametrize("explained_m", [0.05, 0.0], ids=["default", "test off"])
+def test_a_lost_hand_is_not_taken_back_at_a_ghost_of_two_rays_one_on_the_other_hand(explained_m):
+    from host.track3d import TrackConfig
+
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    period = 33_333_333
+    config = TrackConfig(explained_m=explained_m)
+    state = still(cache, 5, period)
+    for k in range(5, 20):                                            # hidden for half a second
+        f, r = fused_of(cache, BLOBS, hidden=[(c, 1) for c in range(4)])
+        res, state = update(state, f, r, k * period, 1.75, config)
+    assert res.status[1] == Status.HELD
+    obs, ghost = _ghost_views(rig)
+    for k in range(20, 26):
+        f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
+        assert f.valid[1] and np.linalg.norm(f.points_m[1] - ghost) < 1e-6   # fusion itself is fooled
+        res, state = update(state, f, rays(cache, obs), k * period, 1.75, config)
+    if explained_m:
+        assert res.status[1] == Status.HELD and np.linalg.norm(res.points_m[1] - BLOBS[1]) < 1e-6
+        assert res.status[2] == Status.FUSED
+    else:                                                             # what happened before the test
+        assert np.linalg.norm(res.points_m[1] - ghost) < 1e-6
+
+
+def test_a_lost_hand_seen_again_by_two_views_is_taken_back_at_once():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    period = 33_333_333
+    state = still(cache, 5, period)
+    for k in range(5, 20):
+        f, r = fused_of(cache, BLOBS, hidden=[(c, 1) for c in range(4)])
+        res, state = update(state, f, r, k * period, 1.75)
+    back = BLOBS.copy()
+    back[1] += [0.1, 0.2, 0.15]                                       # it moved while hidden
+    f, r = fused_of(cache, back, hidden=[(2, 1), (3, 1)])
+    res, state = update(state, f, r, 20 * period, 1.75)
+    assert res.status[1] == Status.FUSED and np.linalg.norm(res.points_m[1] - back[1]) < 1e-6
+
+
+def _face_views(rig, on_face=(0, 3)):
+    """Every blob seen where it is, but the cameras in `on_face` report their left hand on the
+    head (CMU 14_14's case: their hand trackers sat on the face), with a large R."""
+    obs = observe(rig, BLOBS)
+    px, rel = obs.px.copy(), obs.reliability.copy()
+    for c in on_face:
+        px[c, 1] = px[c, 0]
+        rel[c, 1] = 900.0
+    return Observations(px, rel)
+
+
+@pytest.mark.parametrize("clearance", [0.045, 0.0], ids=["default", "test off"])
+def test_a_hand_fused_on_the_head_is_placed_from_the_views_that_see_it_elsewhere(clearance):
+    from host.track3d import TrackConfig
+
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    period = 33_333_333
+    config = TrackConfig(head_clearance=clearance)
+    state = still(cache, 5, period)
+    obs = _face_views(rig)
+    f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
+    assert np.linalg.norm(f.points_m[1] - BLOBS[0]) < 0.01          # fusion takes the face pair
+    for k in range(5, 40):                                          # for over a second
+        res, state = update(state, f, rays(cache, obs), k * period, 1.75, config)
+    if clearance:
+        assert res.status[1] == Status.FUSED and np.linalg.norm(res.points_m[1] - BLOBS[1]) < 1e-6
+    else:
+        assert np.linalg.norm(res.points_m[1] - BLOBS[0]) < 0.01
+
+
+def test_a_hand_on_the_head_that_no_other_view_places_is_refused_not_believed():
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    period = 33_333_333
+    state = still(cache, 5, period)
+    obs = _face_views(rig, on_face=(0, 1, 2, 3))
+    f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
+    for k in range(5, 40):
+        res, state = update(state, f, rays(cache, obs), k * period, 1.75)
+        assert np.linalg.norm(res.points_m[1] - BLOBS[0]) > 0.3       # never put on the head
+    assert res.status[1] == Status.HELD
+
+
 # -- heading ---------------------------------------------------------------------------------------
 
 
