@@ -24,7 +24,10 @@ A row per clip and rig:
   and right is nearer than the crossed one; and the share of camera frames whose 2-D labels were
   crossed (what the edges sent);
 * elbows and knees median / p95 (mm), the body's joints against the performer's;
-* the share of frames with a solved pose.
+* the share of frames with a solved pose;
+* ``<2 views``: the share of frames in which fewer than two cameras see a hand or foot (the
+  largest of the four) and the worst of their p95 errors there, where the position is bridged,
+  held or put on one ray: not a target, but what an avatar or robot is given meanwhile.
 
 Each edge's config is what an operator deploys from the rig (`host.demo.run.edge_configs`:
 ``[tracker] view_deg`` for a subject facing +y), and the host is given the performer's stature as
@@ -151,6 +154,11 @@ def score(poses: Sequence[PoseFrame], truth: TakeTruth, frames: int) -> dict[str
     row: dict[str, Any] = {"frames": int(frames), "poses": len(poses),
                            "pose_share": float(sum(p.ik is not None for p in poses) / max(1, frames))}
     row["blobs"] = {name: _stats(np.where(seen2[:, b], err[:, b], np.nan)) for b, name in enumerate(BLOB_NAMES)}
+    # Where fewer than two cameras see a blob its position is a guess (bridged, held, one ray):
+    # not a target, but shown, since a wrong guess there (a ghost of two rays, a hand held 1 m
+    # off) is what an avatar or a robot is given.
+    row["hidden"] = {name: dict(_stats(np.where(seen2[:, b], np.nan, err[:, b])), share=float(1 - seen2[:, b].mean())
+                                if len(seen2) else 0.0) for b, name in enumerate(BLOB_NAMES)}
     identity = {}
     for pair, (a, b) in PAIRS.items():
         both = seen2[:, a] & seen2[:, b] & np.isfinite(est[:, a]).all(axis=1) & np.isfinite(est[:, b]).all(axis=1)
@@ -300,7 +308,19 @@ def _pair(row: dict[str, Any], names: tuple[str, str], key: str = "blobs") -> st
 
 
 HEADER = (f"{'clip':<13}{'rig':<5}{'head':>8}{'hands':>16}{'feet':>16}{'torso':>8}{'id h/f %':>14}"
-          f"{'crossed 2-D %':>15}{'elbows':>16}{'knees':>16}{'pose %':>8}")
+          f"{'crossed 2-D %':>15}{'elbows':>16}{'knees':>16}{'pose %':>8}{'<2 views':>14}")
+
+
+def _hidden(row: dict[str, Any]) -> str:
+    """The hands' and feet's frames seen by fewer than two cameras: their share (%, the largest
+    of the four) / the worst p95 there (mm)."""
+    limbs = [row.get("hidden", {}).get(n) for n in ("left_hand", "right_hand", "left_foot", "right_foot")]
+    limbs = [h for h in limbs if h]
+    if not limbs:
+        return "–"
+    share = max(h["share"] for h in limbs)
+    p95 = [h["p95"] for h in limbs if h["n"]]
+    return f"{100 * share:.0f}/" + (f"{max(p95):.0f}" if p95 else "–")
 
 
 def format_row(row: dict[str, Any]) -> str:
@@ -311,12 +331,13 @@ def format_row(row: dict[str, Any]) -> str:
             f"{_mp(row['blobs']['torso']):>8}{pct(ident['hands']) + '/' + pct(ident['feet']):>14}"
             f"{pct(ident['hands_2d_crossed']) + '/' + pct(ident['feet_2d_crossed']):>15}"
             f"{_pair(row, ('left_elbow', 'right_elbow'), 'joints'):>16}"
-            f"{_pair(row, ('left_knee', 'right_knee'), 'joints'):>16}{100 * row['pose_share']:>8.1f}")
+            f"{_pair(row, ('left_knee', 'right_knee'), 'joints'):>16}{100 * row['pose_share']:>8.1f}{_hidden(row):>14}")
 
 
 def format_table(result: dict[str, Any]) -> str:
     lines = ["median/p95 mm (blobs over frames two cameras see them); identity: fused left/right the right way "
-             "round, % of frames; 2-D crossed: camera frames whose labels were crossed, %", HEADER]
+             "round, % of frames; 2-D crossed: camera frames whose labels were crossed, %; <2 views: the hands' "
+             "and feet's frames fewer than two cameras see, % (largest) / worst p95 mm there", HEADER]
     lines += [format_row(r) for r in result["rows"]]
     if result.get("skipped"):
         lines.append(f"skipped (no {result['data']}): {', '.join(result['skipped'])}")
