@@ -16,7 +16,9 @@ p̂ = p + v·Δt:
 * one ray, or a fused point refused: the point nearest to p̂ of the ray that passes nearest to
   it, when that is within the gate ("one view"; along the ray the point is the prediction
   itself, so the velocity is not updated from it, only halved each frame);
-* no ray: p̂ for up to `max_bridge_s` ("predicted"), then held in place ("held");
+* no ray: p̂ for up to `max_bridge_s` ("predicted"), then held where it was last seen relative
+  to the torso ("held": it moves as the torso has moved since, so a hand hidden from every
+  camera while the performer walks on goes along instead of staying behind in the room);
 * a blob lost for longer than that (or never seen) is not taken back from a point of fewer than
   three rays when one of its rays is explained by another blob: it passes within
   `explained_m` of that blob's fused point, itself `apart_m` or more away (`EXPLAINERS`: a hand
@@ -41,6 +43,7 @@ Pure: state in, state out; time is what the caller passes.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -79,7 +82,8 @@ class TrackConfig:
     fused point is believed. explained_m, apart_m: when a lost blob's ray belongs to another
     blob (docstring); explained_m 0 turns the test off. head_clearance: the nearest a hand's
     centre comes to the head's, a share of the height (0.045: 79 mm at 1.75 m; 0 turns the test
-    off). enabled: False passes fusion's points through."""
+    off). hold_on_body: a held blob moves with the torso (False: it stays where it was seen).
+    enabled: False passes fusion's points through."""
 
     gate_m: float = 0.15
     max_speed_m_s: tuple[float, ...] = (4.0, 14.0, 14.0, 14.0, 14.0, 4.0)
@@ -90,6 +94,7 @@ class TrackConfig:
     explained_m: float = 0.05
     apart_m: float = 0.2
     head_clearance: float = 0.045
+    hold_on_body: bool = True
     enabled: bool = True
 
     def __post_init__(self) -> None:
@@ -105,18 +110,20 @@ class TrackConfig:
 @dataclass(frozen=True, eq=False)
 class TrackState:
     """points_m 6×3 (last accepted, NaN: never), velocity_m_s 6×3, t_seen_ns 6 (when last
-    accepted), refused 6 (refusals in a row). Kept as Python lists: the per-pose update is
-    scalar code (numpy's per-call cost is most of the time for 18 numbers)."""
+    accepted), refused 6 (refusals in a row), torso_at_m 6×3 (the torso's point when each was
+    last accepted, NaN: unknown). Kept as Python lists: the per-pose update is scalar code
+    (numpy's per-call cost is most of the time for 18 numbers)."""
 
     points_m: list
     velocity_m_s: list
     t_seen_ns: list
     refused: list
+    torso_at_m: list = dataclasses.field(default_factory=lambda: [_NAN3] * len(BLOB_NAMES))
 
     @classmethod
     def initial(cls) -> "TrackState":
         n = len(BLOB_NAMES)
-        return cls([[math.nan] * 3 for _ in range(n)], [[0.0] * 3 for _ in range(n)], [0] * n, [0] * n)
+        return cls([[math.nan] * 3 for _ in range(n)], [[0.0] * 3 for _ in range(n)], [0] * n, [0] * n, [_NAN3] * n)
 
     def predict(self, t_ns: int, max_bridge_s: float = 0.3) -> np.ndarray:
         """6×3 predicted positions at `t_ns` (NaN: never seen; the last position past the bridge)."""
@@ -215,6 +222,7 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
     vel = list(state.velocity_m_s)
     t_seen = list(state.t_seen_ns)
     refused = list(state.refused)
+    torso_at = list(state.torso_at_m)
     xs = fused.points_m.tolist()
     valid = fused.valid.tolist()
     bridge_s, gate, gain0 = config.max_bridge_s, config.gate_m, config.velocity_gain
@@ -280,9 +288,14 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             else:
                 vel[b] = _ZERO3
             pts[b], t_seen[b], out[b] = new, t_ns, new
+            torso_at[b] = torso if torso_ok else _NAN3
         elif recent:
             out[b], status[b] = pred[b], _PREDICTED
         elif known[b]:
-            out[b], status[b] = pts[b], _HELD
+            p, t0 = pts[b], torso_at[b]
+            if config.hold_on_body and b != TORSO and torso_ok and _finite(t0):    # where it was on the body (docstring)
+                p = [p[0] + torso[0] - t0[0], p[1] + torso[1] - t0[1], p[2] + torso[2] - t0[2]]
+            out[b], status[b] = p, _HELD
             vel[b] = _ZERO3
-    return TrackResult(np.array(out), np.array(status, dtype=np.int64)), TrackState(pts, vel, t_seen, refused)
+    return (TrackResult(np.array(out), np.array(status, dtype=np.int64)),
+            TrackState(pts, vel, t_seen, refused, torso_at))

@@ -160,6 +160,29 @@ def still(cache, frames: int, period: int):
     return state
 
 
+@pytest.mark.parametrize("on_body", [True, False], ids=["on the body", "in the room"])
+def test_a_hand_hidden_while_the_performer_walks_on_is_held_where_it_was_on_the_body(on_body):
+    from host.track3d import TrackConfig
+
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    period = 33_333_333
+    config = TrackConfig(hold_on_body=on_body)
+    walk = np.array([0.0, 1.2, 0.0])          # 1.2 m/s: the whole body walks across the room
+    state = TrackState.initial()
+    errors = []
+    for k in range(45):                       # the left hand hidden from every camera after 0.5 s
+        pts = BLOBS + walk * k * period / 1e9
+        f, r = fused_of(cache, pts, hidden=[(c, 1) for c in range(4)] if k >= 15 else ())
+        res, state = update(state, f, r, k * period, 1.75, config)
+        errors.append(np.linalg.norm(res.points_m[1] - pts[1]))
+    assert res.status[1] == Status.HELD
+    if on_body:
+        assert max(errors) < 0.01
+    else:                                     # left behind: 1.2 m/s × 1 s
+        assert errors[-1] > 1.0
+
+
 def test_an_impossible_jump_is_refused_until_it_persists():
     rig = arc_rig(4)
     cache = RigCache.of(rig)
