@@ -46,7 +46,7 @@ import numpy as np
 
 from host.fusion import Observations, Rays, RigCache, rays
 
-__all__ = ["IdentityConfig", "Relabel", "PAIRS", "resolve"]
+__all__ = ["IdentityConfig", "Relabel", "PAIRS", "resolve", "triangulate", "ray_distance"]
 
 PAIRS: tuple[tuple[int, int], ...] = ((1, 2), (3, 4))   # (left_hand, right_hand), (left_foot, right_foot)
 
@@ -112,7 +112,7 @@ def _none(n_cameras: int) -> Relabel:
     return Relabel(*arrays)
 
 
-def _triangulate(o: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+def triangulate(o: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
     """Weighted least-squares points of ray sets. o: …×n×3 origins, d: …×n×3 unit directions,
     w: …×n weights (None: all 1) -> …×3 points."""
     P = np.eye(3) - d[..., :, None] * d[..., None, :]          # …×n×3×3 projectors across each ray
@@ -126,8 +126,8 @@ def _triangulate(o: np.ndarray, d: np.ndarray, w: np.ndarray | None = None) -> n
 def _refine(o: np.ndarray, d: np.ndarray, x: np.ndarray, inlier_m: float, rounds: int) -> np.ndarray:
     """`rounds` times: the rays within `inlier_m` of the points x (…×3) triangulated again."""
     for _ in range(rounds):
-        inl = _ray_dist(o, d, x[..., None, :]) < inlier_m
-        x = np.where((inl.sum(axis=-1) >= 2)[..., None], _triangulate(o, d, inl.astype(np.float64)), x)
+        inl = ray_distance(o, d, x[..., None, :]) < inlier_m
+        x = np.where((inl.sum(axis=-1) >= 2)[..., None], triangulate(o, d, inl.astype(np.float64)), x)
     return x
 
 
@@ -135,7 +135,7 @@ def _label_cost(o: np.ndarray, d: np.ndarray, x: np.ndarray, pred: np.ndarray | 
                 s_ray2: float, s_pred2: float) -> np.ndarray:
     """… costs of the points x (…×3) for their rays: truncated ray distances, plus the distance
     from the prediction."""
-    cost = np.minimum(_ray_dist(o, d, x[..., None, :]) ** 2, inlier_m ** 2).sum(axis=-1) / s_ray2
+    cost = np.minimum(ray_distance(o, d, x[..., None, :]) ** 2, inlier_m ** 2).sum(axis=-1) / s_ray2
     if pred is not None:
         cost = cost + np.sum((x - pred) ** 2, axis=-1) / s_pred2
     return cost
@@ -152,13 +152,13 @@ def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m:
     prediction that lags a fast foot by more than `seed_m` misses good rays in the second start
     and the first finds them. Either way one bad view no longer moves the point of every
     assignment it is in, which would lose the comparison between assignments."""
-    x = _refine(o, d, _triangulate(o, d), inlier_m, rounds)
+    x = _refine(o, d, triangulate(o, d), inlier_m, rounds)
     cost = _label_cost(o, d, x, pred, inlier_m, s_ray2, s_pred2)
     if pred is None:
         return x, cost
-    near = _ray_dist(o, d, pred[..., None, :]) < seed_m
+    near = ray_distance(o, d, pred[..., None, :]) < seed_m
     k = near.sum(axis=-1)
-    seeded = _triangulate(o, d, near.astype(np.float64))
+    seeded = triangulate(o, d, near.astype(np.float64))
     first = np.argmax(near, axis=-1)
     o1 = np.take_along_axis(o, first[..., None, None], axis=-2)[..., 0, :]
     d1 = np.take_along_axis(d, first[..., None, None], axis=-2)[..., 0, :]
@@ -170,7 +170,7 @@ def _robust_point(o: np.ndarray, d: np.ndarray, pred: np.ndarray | None, seed_m:
     return np.where(better[..., None], y, x), np.where(better, cost_y, cost)
 
 
-def _ray_dist(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
+def ray_distance(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Distance of point p (3) from rays o + t·d (o, d: …×3, unit d), broadcasting."""
     w = p - o
     along = np.sum(w * d, axis=-1)
@@ -216,7 +216,7 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
                 return True
             q = pts[other] if valid[other] else pred[other]
             thrown = np.flatnonzero((r.reliability[b] > 0) & ~fused.used[b])
-            if len(thrown) and _ray_dist(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
+            if len(thrown) and ray_distance(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
                 return True
     return False
 
@@ -275,8 +275,8 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
         elif n >= 1 and has_pred:
             # One camera (or too many for every assignment): each view against the prediction.
             for i, c in enumerate(both):
-                straight = _ray_dist(o[c], d[a, c], pa) ** 2 + _ray_dist(o[c], d[b, c], pb) ** 2
-                cross = _ray_dist(o[c], d[b, c], pa) ** 2 + _ray_dist(o[c], d[a, c], pb) ** 2
+                straight = ray_distance(o[c], d[a, c], pa) ** 2 + ray_distance(o[c], d[b, c], pb) ** 2
+                cross = ray_distance(o[c], d[b, c], pa) ** 2 + ray_distance(o[c], d[a, c], pb) ** 2
                 flips[i] = cross + config.flip_cost * s_ray2 < straight
             if n >= 2:
                 da = np.where(flips[:, None], d[b, both], d[a, both])
@@ -296,8 +296,8 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
         for c in np.flatnonzero(seen_a ^ seen_b):
             own, other, sign = (a, b, 1) if seen_a[c] else (b, a, -1)
             ray_d = d[own, c]
-            to_own = _ray_dist(o[c], ray_d, ref_a if own == a else ref_b)
-            to_other = _ray_dist(o[c], ray_d, ref_b if own == a else ref_a)
+            to_own = ray_distance(o[c], ray_d, ref_a if own == a else ref_b)
+            to_other = ray_distance(o[c], ray_d, ref_b if own == a else ref_a)
             if to_other < config.single_ratio * to_own and to_own - to_other > config.single_margin_m:
                 moved[c, k] = sign
                 px[c, other], R[c, other] = px[c, own], R[c, own]

@@ -52,6 +52,7 @@ import numpy as np
 
 from hal.wire import BLOB_NAMES
 from host.fusion import Fused3D, Rays
+from host.identity import ray_distance, triangulate
 
 __all__ = ["Status", "TrackConfig", "TrackState", "TrackResult", "update"]
 
@@ -163,6 +164,37 @@ def _finite(p) -> bool:
 def _nearest_on_ray(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
     t = max(0.0, float((p - o) @ d))
     return o + t * d
+
+
+def _explained(b: int, x, xs: list, ok_x: list, fused: Fused3D, r: Rays, config: TrackConfig) -> bool:
+    """Whether one of the rays blob `b`'s point `x` was fused from passes within `explained_m`
+    of another blob's fused point (`EXPLAINERS`) that is `apart_m` or more from `x`."""
+    others = [xs[k] for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2 and math.dist(x, xs[k]) >= config.apart_m]
+    if not others:
+        return False
+    for c in np.flatnonzero(fused.used[b]).tolist():
+        o, d = r.o[:, c], r.d[:, b, c]
+        for q in others:
+            if math.dist(_nearest_on_ray(o, d, np.array(q)).tolist(), q) <= config.explained_m:
+                return True
+    return False
+
+
+def _place(b: int, r: Rays, away_from, clearance_m: float, tol_m: float):
+    """Blob `b`'s least-squares point from its rays (R > 0) that pass farther than
+    `clearance_m` from `away_from`; the worst dropped while one is more than `tol_m` off or
+    the point is behind a camera. None unless two or more remain."""
+    q = np.array(away_from)
+    cams = [c for c in np.flatnonzero(r.reliability[b] > 0).tolist()
+            if np.linalg.norm(_nearest_on_ray(r.o[:, c], r.d[:, b, c], q) - q) > clearance_m]
+    while len(cams) >= 2:
+        o, d = r.o[:, cams].T, r.d[:, b, cams].T                # k×3
+        x = triangulate(o, d)
+        off = ray_distance(o, d, x) + (np.einsum("ki,ki->k", x - o, d) <= 0) * 1e9
+        if off.max() <= tol_m:
+            return x.tolist()
+        del cams[int(np.argmax(off))]
+    return None
 
 
 def _explained(b: int, x, xs: list, ok_x: list, fused: Fused3D, r: Rays, config: TrackConfig) -> bool:
