@@ -197,47 +197,6 @@ def _place(b: int, r: Rays, away_from, clearance_m: float, tol_m: float):
     return None
 
 
-def _explained(b: int, x, xs: list, ok_x: list, fused: Fused3D, r: Rays, config: TrackConfig) -> bool:
-    """Whether one of the rays blob `b`'s point `x` was fused from passes within `explained_m`
-    of another blob's fused point (`EXPLAINERS`) that is `apart_m` or more from `x`."""
-    others = [xs[k] for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2 and math.dist(x, xs[k]) >= config.apart_m]
-    if not others:
-        return False
-    for c in np.flatnonzero(fused.used[b]).tolist():
-        o, d = r.o[:, c], r.d[:, b, c]
-        for q in others:
-            if math.dist(_nearest_on_ray(o, d, np.array(q)).tolist(), q) <= config.explained_m:
-                return True
-    return False
-
-
-def _place(b: int, r: Rays, away_from, clearance_m: float, tol_m: float):
-    """Blob `b`'s least-squares point from its rays (R > 0) that pass farther than
-    `clearance_m` from `away_from`; the worst dropped while one is more than `tol_m` off. None
-    unless two or more remain."""
-    cams = []
-    q = np.array(away_from)
-    for c in np.flatnonzero(r.reliability[b] > 0).tolist():
-        o, d = r.o[:, c], r.d[:, b, c]
-        if np.linalg.norm(_nearest_on_ray(o, d, q) - q) > clearance_m:
-            cams.append(c)
-    while len(cams) >= 2:
-        d = r.d[:, b, cams]                                   # 3×k
-        o = r.o[:, cams]
-        P = np.eye(3)[None] - np.einsum("ik,jk->kij", d, d)   # k×3×3: I − d dᵀ
-        A, rhs = P.sum(axis=0), np.einsum("kij,jk->i", P, o)
-        try:
-            x = np.linalg.solve(A, rhs)
-        except np.linalg.LinAlgError:
-            return None
-        off = np.linalg.norm(np.einsum("kij,jk->ki", P, x[:, None] - o), axis=1)
-        depth = np.einsum("ik,ik->k", d, x[:, None] - o)
-        if off.max() <= tol_m and depth.min() > 0:
-            return x.tolist()
-        del cams[int(np.argmax(off + (depth <= 0) * 1e9))]
-    return None
-
-
 def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_m: float,
            config: TrackConfig = TrackConfig(), predicted: list | None = None) -> tuple[TrackResult, TrackState]:
     """One frame (module docstring). `r`: the rays fusion saw (for the one-view case).
