@@ -232,6 +232,20 @@ def _ghost_views(rig, ghost_depth_m=0.6):
     return Observations(px, rel), ghost
 
 
+def _left_hand_lost(cache, period, config=None):
+    """The standing subject's track, then its left hand hidden from every camera for half a
+    second: lost past the bridge, held."""
+    from host.track3d import TrackConfig
+
+    config = config or TrackConfig()
+    state = still(cache, 5, period)
+    for k in range(5, 20):
+        f, r = fused_of(cache, BLOBS, hidden=[(c, 1) for c in range(4)])
+        res, state = update(state, f, r, k * period, 1.75, config)
+    assert res.status[1] == Status.HELD
+    return state
+
+
 @pytest.mark.parametrize("explained_m", [0.05, 0.0], ids=["default", "test off"])
 def test_a_lost_hand_is_not_taken_back_at_a_ghost_of_two_rays_one_on_the_other_hand(explained_m):
     from host.track3d import TrackConfig
@@ -240,11 +254,7 @@ def test_a_lost_hand_is_not_taken_back_at_a_ghost_of_two_rays_one_on_the_other_h
     cache = RigCache.of(rig)
     period = 33_333_333
     config = TrackConfig(explained_m=explained_m)
-    state = still(cache, 5, period)
-    for k in range(5, 20):                                            # hidden for half a second
-        f, r = fused_of(cache, BLOBS, hidden=[(c, 1) for c in range(4)])
-        res, state = update(state, f, r, k * period, 1.75, config)
-    assert res.status[1] == Status.HELD
+    state = _left_hand_lost(cache, period, config)
     obs, ghost = _ghost_views(rig)
     for k in range(20, 26):
         f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
@@ -261,10 +271,7 @@ def test_a_lost_hand_seen_again_by_two_views_is_taken_back_at_once():
     rig = arc_rig(4)
     cache = RigCache.of(rig)
     period = 33_333_333
-    state = still(cache, 5, period)
-    for k in range(5, 20):
-        f, r = fused_of(cache, BLOBS, hidden=[(c, 1) for c in range(4)])
-        res, state = update(state, f, r, k * period, 1.75)
+    state = _left_hand_lost(cache, period)
     back = BLOBS.copy()
     back[1] += [0.1, 0.2, 0.15]                                       # it moved while hidden
     f, r = fused_of(cache, back, hidden=[(2, 1), (3, 1)])
