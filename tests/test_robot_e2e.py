@@ -127,10 +127,15 @@ def test_pty_closed_mid_run_is_reported_and_the_link_reconnects(tmp_path):
         st = link.state()
         assert st["errors"] >= 1 and st["last_error"]
         # Poses keep coming; the link keeps trying to open the vanished device, and fails: wait
-        # for one more error than the loss itself (a failed reopen), then read what it said.
-        wait_until(fed(lambda: link.state()["errors"] > st["errors"]), "a failed attempt to reopen the device")
+        # for a failed reopen that says the device is gone. (On a loaded machine the first
+        # reopen can come while the simulator's thread still holds the old pty's lock, and
+        # "busy" is then the true answer; the next ones say it is gone.)
+        def gone() -> bool:
+            text = link.state()["last_error"] or ""
+            return link.state()["errors"] > st["errors"] and ("not found" in text or "failed" in text)
+
+        wait_until(fed(gone), "a failed attempt to reopen the device that says it is gone")
         assert link.state()["link"] == "reconnecting"
-        assert "not found" in link.state()["last_error"] or "failed" in link.state()["last_error"]
         b = start_sim(OP3, initial_units={i: 2048 for i in OP3.ids})
         path.unlink()
         os.symlink(b.port, path)                    # plugged back in
