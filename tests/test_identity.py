@@ -13,7 +13,9 @@ from hal.calibration import arc_rig, ring_rig
 from host.fusion import FusionConfig, Observations, RigCache, fuse, rays
 from host.heading import HeadingConfig, HeadingState, estimate, measure, view_deg
 from host.identity import IdentityConfig, resolve
-from host.track3d import Status, TrackState, update
+from host.track3d import Status, TrackConfig, TrackState, update
+
+PERIOD_NS = 33_333_333   # one frame at 30 fps
 
 BLOBS = np.array([[0.0, 0.0, 1.62], [-0.35, 0.15, 1.1], [0.30, 0.25, 1.2], [-0.12, 0.0, 0.05], [0.14, 0.05, 0.05],
                   [0.0, 0.0, 1.25]])
@@ -162,11 +164,8 @@ def still(cache, frames: int, period: int):
 
 @pytest.mark.parametrize("on_body", [True, False], ids=["on the body", "in the room"])
 def test_a_hand_hidden_while_the_performer_walks_on_is_held_where_it_was_on_the_body(on_body):
-    from host.track3d import TrackConfig
-
     rig = arc_rig(4)
-    cache = RigCache.of(rig)
-    period = 33_333_333
+    cache, period = RigCache.of(rig), PERIOD_NS
     config = TrackConfig(hold_on_body=on_body)
     walk = np.array([0.0, 1.2, 0.0])          # 1.2 m/s: the whole body walks across the room
     state = TrackState.initial()
@@ -235,8 +234,6 @@ def _ghost_views(rig, ghost_depth_m=0.6):
 def _left_hand_lost(cache, period, config=None):
     """The standing subject's track, then its left hand hidden from every camera for half a
     second: lost past the bridge, held."""
-    from host.track3d import TrackConfig
-
     config = config or TrackConfig()
     state = still(cache, 5, period)
     for k in range(5, 20):
@@ -248,11 +245,8 @@ def _left_hand_lost(cache, period, config=None):
 
 @pytest.mark.parametrize("explained_m", [0.05, 0.0], ids=["default", "test off"])
 def test_a_lost_hand_is_not_taken_back_at_a_ghost_of_two_rays_one_on_the_other_hand(explained_m):
-    from host.track3d import TrackConfig
-
     rig = arc_rig(4)
-    cache = RigCache.of(rig)
-    period = 33_333_333
+    cache, period = RigCache.of(rig), PERIOD_NS
     config = TrackConfig(explained_m=explained_m)
     state = _left_hand_lost(cache, period, config)
     obs, ghost = _ghost_views(rig)
@@ -269,8 +263,7 @@ def test_a_lost_hand_is_not_taken_back_at_a_ghost_of_two_rays_one_on_the_other_h
 
 def test_a_lost_hand_seen_again_by_two_views_is_taken_back_at_once():
     rig = arc_rig(4)
-    cache = RigCache.of(rig)
-    period = 33_333_333
+    cache, period = RigCache.of(rig), PERIOD_NS
     state = _left_hand_lost(cache, period)
     back = BLOBS.copy()
     back[1] += [0.1, 0.2, 0.15]                                       # it moved while hidden
@@ -292,11 +285,8 @@ def _face_views(rig, on_face=(0, 3)):
 
 @pytest.mark.parametrize("clearance", [0.045, 0.0], ids=["default", "test off"])
 def test_a_hand_fused_on_the_head_is_placed_from_the_views_that_see_it_elsewhere(clearance):
-    from host.track3d import TrackConfig
-
     rig = arc_rig(4)
-    cache = RigCache.of(rig)
-    period = 33_333_333
+    cache, period = RigCache.of(rig), PERIOD_NS
     config = TrackConfig(head_clearance=clearance)
     state = still(cache, 5, period)
     obs = _face_views(rig)
@@ -312,8 +302,7 @@ def test_a_hand_fused_on_the_head_is_placed_from_the_views_that_see_it_elsewhere
 
 def test_a_hand_on_the_head_that_no_other_view_places_is_refused_not_believed():
     rig = arc_rig(4)
-    cache = RigCache.of(rig)
-    period = 33_333_333
+    cache, period = RigCache.of(rig), PERIOD_NS
     state = still(cache, 5, period)
     obs = _face_views(rig, on_face=(0, 1, 2, 3))
     f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
