@@ -136,7 +136,7 @@ class SimCamera(CameraBase):
     def render(self, seq: int) -> Frame:
         """Frame `seq`, rendered now, without pacing (stamped with its capture instant)."""
         t_s = self.scene_time_s(seq)
-        image, truth = self.renderer.render(self.world.solids(t_s), t_s, seq)
+        image, truth = self.renderer.render(self.world.solids(t_s), t_s, seq, board=self.world.board_at(t_s))
         return Frame(image=image, seq=seq, t_capture_ns=self.instant_ns(seq), meta={"truth": truth, "t_s": t_s})
 
     def read(self) -> Frame:

@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 
 from hal.calibration import CameraModel
+from hal.sim.board import BoardPose, BoardPrint
 from hal.sim.light import Lighting, Wardrobe
 from hal.sim.performer import BLOB_PART_INDEX, PART_CLOTH, Solids
 from hal.sim.room import Room, room_radiance
@@ -423,10 +424,13 @@ class CameraRenderer:
 
     # -- the frame --------------------------------------------------------------------------
 
-    def render(self, solids: Solids | None, t_s: float, seq: int) -> tuple[np.ndarray, Truth]:
+    def render(self, solids: Solids | None, t_s: float, seq: int,
+               board: tuple[BoardPrint, BoardPose] | None = None) -> tuple[np.ndarray, Truth]:
         """The frame `seq` at scene time `t_s`: (H×W×3 BGR uint8 image, ground truth).
 
         `solids` None renders the empty room (truth then has NaN 3-D positions and no pixels).
+        `board`: a calibration board's print and pose, drawn over the room and the performer
+        (`hal.sim.board`).
         """
         w, h = self.size
         image = self.room_bgr.copy()
@@ -453,6 +457,12 @@ class CameraRenderer:
             own = np.zeros(len(BLOB_NAMES), dtype=np.int64)
             blobs = np.full((len(BLOB_NAMES), 3), np.nan)
             joints = np.full((len(JOINT_NAMES), 3), np.nan)
+        if board is not None:
+            if sharp is image and self.sensor.blur_px > 0:
+                sharp = self._room_sharp.copy()
+            box = board[0].draw(sharp, self._rays, self.centre, board[1])
+            if box is not None and sharp is not image:
+                self._blur_into(image, sharp, box)
         image = self._sensor(image, seq, t_s)
         truth = Truth(t_s=float(t_s), camera=self.index, blob_centres_m=blobs.copy(), joints_m=joints.copy(),
                       visible_px=visible, own_px=own, centroid_px=centroid, labels=labels)

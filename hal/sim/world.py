@@ -22,6 +22,10 @@ height                      performer stature (m): 1.75 for built-in motions, th
 in_place, bvh_up, bvh_unit  BVH conversion: remove travel (auto: when it exceeds 1 m), the file's
                             up axis and metres per unit (auto: from the joint naming scheme)
 performer                   off renders the empty room (for background models)
+board, board_path           a calibration board (`hal.intrinsics.Board` form) drawn in the room,
+                            waved through the cameras' volume, lying on the floor at the origin, or
+                            held near this camera (`hal.sim.board`); with a board the performer is
+                            off unless given
 seed, noise, flicker        sensor noise seed and sigma (DN), global flicker amplitude
 fps, rate, t0_ns            frame rate, pacing (realtime | max) and start instant (camera only)
 phase                       when in the frame period this camera captures (camera only): 0 for
@@ -39,6 +43,8 @@ import numpy as np
 
 from hal.calibration import Rig, arc_rig
 from hal.errors import BadURL, ConfigError
+from hal.intrinsics import Board
+from hal.sim.board import BoardPath, BoardPose, BoardPrint
 from hal.sim.clip import ClipMotion
 from hal.sim.light import Lighting, Wardrobe
 from hal.sim.motions import PROCEDURAL, ProceduralMotion
@@ -57,7 +63,10 @@ SIM_SCHEME = Scheme(
         "rig": Opt(str, "", "rig calibration TOML instead of the default arc"),
         "motion": Opt(str, "exercise", "exercise|kick|walk|idle or a .bvh file"),
         "height": Opt(float, None, "performer stature m; 1.75, or a BVH clip's own", min=0.5, max=2.5),
-        "performer": Opt(bool, True, "off renders the empty room"),
+        "performer": Opt(bool, True, "off renders the empty room (default off when a board is drawn)"),
+        "board": Opt(str, "", "a calibration board to draw, e.g. charuco:5x7:0.15:0.11 or chessboard:9x6:0.1"),
+        "board_path": Opt(str, "wave", "the board waved through the cameras' volume, or lying on the floor at "
+                                       "the origin, or held near this camera (its intrinsics)", choices=("wave", "floor", "near")),
         "seed": Opt(int, 0, "sensor noise seed", min=0),
         "noise": Opt(float, 2.0, "sensor noise sigma DN", min=0.0, max=50.0),
         "flicker": Opt(float, 0.0, "global gain flicker amplitude", min=0.0, max=0.5),
@@ -96,6 +105,9 @@ class SimConfig:
     in_place: bool | None = None
     bvh_up: str | None = None
     bvh_unit_m: float | None = None
+    board: str = ""
+    board_path: str = "wave"
+    board_camera: int = 0
 
     def __post_init__(self) -> None:
         if not self.is_clip and self.motion not in PROCEDURAL:
@@ -111,6 +123,11 @@ class SimConfig:
         if self.bvh_unit_m is not None and not self.bvh_unit_m > 0:
             raise ValueError(f"bvh_unit={self.bvh_unit_m} must be positive")
         Sensor(self.noise_dn, self.flicker)  # validates
+        if self.board:
+            try:
+                Board.parse(self.board)
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
 
     @property
     def is_clip(self) -> bool:
@@ -124,10 +141,12 @@ class SimConfig:
             raise bad_url(url.text, "give either rig=PATH or cameras=N, not both")
         auto = {"auto": None, "on": True, "off": False}
         try:
-            return cls(motion=o["motion"], height_m=o["height"], performer=o["performer"], seed=o["seed"],
+            performer = o["performer"] if (not o["board"] or "performer" in url.given) else False
+            return cls(motion=o["motion"], height_m=o["height"], performer=performer, seed=o["seed"],
                        noise_dn=o["noise"], flicker=o["flicker"], fps=o["fps"], cameras=o["cameras"], rig=o["rig"],
                        in_place=auto[o["in_place"]], bvh_up=None if o["bvh_up"] == "auto" else o["bvh_up"],
-                       bvh_unit_m=o["bvh_unit"] or None)
+                       bvh_unit_m=o["bvh_unit"] or None, board=o["board"], board_path=o["board_path"],
+                       board_camera=o["camera"])
         except ValueError as exc:
             raise bad_url(url.text, str(exc)) from None
 
@@ -157,6 +176,10 @@ class World:
         self._motion = self._load_motion(config)
         self._cache_t: float | None = None
         self._cache: tuple[Pose, Solids] | None = None
+        self.board: Board | None = Board.parse(config.board) if config.board else None
+        self._board_print = BoardPrint(self.board) if self.board else None
+        self.board_path = (BoardPath.for_rig(rig, config.board_path, self.board, config.board_camera)
+                           if self.board else None)
 
     @staticmethod
     def _load_motion(config: SimConfig) -> ProceduralMotion | ClipMotion:
@@ -198,6 +221,12 @@ class World:
     def solids(self, t_s: float) -> Solids | None:
         """The solids to render at `t_s`, None with performer=off."""
         return self.pose_and_solids(t_s)[1] if self.config.performer else None
+
+    def board_at(self, t_s: float) -> tuple[BoardPrint, BoardPose] | None:
+        """The board's print and its pose at `t_s` (for `CameraRenderer.render`), None without one."""
+        if self._board_print is None or self.board_path is None:
+            return None
+        return self._board_print, self.board_path.pose(t_s)
 
     def truth_3d(self, t_s: float) -> Truth3D:
         """3-D ground truth at scene time `t_s` without rendering (NaN with performer=off)."""
