@@ -43,6 +43,9 @@ app.add_typer(robot_app, name="robot")
 key_app = typer.Typer(help="The rig key: what the host and the edges sign their datagrams with.",
                       no_args_is_help=True, add_completion=False, rich_markup_mode=None)
 app.add_typer(key_app, name="key")
+calibrate_app = typer.Typer(help="Calibrate the rig: every camera's pose from takes of a board, recorded together.",
+                            no_args_is_help=True, add_completion=False, rich_markup_mode=None)
+app.add_typer(calibrate_app, name="calibrate")
 
 logger = logging.getLogger("blobcap-host")
 
@@ -450,6 +453,117 @@ def process_command(
         write_report(result.report, report)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
+
+
+@calibrate_app.command("rig")
+def calibrate_rig(
+    takes: Annotated[list[Path], typer.Argument(metavar="TAKE_DIR...", help="One take per camera (blobcap-edge "
+                                                                         "record), recorded together, while a ChArUco "
+                                                                         "board is waved where several see it.")],
+    board: Annotated[str, typer.Option("--board", metavar="SPEC", help="The waved board: "
+                                                                       "charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT] "
+                                                                       "(squares; e.g. charuco:5x7:0.15:0.11).")],
+    out: Annotated[Path, typer.Option("--out", "-o", metavar="FILE", help="The rig calibration TOML to write "
+                                                                          "(anipose/Pose2Sim form).")],
+    floor: Annotated[list[Path] | None, typer.Option(
+        "--floor", metavar="TAKE_DIR", help="A take of the board lying still on the floor where the world's origin "
+                                            "is to be, per camera in the same order (repeat; cameras that do not "
+                                            "see it may be left out at the end). Sets z up, metres.")] = None,
+    floor_board: Annotated[str | None, typer.Option(
+        "--floor-board", metavar="SPEC", help="The floor's board, if another (a floor board is seen at a slant: it "
+                                              "needs larger squares) [default: --board].")] = None,
+    intrinsics: Annotated[list[Path] | None, typer.Option(
+        "--intrinsics", metavar="FILE", help="Each camera's intrinsics (blobcap-edge calibrate intrinsics), in take "
+                                             "order, or one rig TOML with a camera per take [default: each take's "
+                                             "own views of the board].")] = None,
+    keep: Annotated[Path | None, typer.Option(
+        "--keep", metavar="RIG", help="A calibrated rig whose cameras stay where they are, except --moved ones; "
+                                      "its world is kept (takes in its camera order).")] = None,
+    moved: Annotated[list[str] | None, typer.Option("--moved", metavar="NAME", help="With --keep: a camera that "
+                                                                                    "moved (name or index; "
+                                                                                    "repeat).")] = None,
+    every: Annotated[int, typer.Option("--every", min=1, metavar="N", help="Look for the board in every Nth "
+                                                                           "frame.")] = 1,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing FILE.")] = False,
+) -> None:
+    """Calibrate the rig's extrinsics (each camera's position and orientation) from takes.
+
+    Record a take per camera at once (blobcap-edge record; on several PCs with --sync) while a
+    ChArUco board is carried through the volume, turned so that neighbouring cameras see it
+    together, then a short take with the board lying on the floor at the origin. The board is
+    found in every frame, frames of different cameras taken at one instant are paired (views
+    where the board moved between two free-running cameras' instants are left out), and a bundle
+    adjustment places every camera. Prints each camera's reprojection error and views; Ctrl-C
+    while the boards are being found calibrates from the frames read so far.
+    """
+    from hal.calibration import Rig
+    from hal.errors import ConfigError
+    from hal.intrinsics import Board
+    from hal.rigcal import calibrate_takes
+    from hal.take import Take
+
+    if out.exists() and not force:
+        raise ConfigError(f"rig file {out}: exists; give --force to replace it")
+    if moved and keep is None:
+        raise typer.BadParameter("--moved names cameras of the rig given with --keep", param_hint="'--moved'")
+    spec = Board.parse(board)
+    fspec = Board.parse(floor_board) if floor_board else None
+    opened = [Take(t) for t in takes]
+    kept = Rig.load(keep) if keep is not None else None
+    cams = _intrinsics_for(intrinsics, len(opened))
+    moved_idx = [_camera_index(kept, m) for m in (moved or [])] if kept is not None else []
+    floors = [Take(t) for t in (floor or [])]
+    if len(floors) > len(opened):
+        raise typer.BadParameter(f"{len(floors)} --floor takes for {len(opened)} cameras", param_hint="'--floor'")
+    stop = threading.Event()
+    with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
+        report = calibrate_takes(opened, spec, cams, floor_takes=floors, floor_board=fspec, keep=kept,
+                                 moved=moved_idx, every=every, stop=stop,
+                                 progress=lambda line: typer.echo(line, err=True))
+    if caught:
+        typer.echo("stopped: calibrated from the frames read so far", err=True)
+    sol = report.solution
+    for j, cam in enumerate(report.rig):
+        c = cam.centre
+        typer.echo(f"{cam.name}: {sol.per_camera_views[j]} views, RMS {sol.per_camera_rms_px[j]:.3f} px; at "
+                   f"({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}) m")
+    where = "floor board" if floors else ("the kept rig's world" if kept is not None else
+                                          "camera 0's frame (no --floor: z is not up)")
+    typer.echo(f"RMS {sol.rms_px:.3f} px over {sol.frames} instants; {sol.dropped} views left out, "
+               f"{report.moving} where the board moved between the cameras' instants; world: {where}"
+               + (f" (floor board RMS {report.floor_rms_px:.3f} px)" if floors else ""))
+    report.rig.dump(out)
+    typer.echo(f"written to {out}")
+    if not floors and kept is None:
+        typer.echo("warning: without --floor the world is camera 0's own frame, not z up; the host needs the floor",
+                   err=True)
+    if signal.SIGINT in caught:
+        raise typer.Exit(130)
+
+
+def _intrinsics_for(files: list[Path] | None, n: int) -> list:
+    """Per take, its camera's intrinsics from --intrinsics (one file each, or one rig of n)."""
+    from hal.calibration import Rig
+    from hal.errors import ConfigError
+
+    if not files:
+        return [None] * n
+    rigs = [Rig.load(f) for f in files]
+    if len(rigs) == 1 and len(rigs[0]) == n:
+        return list(rigs[0])
+    if len(rigs) != n or any(len(r) != 1 for r in rigs):
+        raise ConfigError(f"--intrinsics: give one one-camera file per take ({n}), or one rig of {n} cameras")
+    return [r[0] for r in rigs]
+
+
+def _camera_index(rig, which: str) -> int:
+    from hal.errors import ConfigError
+
+    if which.isdigit() and int(which) < len(rig):
+        return int(which)
+    if which in rig.names:
+        return rig.names.index(which)
+    raise ConfigError(f"--moved {which!r}: not a camera of the kept rig ({', '.join(rig.names)})")
 
 
 @app.command("export")
