@@ -404,7 +404,7 @@ def calibrate_intrinsics(
                                                      "these image files (a glob, e.g. 'calib/left*.jpg'; "
                                                      "repeat).")] = None,
     views: Annotated[int, typer.Option("--views", min=4, max=200, metavar="N", help="With --camera: stop once N "
-                                                                                    "views are kept.")] = 20,
+                                                                                    "views are kept.")] = 40,
     name: Annotated[str, typer.Option("--name", help="The camera's name in the file.")] = "cam0",
     fix_aspect: Annotated[bool, typer.Option("--fix-aspect", help="Square pixels: fx = fy.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing FILE.")] = False,
