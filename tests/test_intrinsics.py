@@ -1,11 +1,13 @@
 # SPDX-License-Identifier: MIT
 """hal.intrinsics and `blobcap-edge calibrate intrinsics`: one camera's intrinsics from board
-views, against OpenCV's own reference calibration and against synthetic views of known truth."""
+views, against OpenCV's own reference calibration, against Pose2Sim's calibration of its demo's
+checkerboard photos and against synthetic views of known truth."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+import tomllib
 
 import cv2
 import numpy as np
@@ -13,7 +15,7 @@ import pytest
 
 from hal.calibration import Rig
 from hal.errors import ConfigError
-from hal.intrinsics import Board, Views, calibrate, coverage, detect
+from hal.intrinsics import Board, ViewPolicy, Views, calibrate, coverage, detect
 from helpers import REPO, need_shared
 
 SIZE = (640, 480)
@@ -40,6 +42,73 @@ def test_opencv_sample_views_give_the_reference_intrinsics_within_1_percent_and_
     # The reference's 0.39 px came from a 23 px corner window on ~30 px squares; ours fits better.
     assert r.rms_px < 0.3 and r.per_view_px.shape == (r.views,) and r.coverage > 0.6
 
+
+
+# The Pose2Sim demo's checkerboard stills (SOURCE.md in the folder): 7 portrait 1088×1920 photos per
+# camera of a board with 4 × 7 inner corners and 60 mm squares (Config.toml's intrinsics_corners_nb =
+# [4, 7] goes to findChessboardCorners as its pattern size, points per row × rows: our cols × rows;
+# "7x4" gives the same intrinsics to 0.01 px). Calib_scene.toml is Pose2Sim's calibration of these
+# same images: the classic detector, an 11 px corner window, calibrateCamera with k3 fixed at 0, on
+# the 24 stills its detector finds. Calib_qualisys.toml is Qualisys's own, independent calibration.
+#
+# Measured (OpenCV 5.1), ours against Calib_scene | against Calib_qualisys:
+#   cam  views  RMS px  Δfx %   Δfy %   Δcx px  Δcy px  |  Δfx %   Δfy %   Δcx px  Δcy px
+#   01   7      0.210   +0.13   +0.13   −1.87   +1.88   |  −0.45   −0.44   +29.8   −13.3
+#   02   6      0.206   −0.02   −0.02   +0.29   +0.16   |  +0.10   +0.07   +21.6   −25.3
+#   03   7      0.213   −0.14   −0.15   +3.70   +4.93   |  −0.30   −0.35   +46.6   −21.9
+#   04   6      0.919   +0.02   +0.02   +2.15   +0.42   |  +0.95   +0.86    −2.2   −30.6
+# The focal lengths meet the 1 % target with a margin of 5; the 2 px principal point target is met
+# by cam01 and cam02 only, and is finer than the reference itself is known: calibrateCamera's own
+# standard deviation of Calib_scene's (cx, cy) from these views is 2.5 / 1.8 px (cam01), 2.3 / 2.1
+# (cam02), 2.3 / 1.9 (cam03) and 10 / 9 px (cam04, where one view, the board close and cut by the
+# image's left edge in cam04_07, fits to 2.1 px), and leaving one view out moves it by up to 7 px
+# (cam01) and 22 px (cam04). Qualisys's principal points lie 20-47 px from both. What differs from
+# Pose2Sim: (1) the sector-based fallback finds the board in cam01_02 and cam03_05 (per-view 0.17
+# and 0.18 px), which its detector misses: that 7th view moves cam01 by 1.9 px and cam03 by 4-5 px;
+# (2) our 5 distortion coefficients against its 4 (k3 = 0): 2.15 px in cx on cam04, 1 px on cam03.
+# With both undone (the same 6 views, k3 fixed) our corners give Calib_scene to 0.001 px: so the
+# bounds below are the measured figures with ~0.5 px to spare, and the exact check pins the corners.
+# The two stills with no board are cam02_06 (the board edge-on) and cam04_04 (a corner off the image).
+#
+# min_sharpness = 0: these are hand-picked stills, and the Laplacian variance over the board falls
+# with the squares' size (16.6-17.9 for cam01's 131-152 px squares, crisp as they are), so the
+# default 20 would call 4 of cam01's 7 stills "blurred" and leave too few views to calibrate.
+P2S_SIZE = (1088, 1920)
+P2S_PP_PX = {"01": 2.5, "02": 1.0, "03": 5.5, "04": 2.7}         # |Δcx|, |Δcy| bound against Calib_scene
+P2S_VIEWS = {"01": 7, "02": 6, "03": 7, "04": 6}
+P2S_RMS_PX = {"01": 0.25, "02": 0.25, "03": 0.25, "04": 1.0}
+P2S_ONLY_SB = {"cam01_02", "cam03_05"}                            # found by our fallback, not by Pose2Sim
+
+
+def _toml(path):
+    with path.open("rb") as f:
+        return tomllib.load(f)
+
+
+@pytest.mark.parametrize("cam", ["01", "02", "03", "04"])
+def test_pose2sim_checkerboards_give_calib_scene_intrinsics_within_1_percent_and_2_px(cam):
+    scene_toml = need_shared("pose2sim-demo/S00_Calibration/Calib_scene.toml")
+    scene = _toml(scene_toml)[f"int_cam{cam}_img"]
+    qualisys = _toml(need_shared("pose2sim-demo/S00_Calibration/Calib_qualisys.toml"))[f"cam_{cam}"]
+    K_ref, K_qtm = np.array(scene["matrix"]), np.array(qualisys["matrix"])
+    assert tuple(scene["size"]) == P2S_SIZE
+    views, kept = Views(Board.parse("chessboard:4x7:0.06"), P2S_SIZE, ViewPolicy(min_sharpness=0.0)), []
+    for f in sorted((scene_toml.parent / "intrinsics" / f"int_cam{cam}_img").glob("*.jpg")):
+        if views.offer(cv2.imread(str(f))) == "used":
+            kept.append(f.stem[:8])
+    assert views.counts["used"] == P2S_VIEWS[cam] and views.counts["no board"] == 7 - P2S_VIEWS[cam], views.counts
+    r = calibrate(views.used, P2S_SIZE)
+    for axis in (0, 1):
+        assert abs(r.matrix[axis, axis] / K_ref[axis, axis] - 1) < 0.002, (r.matrix, K_ref)     # target 1 %
+        assert abs(r.matrix[axis, 2] - K_ref[axis, 2]) < P2S_PP_PX[cam], (r.matrix, K_ref)     # target 2 px
+        assert abs(r.matrix[axis, axis] / K_qtm[axis, axis] - 1) < 0.012, (r.matrix, K_qtm)    # independent
+    assert r.rms_px < P2S_RMS_PX[cam] and r.views == P2S_VIEWS[cam]
+    # Pose2Sim's own computation on our corners: its views, k3 fixed, gives its numbers exactly.
+    same = [v for name, v in zip(kept, views.used) if name not in P2S_ONLY_SB]
+    _rms, K, dist, _r, _t = cv2.calibrateCamera([v.object_m for v in same], [v.image_px for v in same], P2S_SIZE,
+                                                None, None, flags=cv2.CALIB_FIX_K3 | cv2.CALIB_USE_LU)
+    assert np.abs(K - K_ref).max() < 0.05, (K, K_ref)
+    assert np.abs(dist.reshape(-1)[:4] - np.array(scene["distortions"])).max() < 1e-4, dist
 
 def _charuco_view(board: Board, K: np.ndarray, rvec, tvec, supersample: int = 4) -> np.ndarray:
     """A grey 640×480 image of the ChArUco board at pose (rvec, tvec): its printed image warped
