@@ -62,7 +62,7 @@ from typing import Any, Protocol
 from edge.background import BackgroundModel
 from edge.blobs import Perception, TrackState, extract_blobs, resize_to, swap_names
 from edge.colour import ColourModel
-from edge.config import EdgeConfig
+from edge.config import EdgeConfig, processing_size_for
 from hal import auth, wire
 from hal.camera import Camera, Frame
 from hal.clock import Clock
@@ -109,8 +109,11 @@ def prepare_perception(background: BackgroundModel, colours: ColourModel, config
                           f"{cw}×{ch} frames; capture it again: blobcap-edge background capture "
                           f"--camera '{url}' --frames 30 --out {config.background}")
     calibrated = config.calibrated_size or tuple(camera_size)
+    size, warning = processing_size_for(camera_size, config.processing_size)
+    if warning is not None:
+        logger.warning("camera %s: %s", camera_url or config.camera, warning)
     try:
-        return Perception.prepare(background, colours, config.tracker, config.processing_size, calibrated)
+        return Perception.prepare(background, colours, config.tracker, size, calibrated)
     except ValueError as exc:  # a colour model without a class the tracker needs
         raise ConfigError(f"colours {config.colours}: {exc}; learn it again with every class: "
                           f"blobcap-edge colours learn ... --out {config.colours}") from exc
@@ -459,7 +462,7 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
         t_report_ns, processed_at_report = now_ns, processed
 
     logger.info("camera %d %s: %d×%d frames -> 2DPM at %d×%d -> %s (centroids in %d×%d px)", camera_id, url,
-                *camera.size, *config.processing_size, config.host or getattr(sender, "url", "sender"), width, height)
+                *camera.size, *perception.processing_size, config.host or getattr(sender, "url", "sender"), width, height)
     capture.start()
     completed = False
     try:
@@ -486,7 +489,7 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
                     perception = perception.with_view(correction.view_deg)
                     host_view = correction.view_deg
             t_got_ns = clock.now_ns()
-            image = resize_to(frame.image, config.processing_size)
+            image = resize_to(frame.image, perception.processing_size)
             t_resized_ns = clock.now_ns()
             blobs, state = extract_blobs(image, perception, state)
             t_processed_ns = clock.now_ns()

@@ -153,7 +153,7 @@ def run(
     colours: Annotated[Path | None, typer.Option(
         "--colours", metavar="FILE", help="Colour model (from: colours learn).")] = None,
     processing_size: Annotated[str | None, typer.Option(
-        "--processing-size", metavar="WxH", help="Resolution 2DPM works at [default: 320x240].")] = None,
+        "--processing-size", metavar="WxH", help="Resolution 2DPM works at [default: the camera's aspect at about 320x240's area].")] = None,
     calibrated_size: Annotated[str | None, typer.Option(
         "--calibrated-size", metavar="WxH",
         help="Image size of the rig calibration: the pixel frame of the centroids sent [default: the camera's frame size].")] = None,

@@ -10,7 +10,8 @@ One file per camera PC (``deploy/edge/edge-cam0.toml`` is the example; the syste
     background = "cam0-background.npz"     # `blobcap-edge background capture` wrote it
     colours = "colours.toml"               # `blobcap-edge colours learn` wrote it
     key = "rig.key"                        # the rig key (`blobcap-host key new`; mode 0600)
-    processing_size = [320, 240]           # px, what 2DPM works at (the paper: 320×240)
+    # processing_size = [320, 240]         # px, what 2DPM works at; default: the camera's aspect at
+                                           # about 320×240's area (the paper's size), e.g. 208×368 portrait
     # calibrated_size = [640, 480]         # px of the blob centroids; default: the camera's frame size
     stats_interval_s = 5.0                 # a stats line this often
     reopen_initial_s = 0.5                 # a failed camera is reopened after this,
@@ -31,6 +32,7 @@ and bad values raise `ConfigError` naming the file and the key, on one line.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,6 +99,30 @@ def _file_size(value: Any) -> tuple[int, int]:
 _SIZE_FIELD = {"read": _file_size}
 
 
+def processing_size_for(camera_size: tuple[int, int], given: tuple[int, int] | None = None,
+                        ) -> tuple[tuple[int, int], str | None]:
+    """The size (width, height px) 2DPM works at for a camera of `camera_size`, and a warning
+    or None. `given` None: the camera's own aspect ratio at about the area of 320×240 (the
+    paper's processing size; a 640×480 camera gets exactly that, a portrait 1088×1920 one
+    208×368), even numbers, never larger than the camera. A `given` size whose aspect differs
+    from the camera's by more than 2 % squeezes every blob (a round head becomes an ellipse and
+    k-means' distances stretch one way): it is used, with a warning naming the size that keeps
+    the aspect."""
+    cw, ch = (int(v) for v in camera_size)
+    area = DEFAULT_PROCESSING_SIZE[0] * DEFAULT_PROCESSING_SIZE[1]
+    scale = min(1.0, math.sqrt(area / (cw * ch)))
+    auto = (max(2, 2 * round(cw * scale / 2)), max(2, 2 * round(ch * scale / 2)))
+    if given is None:
+        return auto, None
+    gw, gh = (int(v) for v in given)
+    squeeze = (gw / gh) / (cw / ch)
+    if abs(squeeze - 1.0) > 0.02:
+        return (gw, gh), (f"processing_size {gw}x{gh} changes the camera's {cw}x{ch} aspect by "
+                          f"{max(squeeze, 1 / squeeze):.2f}:1, squeezing every blob; leave it out for {auto[0]}x{auto[1]} "
+                          f"(the camera's aspect), or give a size of the camera's aspect")
+    return (gw, gh), None
+
+
 def _number(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
         raise ConfigError(f"{name} = {value!r} is not a number")
@@ -110,7 +136,8 @@ class EdgeConfig:
     camera: camera URL (which device). camera_id: the camera's index in the rig, sent in every
     packet (0..65535). host: link URL the packets go to (``udp://HOST:PORT``; ``mem://NAME`` in
     tests). background, colours: model files. key: the rig key file the agent signs with (None:
-    unsigned, which a host with a key refuses). processing_size: what 2DPM works at.
+    unsigned, which a host with a key refuses). processing_size: what 2DPM works at; None = the
+    camera's own aspect at about the paper's 320×240 area (`processing_size_for`).
     calibrated_size: the image size the rig calibration refers to, i.e. the pixel frame of the
     centroids on the wire; None = the camera's frame size. stats_interval_s: how often a stats line
     is logged. reopen_initial_s, reopen_max_s: a failed camera is reopened after reopen_initial_s,
@@ -126,7 +153,7 @@ class EdgeConfig:
     background: Path | None = None
     colours: Path | None = None
     key: Path | None = None
-    processing_size: tuple[int, int] = field(default=DEFAULT_PROCESSING_SIZE, metadata=_SIZE_FIELD)
+    processing_size: tuple[int, int] | None = field(default=None, metadata=_SIZE_FIELD)
     calibrated_size: tuple[int, int] | None = field(default=None, metadata=_SIZE_FIELD)
     stats_interval_s: float = 5.0
     reopen_initial_s: float = 0.5
@@ -155,7 +182,8 @@ class EdgeConfig:
                 if not isinstance(value, (str, Path)) or not str(value):
                     raise ConfigError(f"{name} = {value!r} is not a file path")
                 put(name, Path(value))
-        put("processing_size", _size("processing_size", self.processing_size))
+        if self.processing_size is not None:
+            put("processing_size", _size("processing_size", self.processing_size))
         if self.calibrated_size is not None:
             put("calibrated_size", _size("calibrated_size", self.calibrated_size))
         for name in ("stats_interval_s", "reopen_initial_s", "reopen_max_s"):

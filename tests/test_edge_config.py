@@ -10,7 +10,7 @@ import pytest
 
 from helpers import REPO
 from edge.blobs import TrackerConfig
-from edge.config import EdgeConfig, load_config, override, parse_size
+from edge.config import EdgeConfig, load_config, override, parse_size, processing_size_for
 from hal.camera import parse_camera_url
 from hal.errors import BadURL, ConfigError
 
@@ -35,7 +35,7 @@ def test_the_deploy_examples_load_and_differ_only_in_the_camera():
     assert parse_camera_url(cam.camera).scheme == "v4l2"
     assert parse_camera_url(sim.camera).scheme == "sim"
     assert dataclasses.replace(sim, camera=cam.camera) == cam
-    assert cam.camera_id == 0 and cam.processing_size == (320, 240) and cam.calibrated_size is None
+    assert cam.camera_id == 0 and cam.processing_size is None and cam.calibrated_size is None
     assert cam.host.startswith("udp://") and cam.background.is_absolute() and cam.colours.is_absolute()
     assert cam.tracker == TrackerConfig()
 
@@ -81,7 +81,7 @@ reopen_max_s = 4.0
     assert (cfg.reopen_initial_s, cfg.reopen_max_s) == (0.25, 4.0)
     empty = load_config(write(tmp_path, "", "empty.toml"))
     assert empty == EdgeConfig()
-    assert EdgeConfig().processing_size == (320, 240) and EdgeConfig().stats_interval_s > 0
+    assert EdgeConfig().processing_size is None and EdgeConfig().stats_interval_s > 0
 
 
 def test_the_tracker_table_fills_tracker_config(tmp_path):
@@ -171,3 +171,19 @@ def test_parse_size(text, size):
 def test_parse_size_rejects(text):
     with pytest.raises(ConfigError):
         parse_size(text)
+
+
+@pytest.mark.parametrize("camera, expected", [((640, 480), (320, 240)), ((1088, 1920), (208, 368)),
+                                              ((1920, 1080), (370, 208)), ((160, 120), (160, 120))])
+def test_the_default_processing_size_keeps_the_cameras_aspect_at_the_papers_area(camera, expected):
+    size, warning = processing_size_for(camera)
+    assert size == expected and warning is None
+    assert abs((size[0] / size[1]) / (camera[0] / camera[1]) - 1) < 0.02
+    assert size[0] * size[1] <= max(320 * 240 * 1.02, camera[0] * camera[1])
+
+
+def test_a_processing_size_that_squeezes_the_camera_is_used_with_a_warning_naming_the_aspect_kept_one():
+    size, warning = processing_size_for((1088, 1920), (320, 240))
+    assert size == (320, 240)
+    assert "2.35:1" in warning and "208x368" in warning
+    assert processing_size_for((640, 480), (160, 120)) == ((160, 120), None)
