@@ -49,7 +49,7 @@ import os
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,8 +61,9 @@ from hal.errors import ConfigError
 KIND = "blobcap-background"
 VERSION = 1
 
-__all__ = ["BackgroundModel", "build_background", "save_background", "load_background", "thresholds",
-           "foreground", "clean", "bounding_rect", "KIND", "VERSION"]
+__all__ = ["BackgroundModel", "Occupied", "build_background", "build_background_occupied", "changing", "box_of",
+           "save_background", "load_background", "thresholds", "foreground", "clean", "bounding_rect", "KIND",
+           "VERSION"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,13 +72,16 @@ class BackgroundModel:
 
     mean: H×W×3 float32 BGR, the per-pixel temporal mean (DN). spread: H×W×3 float32 BGR, the
     per-pixel, per-channel temporal standard deviation (DN). frames: how many frames it was built
-    from. camera: the URL it was captured from (informational).
+    from. camera: the URL it was captured from (informational). unseen: H×W bool, the pixels
+    never seen empty (`build_background_occupied`), where every pixel counts as foreground and
+    only the colour classes decide; None: all were seen.
     """
 
     mean: np.ndarray
     spread: np.ndarray
     frames: int
     camera: str = ""
+    unseen: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m, s = self.mean, self.spread
@@ -89,6 +93,9 @@ class BackgroundModel:
             raise ValueError("background mean and spread must be float32")
         if self.frames < 1:
             raise ValueError(f"background frames must be >= 1, not {self.frames}")
+        if self.unseen is not None and (self.unseen.shape != m.shape[:2] or self.unseen.dtype != bool):
+            raise ValueError(f"background unseen mask must be H×W bool {m.shape[:2]}, not {self.unseen.shape} "
+                             f"{self.unseen.dtype}")
 
     @property
     def size(self) -> tuple[int, int]:
@@ -105,7 +112,10 @@ class BackgroundModel:
         size = (int(width), int(height))
         mean = cv2.resize(self.mean, size, interpolation=cv2.INTER_AREA)
         spread = cv2.resize(self.spread, size, interpolation=cv2.INTER_AREA)
-        return BackgroundModel(mean.astype(np.float32), spread.astype(np.float32), self.frames, self.camera)
+        unseen = None
+        if self.unseen is not None:     # a pixel partly over an unseen one is unseen: err towards foreground
+            unseen = cv2.resize(self.unseen.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0
+        return BackgroundModel(mean.astype(np.float32), spread.astype(np.float32), self.frames, self.camera, unseen)
 
     def mean_u8(self) -> np.ndarray:
         """H×W×3 uint8 BGR: the mean rounded, what live frames are compared with."""
@@ -140,6 +150,115 @@ def build_background(images: Iterable[np.ndarray], camera: str = "") -> Backgrou
     mean = total / k
     var = np.maximum(total_sq / k - mean * mean, 0.0)
     return BackgroundModel(mean.astype(np.float32), np.sqrt(var).astype(np.float32), k, camera)
+
+
+def changing(model: BackgroundModel, spread_dn: float = 10.0) -> np.ndarray:
+    """H×W bool: pixels whose spread over the capture exceeded `spread_dn` in some channel. A
+    camera's noise is 1–3 DN; someone moving through the scene leaves tens of DN: a scene that
+    was not empty while `build_background` averaged it."""
+    return (model.spread > np.float32(spread_dn)).any(axis=2)
+
+
+def box_of(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x, y, w, h) px around the set pixels of an H×W mask; None when none is set."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return None
+    return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+
+
+@dataclass(frozen=True, eq=False)
+class Occupied:
+    """`build_background_occupied`'s result. model: the background (its ``unseen`` set).
+    doubtful: H×W bool, pixels near where the performer was whose modelled background has a
+    colour `looks_like_performer` accepts (a body part that stood still there more than half the
+    time looks like background): the model is kept, and the caller warns. None: not checked."""
+
+    model: BackgroundModel
+    doubtful: np.ndarray | None
+
+
+def build_background_occupied(images: Iterable[np.ndarray], camera: str = "", *, moved_dn: float = 25.0,
+                              grow_px: int = 7, min_free: int = 3, min_region: float = 0.002,
+                              looks_like_performer: Callable[[np.ndarray], np.ndarray] | None = None,
+                              near_px: int = 15) -> Occupied:
+    """The empty scene from frames with the performer in them (each H×W×3 BGR uint8), where and
+    as far as the performer moved: a pixel is modelled from the frames in which it showed the
+    background.
+
+    1. Per pixel and channel, the median over all frames: what the pixel shows most of the time,
+       the background wherever the performer covered it less than half the time.
+    2. In each frame, a pixel departing from that median by more than `moved_dn` in any channel
+       is the performer (or their shadow), and so is everything within `grow_px` of it (a body's
+       edges blend into the background and stay near the median).
+    3. A part of the performer that stays put more than half the time (the legs while the arms
+       move) is its own median: it never departs from it and would pass for background. Such a
+       part sits within the region the moving parts sweep, so pixels inside the swept regions
+       (of at least `min_region` of the image: specks of noise are not a body), their holes
+       filled and closed by a disc of 1/20 of the image height, that were never marked in step 2
+       are not trusted either.
+    4. Per pixel, the mean and spread over the frames where it was not marked, when there are at
+       least `min_free` of them and it is trusted; the rest is ``unseen``: modelled by the median
+       and treated as foreground always, where the colour classes alone decide.
+    5. With `looks_like_performer` (H×W×3 uint8 image -> H×W bool, e.g. "a tracked colour class
+       takes it"), the trusted pixels within `near_px` of those regions whose modelled colour it
+       accepts are ``doubtful``: on the simulator these hold 93–100 % of the
+       pixels where a still body part leaked into the model, and 0.2–3.7 % of the trusted ones.
+
+    Frames are held in memory (K×H×W×3 bytes: give a few dozen spread over the take, not
+    every frame)."""
+    frames = [np.asarray(f) for f in images]
+    if len(frames) < 2 * min_free:
+        raise ValueError(f"a background from an occupied scene needs at least {2 * min_free} frames spread over the "
+                         f"performer's moves, got {len(frames)}")
+    shape = frames[0].shape
+    for k, f in enumerate(frames):
+        if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
+            raise ValueError(f"background frames must be H×W×3 uint8 BGR, frame {k} is {f.shape} {f.dtype}")
+        if f.shape != shape:
+            raise ValueError(f"background frame {k} is {f.shape}, frame 0 was {shape}")
+    stack = np.stack(frames)                                            # K×H×W×3
+    median = np.median(stack, axis=0).astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1, 2 * grow_px + 1))
+    moved = np.empty(stack.shape[:3], bool)
+    for k, f in enumerate(stack):
+        m = (cv2.absdiff(f, median) > moved_dn).any(axis=2).astype(np.uint8)
+        moved[k] = cv2.dilate(m, kernel) > 0
+    swept = moved.any(axis=0).astype(np.uint8)
+    hulls = np.zeros(shape[:2], np.uint8)
+    contours, _ = cv2.findContours(swept, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    # Only regions a body could sweep: a video's compression shimmer and a flickering edge leave
+    # thin scattered specks, whose hulls would cover the room with triangles.
+    contours = [c for c in contours if cv2.contourArea(c) >= min_region * shape[0] * shape[1]]
+    # The swept regions with their holes filled, closed by a disc of 1/20 of the image's height:
+    # it bridges the gap between two moving arms over a still torso, and unlike a convex hull it
+    # does not fill the room between a swept arm and a swept foot.
+    cv2.drawContours(hulls, contours, -1, 1, thickness=cv2.FILLED)
+    r = max(3, shape[0] // 40)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    hulls = cv2.morphologyEx(hulls, cv2.MORPH_CLOSE, disc)
+    filled, _ = cv2.findContours(hulls, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(hulls, filled, -1, 1, thickness=cv2.FILLED)
+    never_moved_inside = (hulls > 0) & (swept == 0)
+    free = ~moved                                                       # K×H×W
+    n_free = free.sum(axis=0)
+    unseen = (n_free < min_free) | never_moved_inside
+    w = free[..., None].astype(np.float64)
+    total = (stack * w).sum(axis=0)
+    total_sq = (stack.astype(np.float64) ** 2 * w).sum(axis=0)
+    n = np.maximum(n_free, 1)[..., None].astype(np.float64)
+    mean = total / n
+    spread = np.sqrt(np.maximum(total_sq / n - mean * mean, 0.0))
+    mean[unseen] = median[unseen]
+    spread[unseen] = 0.0
+    model = BackgroundModel(mean.astype(np.float32), spread.astype(np.float32), len(frames), camera,
+                            unseen if unseen.any() else None)
+    doubtful = None
+    if looks_like_performer is not None:
+        region = np.zeros(shape[:2], np.uint8)
+        region = cv2.dilate(hulls, np.ones((2 * near_px + 1, 2 * near_px + 1), np.uint8))
+        doubtful = (region > 0) & ~unseen & np.asarray(looks_like_performer(model.mean_u8()), bool)
+    return Occupied(model, doubtful)
 
 
 def thresholds(model: BackgroundModel, k_sigma: float, floor_dn: float) -> np.ndarray:
@@ -201,7 +320,8 @@ def save_background(model: BackgroundModel, path: str | os.PathLike) -> None:
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, kind=np.array(KIND), version=np.int64(VERSION), width=np.int64(w),
                                 height=np.int64(h), frames=np.int64(model.frames), camera=np.array(model.camera),
-                                mean=model.mean, spread=model.spread)
+                                mean=model.mean, spread=model.spread,
+                                **({"unseen": model.unseen} if model.unseen is not None else {}))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -239,6 +359,7 @@ def load_background(path: str | os.PathLike) -> BackgroundModel:
             w, h, frames = int(npz["width"]), int(npz["height"]), int(npz["frames"])
             mean, spread = npz["mean"], npz["spread"]
             camera = str(npz["camera"])
+            unseen = npz["unseen"] if "unseen" in names else None
     except ConfigError:
         raise
     # What a cut or flipped zip raises when a member is read: zipfile's CRC check, zlib's inflate,
@@ -253,7 +374,9 @@ def load_background(path: str | os.PathLike) -> BackgroundModel:
         raise ConfigError(f"{what}: arrays are {mean.dtype} / {spread.dtype}, not float32")
     if not (np.isfinite(mean).all() and np.isfinite(spread).all()) or frames < 1:
         raise ConfigError(f"{what}: holds non-finite values or no frames; rebuild it")
-    return BackgroundModel(mean, spread, frames, camera)
+    if unseen is not None and (unseen.shape != (h, w) or unseen.dtype != bool):
+        raise ConfigError(f"{what}: its unseen mask {unseen.shape} {unseen.dtype} is not {h}×{w} bool; rebuild it")
+    return BackgroundModel(mean, spread, frames, camera, unseen)
 
 
 def _short(exc: BaseException) -> str:

@@ -262,6 +262,8 @@ class Perception:
     mean_u8, threshold: H×W×3 uint8 background mean and foreground thresholds (processing size).
     lut: the colour table remapped to the tracker's labels (0 none, SKIN, SOCK, SHIRT, OTHER).
     processing_size, calibrated_size: (width, height) px. scale: (sx, sy) = processing/calibrated.
+    forced: H×W uint8 (255) the pixels the background never saw empty, always foreground (the
+    colour classes alone decide there), or None.
     """
 
     config: TrackerConfig
@@ -271,6 +273,7 @@ class Perception:
     processing_size: tuple[int, int]
     calibrated_size: tuple[int, int]
     scale: tuple[float, float]
+    forced: np.ndarray | None = None
 
     CLASS_NAMES = ("skin", "sock", "shirt")
 
@@ -299,10 +302,11 @@ class Perception:
         table.setflags(write=False)
         thr = thresholds(bg, config.background_k_sigma, config.background_floor_dn)
         mean = bg.mean_u8()
-        for a in (thr, mean):
+        forced = None if bg.unseen is None else np.where(bg.unseen, 255, 0).astype(np.uint8)
+        for a in (thr, mean) + ((forced,) if forced is not None else ()):
             a.setflags(write=False)
         return cls(config=config, mean_u8=mean, threshold=thr, lut=ColourLUT(table, full.bits),
-                   processing_size=(pw, ph), calibrated_size=(cw, ch), scale=(pw / cw, ph / ch))
+                   processing_size=(pw, ph), calibrated_size=(cw, ch), scale=(pw / cw, ph / ch), forced=forced)
 
     def with_view(self, view_deg: float) -> "Perception":
         """The same perception for a camera the subject now sees from `view_deg` (the host's
@@ -393,6 +397,8 @@ def find_subject(image: np.ndarray, perception: Perception) -> tuple[np.ndarray,
     """(H×W uint8 raw foreground mask (255), the subject's bounding rectangle (x, y, w, h) px or
     None when nothing is foreground) of an H×W×3 BGR uint8 frame at the processing size."""
     fg = foreground(image, perception.mean_u8, perception.threshold)
+    if perception.forced is not None:
+        fg = cv2.bitwise_or(fg, perception.forced)
     c = perception.config
     return fg, bounding_rect(fg, c.clean_px, c.rect_margin_px)
 

@@ -237,25 +237,56 @@ def background_capture(
     camera: CameraOpt,
     out: Annotated[Path, typer.Option("--out", "-o", metavar="FILE", help="Background model to write (.npz).")],
     frames: Annotated[int, typer.Option("--frames", "-n", min=2, metavar="K",
-                                        help="Frames of the empty scene to average.")] = 30,
+                                        help="Frames to build it from.")] = 30,
+    occupied: Annotated[bool, typer.Option(
+        "--occupied", help="The performer is in view: model each pixel from the frames in which it showed the "
+                           "background (the performer must move about); pixels never seen empty are reported.")] = False,
+    every: Annotated[int | None, typer.Option("--every", min=1, metavar="N", help="Use every Nth frame (with --occupied, "
+                                                                           "spread the frames over the performer's "
+                                                                           "moves) [default: 1; 10 with "
+                                                                           "--occupied].")] = None,
+    colours: Annotated[Path | None, typer.Option(
+        "--colours", metavar="FILE", help="With --occupied: the performer's colour model; pixels near the "
+                                          "performer whose background one of its classes takes are reported as "
+                                          "doubtful (a body part that stood still).")] = None,
 ) -> None:
-    """Capture the empty scene (nobody in view) and write its background model.
+    """Capture the scene's background model: empty, or with the performer moving in it.
 
     Capture at the camera's full frame size, with the URL the agent will use: the model must
     match the frames the agent reads. For the simulator use the empty room, e.g.
-    --camera 'sim://?camera=0&performer=off'. Ctrl-C aborts and writes nothing.
+    --camera 'sim://?camera=0&performer=off'. A scene that changed while it was averaged
+    (someone walked through) is reported. With --occupied the performer may stay in view: each
+    pixel is modelled from the frames where it showed the background, and where it never did
+    (a part of the performer that stood still) every pixel counts as foreground and the colour
+    classes alone decide; the command says how much of the image that is and where. Ctrl-C
+    aborts and writes nothing.
     """
-    from edge.background import build_background, save_background
+    from edge.background import box_of, build_background, build_background_occupied, changing, save_background
     from hal.camera import open_camera
 
+    if colours is not None and not occupied:
+        raise typer.BadParameter("--colours checks an --occupied background", param_hint="'--colours'")
+    step = every or (10 if occupied else 1)
+    looks = None
+    if colours is not None:
+        from edge.colour import classify, load_colours
+
+        colour_model = load_colours(colours)
+        looks = lambda image: classify(colour_model, image) > 0  # noqa: E731
     progress = _Progress(out, "capturing background")
     stop = threading.Event()
+    doubtful = None
     # Its own handlers, as `record` and `run` have: Ctrl-C (or a service manager's SIGTERM) ends
     # the capture between frames, also when the shell started this with SIGINT ignored.
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
         with open_camera(camera) as cam:
             try:
-                model = build_background(_images(cam, frames, progress, stop), camera=camera)
+                images = _images(cam, frames, progress, stop, every=step)
+                if occupied:
+                    result = build_background_occupied(images, camera=camera, looks_like_performer=looks)
+                    model, doubtful = result.model, result.doubtful
+                else:
+                    model = build_background(images, camera=camera)
             except Exception:
                 if not caught:      # too few frames because it was stopped is not an error
                     raise
@@ -268,13 +299,42 @@ def background_capture(
     save_background(model, out)  # atomically: a crash or Ctrl-C now leaves no half file
     typer.echo(f"background of {model.frames} frames {model.size[0]}×{model.size[1]} from {camera} "
                f"written to {out}", err=True)
+    w, h = model.size
+    if occupied:
+        if model.unseen is not None:
+            x, y, bw, bh = box_of(model.unseen)
+            typer.echo(f"warning: {model.unseen.mean():.1%} of the image was never seen empty (within x {x}..{x + bw}, "
+                       f"y {y}..{y + bh} px): there every pixel is foreground and only the colour classes decide; "
+                       f"capture again with the performer elsewhere to model it", err=True)
+        if doubtful is not None and doubtful.any():
+            x, y, bw, bh = box_of(doubtful)
+            typer.echo(f"warning: {doubtful.mean():.1%} of the image near the performer has the colour of one of its "
+                       f"classes "
+                       f"in the background model (within x {x}..{x + bw}, y {y}..{y + bh} px): a body part that "
+                       f"stood still there more than half the time; the performer is not seen there", err=True)
+    else:
+        moving = changing(model)
+        if moving.mean() > 0.002:
+            x, y, bw, bh = box_of(moving)
+            typer.echo(f"warning: the scene changed while it was captured ({moving.mean():.1%} of the image, within "
+                       f"x {x}..{x + bw}, y {y}..{y + bh} px, varied by more than 10 DN): someone or something moved "
+                       f"in view and is averaged into the model; capture the empty scene, or use --occupied",
+                       err=True)
 
 
-def _images(cam: Camera, frames: int, progress: _Progress, stop: threading.Event | None = None
+def _images(cam: Camera, frames: int, progress: _Progress, stop: threading.Event | None = None, every: int = 1
             ) -> Iterator[np.ndarray]:
+    """`frames` images from `cam`, every `every`-th frame read."""
     from hal.errors import EndOfStream
 
     for done in range(1, frames + 1):
+        for _ in range(every - 1):
+            if stop is not None and stop.is_set():
+                return
+            try:
+                cam.read()
+            except EndOfStream:
+                return
         if stop is not None and stop.is_set():
             return
         try:

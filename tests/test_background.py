@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 import edge_scenes as sc
-from edge.background import (KIND, BackgroundModel, bounding_rect, build_background, clean, foreground,
-                             load_background, save_background, thresholds)
-from edge.blobs import TrackerConfig, find_subject, resize_to
+from edge.background import (KIND, BackgroundModel, bounding_rect, build_background, build_background_occupied,
+                             changing, clean, foreground, load_background, save_background, thresholds)
+from edge.blobs import Perception, TrackerConfig, find_subject, resize_to
+from edge.colour import classify
 from hal.errors import ConfigError
 
 
@@ -171,3 +172,85 @@ def test_load_errors_name_the_file(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_background(tmp_path)
     _one_line_naming(e, tmp_path)
+
+
+# -- the scene with the performer in it --------------------------------------------------------
+
+def _occupied_frames(motion: str, camera: int, n: int = 40, seconds: float = 20.0):
+    from hal.sim.world import World
+
+    world = World.from_url(f"sim://?motion={motion}")
+    r = world.renderer(camera)
+    rendered = [r.render(world.solids(t), t, k) for k, t in enumerate(np.linspace(0.0, seconds, n))]
+    empty = np.stack([r.render(None, 0.0, k)[0] for k in range(8)]).astype(np.float64).mean(axis=0)
+    return rendered, empty
+
+
+@pytest.mark.parametrize("motion, camera", [("exercise", 1), ("walk", 0), ("kick", 3)])
+def test_an_occupied_scene_gives_the_empty_room_where_the_performer_moved_and_names_the_rest(motion, camera):
+    """Built from 40 frames over 20 s with the performer always in view: 96 % of the image or
+    more is modelled, and there 98 % of pixels or more are within 8 DN of the empty room
+    (measured: 98.2–99.7 %); the performer's still parts are `unseen` (3.5–3.9 %), and always
+    foreground for the tracker."""
+    rendered, empty = _occupied_frames(motion, camera)
+    result = build_background_occupied([img for img, _ in rendered])
+    m = result.model
+    assert m.unseen is not None and result.doubtful is None
+    seen = ~m.unseen
+    assert seen.mean() > 0.96
+    err = np.abs(m.mean - empty).max(axis=2)
+    assert (err[seen] <= 8).mean() > 0.98
+    # Unseen pixels are foreground in every frame, through the tracker's own stage.
+    p = Perception.prepare(m, _colours_for(rendered), TrackerConfig(), m.size, m.size)
+    fg, _ = find_subject(rendered[0][0], p)
+    assert (fg[m.unseen] == 255).all()
+    # The plain average of the same frames says the scene was not empty.
+    plain = build_background([img for img, _ in rendered])
+    assert changing(plain).mean() > 0.01
+
+
+def test_with_a_colour_model_the_still_body_parts_that_leaked_into_the_model_are_doubtful():
+    rendered, empty = _occupied_frames("idle", 2)
+    colours = _colours_for(rendered)          # skin, sock, shirt and trousers: the performer's clothes
+    result = build_background_occupied([img for img, _ in rendered],
+                                       looks_like_performer=lambda im: classify(colours, im) > 0)
+    m, doubtful = result.model, result.doubtful
+    leak = ~m.unseen & (np.abs(m.mean - empty).max(axis=2) > 8)
+    assert leak.mean() > 0.005                          # idle: the body barely moves (2.5 % measured)
+    assert (doubtful & leak).sum() > 0.85 * leak.sum()  # nearly all of it is flagged (93 % measured)
+    assert (doubtful & ~leak).mean() < 0.01             # and little of the true background (0.6 %)
+
+
+def test_the_empty_room_is_not_reported_as_changing():
+    from hal.sim.world import World
+
+    r = World.from_url("sim://?performer=off").renderer(0)
+    assert changing(build_background([r.render(None, 0.0, k)[0] for k in range(20)])).mean() < 0.001
+
+
+def test_the_unseen_mask_round_trips_and_resizes_towards_foreground(tmp_path):
+    mean = np.full((4, 6, 3), 100, np.float32)
+    unseen = np.zeros((4, 6), bool)
+    unseen[1, 1] = True
+    m = BackgroundModel(mean, np.ones_like(mean), 5, "sim://", unseen)
+    save_background(m, tmp_path / "bg.npz")
+    back = load_background(tmp_path / "bg.npz")
+    assert np.array_equal(back.unseen, unseen)
+    assert back.resized(3, 2).unseen.sum() == 1         # a half-unseen pixel is unseen
+    assert load_background_without_unseen(tmp_path).unseen is None
+
+
+def load_background_without_unseen(tmp_path):
+    m = BackgroundModel(np.zeros((2, 2, 3), np.float32), np.zeros((2, 2, 3), np.float32), 2)
+    save_background(m, tmp_path / "plain.npz")
+    return load_background(tmp_path / "plain.npz")
+
+
+def _colours_for(rendered):
+    from edge.colour import label_samples, learn
+
+    samples: dict[str, list] = {}
+    for img, truth in rendered[:5]:
+        for k, v in label_samples(img, truth.labels).items():
+            samples.setdefault(k, []).append(v)
+    return learn(samples)

@@ -303,3 +303,20 @@ def test_help_is_meaningful(command, words):
     assert result.exit_code == 0, result.output
     for word in words:
         assert word in result.output, (word, result.output)
+
+
+def test_background_capture_says_when_the_scene_was_not_empty_and_what_an_occupied_one_never_saw(tmp_path):
+    busy = blobcap_edge("background", "capture", "--camera", "sim://?camera=1&motion=exercise&rate=max",
+                        "--frames", "30", "--out", str(tmp_path / "plain.npz"))
+    assert busy.returncode == 0, busy.stderr
+    assert "warning: the scene changed while it was captured" in busy.stderr and "--occupied" in busy.stderr
+    occ = blobcap_edge("background", "capture", "--camera", "sim://?camera=1&motion=exercise&rate=max",
+                       "--occupied", "--frames", "12", "--every", "20", "--out", str(tmp_path / "occ.npz"))
+    assert occ.returncode == 0, occ.stderr
+    assert "of the image was never seen empty (within x" in occ.stderr
+    from edge.background import load_background
+
+    assert load_background(tmp_path / "occ.npz").unseen is not None
+    wrong = blobcap_edge("background", "capture", "--camera", "sim://?camera=1&rate=max", "--colours", "c.toml",
+                         "--out", str(tmp_path / "x.npz"))
+    assert wrong.returncode == 2 and "--colours checks an --occupied background" in wrong.stderr
