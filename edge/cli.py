@@ -378,7 +378,7 @@ def colours_learn(
     with `blobcap-edge record --camera sim://...`): every class's pixels from the label images.
     Both may be given; their pixels are pooled.
     """
-    from edge.colour import learn, save_colours, take_samples
+    from edge.colour import diagnose, learn, save_colours, take_samples
     from hal.errors import ConfigError
 
     images, regions = list(image or []), [_parse_region(r, len(image or [])) for r in region or []]
@@ -394,10 +394,35 @@ def colours_learn(
             samples.setdefault(cls, []).extend(pixels)
     for cls, pixels in _region_samples(images, regions):
         samples.setdefault(cls, []).append(pixels)
+    from edge.blobs import Perception
+
+    missing = [n for n in Perception.CLASS_NAMES if n not in samples]
+    if missing:
+        raise ConfigError(f"colours learn: the tracker needs the classes {', '.join(Perception.CLASS_NAMES)} (head and "
+                          f"hands, feet, torso); no pixels of {', '.join(missing)} were given: add "
+                          + " ".join(f"--region {n}=x,y,w,h" for n in missing))
     try:
         model = learn(samples)
     except ValueError as exc:  # too few or unusable training pixels: the user's regions or take
         raise ConfigError(f"colours learn: {exc}") from None
+    reports = diagnose(model, samples)
+    typer.echo(f"{'class':<10} {'pixels':>7} {'error DN²':>15} {'threshold':>9} {'own':>6}  taken by others", err=True)
+    for r in reports:
+        others = ", ".join(f"{k} {v:.1%}" for k, v in sorted(r.taken.items(), key=lambda kv: -kv[1]) if v >= 0.001)
+        typer.echo(f"{r.name:<10} {r.pixels:>7} {r.error_median_dn2:>6.0f} / {r.error_p99_dn2:>6.0f} "
+                   f"{r.threshold_dn2:>9.0f} {r.own:>6.1%}  {others or '-'}", err=True)
+    typer.echo("(error DN²: median / 99th percentile of the class's training pixels; own: the share of them "
+               "it keeps)", err=True)
+    for r in reports:
+        if r.two_colours is not None:
+            typer.echo(f"warning: class {r.name} holds two colours ({r.two_colours[0]:.0%} of its pixels apart from "
+                       f"the rest, separation {r.two_colours[1]:.1f}): its threshold ({r.threshold_dn2:.0f} DN²) "
+                       f"spans both and will take other colours; train each as a class of its own", err=True)
+        for other, share in r.taken.items():
+            if other != "none" and share > 0.05:
+                typer.echo(f"warning: class {other} takes {share:.0%} of {r.name}'s training pixels: the two "
+                           f"colours overlap; give regions that hold only each class, or expect the tracker "
+                           f"to tell them apart by place alone", err=True)
     save_colours(model, out)
     counts = ", ".join(f"{name} {sum(len(p) for p in samples[name])} px" for name in model.names)
     typer.echo(f"colour model ({counts}) written to {out}", err=True)

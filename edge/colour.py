@@ -101,7 +101,8 @@ CLASS_PARTS: dict[str, tuple[str, ...]] = {
     "trousers": ("pelvis", "left_thigh", "left_shin", "right_thigh", "right_shin"),
 }
 
-__all__ = ["ColourClass", "ColourModel", "ColourLUT", "fit_class", "learn", "classify", "class_errors",
+__all__ = ["ColourClass", "ColourModel", "ColourLUT", "ClassReport", "fit_class", "learn", "classify", "class_errors",
+           "diagnose", "two_colours",
            "save_colours", "load_colours", "region_pixels", "label_samples", "take_samples", "lut_disagreement", "CLASS_PARTS"]
 
 
@@ -464,6 +465,70 @@ def take_samples(take_dir: str | os.PathLike, *, frames: Sequence[int] | None = 
 
 
 # -- file ------------------------------------------------------------------------------------
+
+
+# -- what a learned model is worth ------------------------------------------------------------
+
+TWO_COLOURS_FISHER = 5.0
+TWO_COLOURS_MIN_SHARE = 0.1
+
+
+@dataclass(frozen=True)
+class ClassReport:
+    """How one learned class fits its training pixels. pixels: how many; error_median_dn2,
+    error_p99_dn2: its eq. 3 errors on them (DN²); threshold_dn2; own: the share of them the
+    model labels as this class; taken: class name (or "none") -> the share labelled so instead;
+    two_colours: None, or (share of the smaller colour, separation) when its pixels hold two
+    colours (a cap and hands trained as one "skin"): see `two_colours`."""
+
+    name: str
+    pixels: int
+    error_median_dn2: float
+    error_p99_dn2: float
+    threshold_dn2: float
+    own: float
+    taken: dict[str, float]
+    two_colours: tuple[float, float] | None
+
+
+def two_colours(pixels_bgr: np.ndarray) -> tuple[float, float]:
+    """(share of the smaller group, separation) when `pixels_bgr` (N×3) are split into the two
+    most different chromaticities (k-means on (b, g, r)/(b + g + r), which eq. 1's brightness
+    curve does not model): separation is the distance between the groups' centres over their
+    RMS spread. One colour under two lights measured 1.5–3.9 (the simulator's classes, the
+    Pose2Sim demo's skin, shorts and cap); a cyan cap and skin trained as one class, 8.9."""
+    p = _as_pixels(pixels_bgr, "pixels").astype(np.float32)
+    chrom = p / np.maximum(p.sum(axis=1, keepdims=True), 1.0)
+    if len(chrom) < 20:
+        return 0.0, 0.0
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-5)
+    cv2.setRNGSeed(0)      # k-means++ seeding: the same answer for the same pixels
+    _, lab, _ = cv2.kmeans(chrom, 2, None, crit, 3, cv2.KMEANS_PP_CENTERS)
+    lab = lab.ravel()
+    groups = [chrom[lab == k] for k in (0, 1)]
+    if min(len(g) for g in groups) < 2:
+        return 0.0, 0.0
+    mu = [g.mean(axis=0) for g in groups]
+    spread = [float(np.sqrt(((g - m) ** 2).sum(axis=1).mean())) for g, m in zip(groups, mu)]
+    pooled = math.sqrt((spread[0] ** 2 + spread[1] ** 2) / 2.0)
+    share = min(len(g) for g in groups) / len(chrom)
+    return share, float(np.linalg.norm(mu[0] - mu[1]) / max(pooled, 1e-9))
+
+
+def diagnose(model: ColourModel, samples: Mapping[str, Sequence[np.ndarray]]) -> tuple[ClassReport, ...]:
+    """A `ClassReport` per class of `model` from the training pixels it was learned from."""
+    out = []
+    for k, c in enumerate(model.classes):
+        p = np.concatenate([_as_pixels(a, f"colour class {c.name}") for a in samples[c.name]]).astype(np.uint8)
+        err, _ = class_errors(c.coeffs, p)
+        got = _classify_pixels(model, p)
+        taken = {("none" if j == 0 else model.classes[j - 1].name): float(np.mean(got == j))
+                 for j in range(len(model.classes) + 1) if j != k + 1 and np.any(got == j)}
+        share, sep = two_colours(p)
+        split = (share, sep) if sep >= TWO_COLOURS_FISHER and share >= TWO_COLOURS_MIN_SHARE else None
+        out.append(ClassReport(c.name, len(p), float(np.median(err)), float(np.percentile(err, 99)), c.threshold,
+                               float(np.mean(got == k + 1)), taken, split))
+    return tuple(out)
 
 
 def save_colours(model: ColourModel, path: str | os.PathLike) -> None:

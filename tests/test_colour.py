@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import edge_scenes as sc
-from edge.colour import (CLASS_PARTS, ColourClass, ColourLUT, ColourModel, classify, fit_class, label_samples, learn,
-                         load_colours, lut_disagreement, region_pixels, save_colours, take_samples)
+from edge.colour import (CLASS_PARTS, ColourClass, ColourLUT, ColourModel, classify, diagnose, fit_class, label_samples,
+                         learn, load_colours, lut_disagreement, region_pixels, save_colours, take_samples, two_colours)
 from hal.errors import ConfigError
+from helpers import need_shared
 
 
 def _curve_pixels(c2, c1, n=4000, noise=0.0, seed=0):
@@ -239,3 +240,56 @@ def test_model_and_class_validation():
         ColourLUT.build(ColourModel((c,)), 3)
     with pytest.raises(ValueError, match="at least 10"):
         fit_class("x", np.zeros((5, 3), np.uint8))
+
+
+# -- what a learned model is worth ------------------------------------------------------------
+
+def _shaded(bgr, n=2000, seed=0, light=(1.0, 1.0, 1.0)):
+    rng = np.random.default_rng(seed)
+    shade = rng.uniform(0.45, 1.0, (n, 1))
+    return np.clip(np.array(bgr, float) * np.array(light) * shade + rng.normal(0, 1.5, (n, 3)), 0, 255).astype(np.uint8)
+
+
+def test_two_colours_in_one_class_are_told_from_one_colour_under_two_lights():
+    from hal.sim.world import World
+
+    # The simulator's skin, socks and shirt in the warm key and the cool fill light, front and
+    # side cameras: one colour each (measured 1.5-3.9).
+    for camera in (0, 3):
+        world = World.from_url("sim://?motion=walk")
+        r = world.renderer(camera)
+        pooled: dict[str, list] = {}
+        for k, t in enumerate(np.linspace(0.0, 10.0, 4)):
+            image, truth = r.render(world.solids(t), t, k)
+            for name, px in label_samples(image, truth.labels).items():
+                pooled.setdefault(name, []).append(px)
+        for name, px in pooled.items():
+            assert two_colours(np.concatenate(px))[1] < 5.0, (camera, name)
+    skin = (90, 130, 210)
+    cap_and_hands = np.concatenate([_shaded(skin, seed=1), _shaded((200, 170, 40), 1500, seed=3)])
+    share, sep = two_colours(cap_and_hands)
+    assert sep > 8.0 and abs(share - 1500 / 3500) < 0.02
+
+
+def test_diagnose_reports_each_class_errors_threshold_and_what_others_take():
+    samples = {"skin": [_shaded((90, 130, 210))], "sock": [_shaded((60, 160, 70), seed=4)],
+               "shirt": [_shaded((180, 60, 30), seed=5)]}
+    model = learn(samples)
+    reports = {r.name: r for r in diagnose(model, samples)}
+    for name, r in reports.items():
+        assert r.pixels == 2000 and r.own > 0.99 and r.two_colours is None
+        assert r.error_median_dn2 < r.error_p99_dn2 < r.threshold_dn2
+        assert sum(r.taken.values()) == pytest.approx(1.0 - r.own)
+
+
+def test_the_pose2sim_cap_and_hands_as_one_skin_class_are_two_colours():
+    """The issue's case on the real video: 'skin' trained on the cyan swim cap and a hand of the
+    Pose2Sim demo (frame 0 of cam01) holds two colours (separation 8.9); each alone does not."""
+    video = need_shared("pose2sim-demo/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial/videos/cam01.mp4")
+    cap = cv2.VideoCapture(str(video))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok
+    swim_cap, hand = region_pixels(frame, 465, 335, 50, 30), region_pixels(frame, 250, 750, 35, 35)
+    assert two_colours(np.concatenate([swim_cap, hand]))[1] > 7.0
+    assert two_colours(swim_cap)[1] < 5.0 and two_colours(hand)[1] < 5.0

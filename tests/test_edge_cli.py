@@ -244,15 +244,48 @@ def test_colours_learn_from_image_regions(tmp_path):
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     cv2.imwrite(str(a), shaded_patches(0, 1.0))
     cv2.imwrite(str(b), shaded_patches(1, 0.8))
+    c = tmp_path / "c.png"
+    cv2.imwrite(str(c), socks_patch())
     out = tmp_path / "colours.toml"
-    result = runner.invoke(app, ["colours", "learn", "--image", str(a), "--image", str(b),
-                                 "--region", "skin=0,0,60,60@0", "--region", "shirt=60,0,60,60",
-                                 "--region", "skin=10,10,40,40@1", "--out", str(out)])
+    result = runner.invoke(app, ["colours", "learn", "--image", str(a), "--image", str(b), "--image", str(c),
+                                 "--region", "skin=0,0,60,60@0", "--region", "shirt=60,0,60,60@0",
+                                 "--region", "shirt=60,0,60,60@1", "--region", "skin=10,10,40,40@1",
+                                 "--region", "sock=0,0,40,40@2", "--out", str(out)])
     assert result.exit_code == 0, result.output
     model = load_colours(out)
-    assert model.names == ("skin", "shirt")
-    # skin: 3600 px from a.png and 1600 from b.png; shirt: 3600 from each.
-    assert "skin 5200 px, shirt 7200 px" in result.stderr
+    assert model.names == ("skin", "shirt", "sock")
+    # skin: 3600 px from a.png and 1600 from b.png; shirt: 3600 from each; sock 1600 from c.png.
+    assert "skin 5200 px, shirt 7200 px, sock 1600 px" in result.stderr
+    # Each class's figures, and no warning: three colours apart, each kept whole.
+    rows = {line.split()[0]: line.split() for line in result.stderr.splitlines() if line.split()[:1] in
+            (["skin"], ["shirt"], ["sock"])}
+    assert rows["skin"][1] == "5200" and rows["skin"][6] == "100.0%"
+    assert "warning" not in result.stderr
+
+
+def socks_patch() -> np.ndarray:
+    shade = np.linspace(0.45, 1.0, 40, dtype=np.float64)[None, :, None]
+    image = np.array([60.0, 160.0, 70.0]) * shade * np.ones((40, 40, 3))
+    image += np.random.default_rng(5).normal(0, 1.5, image.shape)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def test_colours_learn_refuses_a_model_the_tracker_cannot_use_and_warns_of_two_colours_in_a_class(tmp_path):
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), shaded_patches(0, 1.0))
+    only_skin = blobcap_edge("colours", "learn", "--image", str(img), "--region", "skin=0,0,60,60",
+                             "--out", str(tmp_path / "c.toml"))
+    assert only_skin.returncode == 1 and not (tmp_path / "c.toml").exists()
+    assert "the tracker needs the classes skin, sock, shirt" in only_skin.stderr
+    assert "--region sock=x,y,w,h --region shirt=x,y,w,h" in only_skin.stderr
+    socks = tmp_path / "s.png"
+    cv2.imwrite(str(socks), socks_patch())
+    # "skin" trained on both patches: an orange and a blue, as a cap and hands might be.
+    two = blobcap_edge("colours", "learn", "--image", str(img), "--image", str(socks), "--region", "skin=0,0,120,60@0",
+                       "--region", "shirt=70,10,40,40@0", "--region", "sock=0,0,40,40@1",
+                       "--out", str(tmp_path / "c.toml"))
+    assert two.returncode == 0, two.stderr
+    assert "warning: class skin holds two colours (50% of its pixels" in two.stderr
 
 
 @pytest.mark.parametrize("args, code, words", [
