@@ -139,14 +139,38 @@ from hal.wire import BLOB_NAMES, Blob, Status
 
 __all__ = ["TrackerConfig", "Perception", "TrackState", "BlobTrack", "ClassResult", "resize_to", "extract_blobs",
            "find_subject", "classify_subject", "class_mask", "torso_blob", "track_class", "track_blobs",
-           "colour_stage", "kmeans_stage", "ColourStage", "shade_pixels", "initial_state", "swap_names", "SKIN", "SOCK",
-           "SHIRT"]
+           "colour_stage", "kmeans_stage", "ColourStage", "shade_pixels", "initial_state", "swap_names", "BlobGroup",
+           "SKIN", "SOCK", "SHIRT", "HEAD_ONLY"]
 
 # Labels of the tracker's class map (Perception remaps the colour model's labels to these).
 SKIN, SOCK, SHIRT, OTHER = 1, 2, 3, 4     # OTHER: any other class of the model (trousers, ...)
+HEAD_ONLY = 5                             # a class of the head's own (a cap, hair): the head alone
 HEAD, LEFT_HAND, RIGHT_HAND, LEFT_FOOT, RIGHT_FOOT, TORSO = range(6)
-_CLASS_BLOBS = ((SKIN, (HEAD, LEFT_HAND, RIGHT_HAND), ("head", "left", "right")),
-                (SOCK, (LEFT_FOOT, RIGHT_FOOT), ("left", "right")))
+
+
+@dataclass(frozen=True)
+class BlobGroup:
+    """The blobs one tracker label's pixels are clustered into. label: the tracker label; ids:
+    the blobs (BLOB_NAMES indices); kinds: "head", "left" or "right" per blob (the start-up
+    rules); on_floor: the pair stands on the floor (feet: its start-up naming reads image y as
+    depth); shade: the head may add the shaded pixels beside it (`shade_pixels`); fringes: mixed
+    pixels along cloth-background boundaries that fall on this colour are dropped (skin)."""
+
+    label: int
+    ids: tuple[int, ...]
+    kinds: tuple[str, ...]
+    on_floor: bool = False
+    shade: bool = False
+    fringes: bool = False
+
+
+# The paper's: skin makes the head and both hands, socks the feet.
+_CLASS_BLOBS = (BlobGroup(SKIN, (HEAD, LEFT_HAND, RIGHT_HAND), ("head", "left", "right"), shade=True, fringes=True),
+                BlobGroup(SOCK, (LEFT_FOOT, RIGHT_FOOT), ("left", "right"), on_floor=True))
+# With a head class of its own: it makes the head, skin the hands.
+_HEAD_APART = (BlobGroup(HEAD_ONLY, (HEAD,), ("head",), shade=True),
+               BlobGroup(SKIN, (LEFT_HAND, RIGHT_HAND), ("left", "right"), fringes=True),
+               BlobGroup(SOCK, (LEFT_FOOT, RIGHT_FOOT), ("left", "right"), on_floor=True))
 _SHAPE_FLOOR_PX2 = 1.0      # added to a blob's moments before inverting: a 1-pixel blob still has a shape
 _MAX_ENCLOSED = 0.35       # recovery: largest share of a candidate's ring that may be another class
 _RECENT_FRAMES = 30        # recovery: a blob lost this recently is looked for where it was lost
@@ -163,7 +187,9 @@ _SIDE_COS = math.cos(math.radians(45.0))   # a side view: one blob of a pair see
 _FLOOR_K = 0.5             # start-up: image-y foreshortening of depth (sin of the camera's look-down angle)
 _K3 = np.ones((3, 3), dtype=np.uint8)
 _UNCLAIMED = np.zeros(256, np.uint8)       # label -> 255 where no tracked class claims the pixel
-_UNCLAIMED[[0, 4]] = 255
+_UNCLAIMED[[0, OTHER]] = 255
+_TRACKED = np.zeros(256, np.uint8)         # label -> 255 for the labels blobs are clustered from
+_TRACKED[[SKIN, SOCK, HEAD_ONLY]] = 255
 
 
 @dataclass(frozen=True)
@@ -263,7 +289,8 @@ class Perception:
     lut: the colour table remapped to the tracker's labels (0 none, SKIN, SOCK, SHIRT, OTHER).
     processing_size, calibrated_size: (width, height) px. scale: (sx, sy) = processing/calibrated.
     forced: H×W uint8 (255) the pixels the background never saw empty, always foreground (the
-    colour classes alone decide there), or None.
+    colour classes alone decide there), or None. groups: which tracker label makes which blobs
+    (the paper's: skin the head and hands; with a head class of the model's own, `_HEAD_APART`).
     """
 
     config: TrackerConfig
@@ -274,6 +301,7 @@ class Perception:
     calibrated_size: tuple[int, int]
     scale: tuple[float, float]
     forced: np.ndarray | None = None
+    groups: tuple[BlobGroup, ...] = _CLASS_BLOBS
 
     CLASS_NAMES = ("skin", "sock", "shirt")
 
@@ -289,15 +317,9 @@ class Perception:
         cw, ch = (int(v) for v in calibrated_size)
         if min(pw, ph, cw, ch) < 1:
             raise ValueError(f"sizes must be positive: processing {processing_size}, calibrated {calibrated_size}")
-        missing = [n for n in cls.CLASS_NAMES if n not in colours.names]
-        if missing:
-            raise ValueError(f"the colour model has no {', '.join(missing)} class; it has {', '.join(colours.names)}")
+        remap, groups = cls.labels_of(colours)
         bg = background.resized(pw, ph)
         full = colours.lut(config.lut_bits)
-        remap = np.zeros(256, dtype=np.uint8)
-        remap[1:len(colours.classes) + 1] = OTHER
-        for label, name in zip((SKIN, SOCK, SHIRT), cls.CLASS_NAMES):
-            remap[colours.index(name)] = label
         table = cv2.LUT(full.table.reshape(-1, 1), remap).reshape(-1)   # 16 M entries: faster than numpy
         table.setflags(write=False)
         thr = thresholds(bg, config.background_k_sigma, config.background_floor_dn)
@@ -306,7 +328,37 @@ class Perception:
         for a in (thr, mean) + ((forced,) if forced is not None else ()):
             a.setflags(write=False)
         return cls(config=config, mean_u8=mean, threshold=thr, lut=ColourLUT(table, full.bits),
-                   processing_size=(pw, ph), calibrated_size=(cw, ch), scale=(pw / cw, ph / ch), forced=forced)
+                   processing_size=(pw, ph), calibrated_size=(cw, ch), scale=(pw / cw, ph / ch), forced=forced,
+                   groups=groups)
+
+    @staticmethod
+    def labels_of(colours: ColourModel) -> tuple[np.ndarray, tuple[BlobGroup, ...]]:
+        """(colour label -> tracker label table, the blob groups) from the classes' roles.
+        ValueError naming the blob no class makes, or a class made to share the head wrongly."""
+        roles = colours.roles()
+        missing = [r for r, labels in roles.items() if not labels]
+        if missing:
+            raise ValueError(f"no class of the colour model makes the {', '.join(missing)} (it has "
+                             f"{', '.join(colours.names)}; skin makes the head and hands, sock the feet, shirt the "
+                             f"torso, or a class's blobs say)")
+        head, hands = set(roles["head"]), set(roles["hands"])
+        remap = np.zeros(256, dtype=np.uint8)
+        remap[1:len(colours.classes) + 1] = OTHER
+        for k in roles["feet"]:
+            remap[k] = SOCK
+        for k in roles["torso"]:
+            remap[k] = SHIRT
+        for k in hands:
+            remap[k] = SKIN
+        if head == hands:
+            return remap, _CLASS_BLOBS
+        if head & hands:
+            names = ", ".join(colours.classes[k - 1].name for k in sorted(head & hands))
+            raise ValueError(f"class {names} makes the head and the hands while another class makes the head too; "
+                             f"a head of its own colour is made by its classes only")
+        for k in head:
+            remap[k] = HEAD_ONLY
+        return remap, _HEAD_APART
 
     def with_view(self, view_deg: float) -> "Perception":
         """The same perception for a camera the subject now sees from `view_deg` (the host's
@@ -509,13 +561,14 @@ def _inverse_shape(t: BlobTrack, vx: float, vy: float) -> tuple[float, float, fl
 def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple[BlobTrack, ...],
                 kinds: tuple[str, ...], config: TrackerConfig, midline_x: float,
                 labels: np.ndarray | None = None, shade: np.ndarray | None = None,
-                regions: np.ndarray | None = None) -> ClassResult:
+                regions: np.ndarray | None = None, on_floor: bool | None = None) -> ClassResult:
     """Cluster one colour class's pixels (the rectangle's h×w mask) into its blobs.
 
     tracks: the blobs' memory (processing px). kinds: per blob "head", "left" or "right" (the
     start-up heuristics). midline_x: the body's midline, processing px. labels: the rectangle's
     tracker labels (recovery rejects candidates enclosed by OTHER pixels). shade: h×w mask of
-    unclaimed pixels a head may add (`shade_pixels`). Module docstring.
+    unclaimed pixels a head may add (`shade_pixels`). on_floor: the pair stands on the floor
+    (feet; None: a class without a head, as the socks are). Module docstring.
 
     The result's `source` says which old track each blob continues (None: its own); it differs
     when the occlusion order showed the pair's names crossed and swapped them back.
@@ -555,8 +608,9 @@ def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple
             taken_mask = np.zeros_like(mask)
             taken_mask[t[:, 1], t[:, 0]] = 255
         view = [tracks[j if source is None else source[j]] for j in range(nb)]
+        floor = ("head" not in kinds) if on_floor is None else on_floor
         _recover(free, taken_mask, labels, rect, missing, kinds, tuple(view), status, config, midline_x, n_out, xy,
-                 mom)
+                 mom, floor)
     if shade is not None:
         heads = [j for j in range(nb) if kinds[j] == "head" and status[j] != Status.LOST]
         if heads:
@@ -758,7 +812,7 @@ def _kmeans(px: np.ndarray, py: np.ndarray, active: list[int], tracks: tuple[Blo
 def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | None, rect: tuple[int, int, int, int],
              missing: list[int],
              kinds: tuple[str, ...], tracks: tuple[BlobTrack, ...], status: list[Status], config: TrackerConfig,
-             midline_x: float, n_out: list[int], xy: list, mom: list) -> None:
+             midline_x: float, n_out: list[int], xy: list, mom: list, on_floor: bool = False) -> None:
     """Start-up / recovery heuristics on the class pixels no tracked blob took (`free`; `taken`:
     those it took, or None), both h×w masks of the rectangle. See the module docstring."""
     seen = [t.seen for t in tracks]
@@ -811,7 +865,7 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
                 chosen[j] = [k]
         elif len(sides) == 2 and len(cand) >= 2:
             th = math.radians(config.view_deg)
-            c, s_ = math.cos(th), (math.sin(th) / _FLOOR_K if "head" not in kinds else 0.0)
+            c, s_ = math.cos(th), (math.sin(th) / _FLOOR_K if on_floor else 0.0)
             lateral = {k: c * cents[k, 0] - s_ * cents[k, 1] for k in cand[:2]}
             left_most, right_most = sorted(cand[:2], key=lambda k: -lateral[k])
             extent = 0.5 * sum(max(int(stats[k, 2]), int(stats[k, 3])) for k in cand[:2])
@@ -911,25 +965,26 @@ def shade_pixels(skin: np.ndarray, labels: np.ndarray, fg: np.ndarray, support_p
 
 
 def track_blobs(labels: np.ndarray, fg: np.ndarray, rect: tuple[int, int, int, int], state: TrackState,
-                config: TrackerConfig, midline_x: float) -> list[ClassResult]:
-    """The k-means stage for both tracked classes (h×w labels and foreground of the rectangle):
-    [skin result, sock result]."""
+                config: TrackerConfig, midline_x: float, groups: tuple[BlobGroup, ...] = _CLASS_BLOBS
+                ) -> list[ClassResult]:
+    """The k-means stage for the tracked classes (h×w labels and foreground of the rectangle):
+    one result per group (the paper's: [skin result, sock result])."""
     out = []
     # The tracked classes' pieces, those a pixel apart counted as one (a shaded band across a head,
     # holes where a hand matches the background): one labelling serves both classes.
-    tracked = cv2.bitwise_and(cv2.compare(labels, SOCK, cv2.CMP_LE), cv2.compare(labels, 0, cv2.CMP_GT))
+    tracked = cv2.LUT(labels, _TRACKED)
     _, regions = cv2.connectedComponents(cv2.dilate(tracked, _K3), connectivity=8, ltype=cv2.CV_16U)
-    for label, ids, kinds in _CLASS_BLOBS:
-        mask = class_mask(labels, label)
-        shade = shade_pixels(mask, labels, fg, config.head_shade_px) if label == SKIN else None
-        if label == SKIN:
+    for group in groups:
+        mask = class_mask(labels, group.label)
+        shade = shade_pixels(mask, labels, fg, config.head_shade_px) if group.shade else None
+        if group.fringes:
             bg = cv2.dilate(cv2.bitwise_not(fg), _K3)
             cloth = cv2.dilate(cv2.bitwise_or(class_mask(labels, SHIRT), class_mask(labels, OTHER)), _K3)
             thin = cv2.compare(cv2.boxFilter(mask // 255, cv2.CV_8U, (3, 3), normalize=False), 3, cv2.CMP_LE)
             edge = cv2.bitwise_and(cv2.bitwise_and(bg, cloth), thin)
             mask = cv2.bitwise_and(mask, cv2.bitwise_not(edge))
-        out.append(track_class(mask, rect, tuple(state.blobs[j] for j in ids), kinds, config, midline_x, labels,
-                               shade, regions))
+        out.append(track_class(mask, rect, tuple(state.blobs[j] for j in group.ids), group.kinds, config, midline_x,
+                               labels, shade, regions, on_floor=group.on_floor))
     return out
 
 
@@ -977,9 +1032,10 @@ def kmeans_stage(colour: ColourStage, fg: np.ndarray, rect: tuple[int, int, int,
             xy[TORSO], mom[TORSO] = (tx, ty), tm
             status[TORSO] = Status.TRACKED if old[TORSO].tracked else Status.REINITIALISED
         midline = xy[TORSO][0] if status[TORSO] != Status.LOST else x + rw / 2.0
-        results = track_blobs(colour.labels, fg[y:y + rh, x:x + rw], rect, state, cfg, midline)
+        results = track_blobs(colour.labels, fg[y:y + rh, x:x + rw], rect, state, cfg, midline, perception.groups)
         perm = list(old)
-        for (_, ids, _), res in zip(_CLASS_BLOBS, results):
+        for group, res in zip(perception.groups, results):
+            ids = group.ids
             for a, j in enumerate(ids):
                 n_out[j], xy[j], mom[j], status[j], contact[j] = (res.n[a], res.xy[a], res.moments[a],
                                                                   res.status[a], res.contact[a])

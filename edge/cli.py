@@ -250,7 +250,7 @@ def background_capture(
                                           "performer whose background one of its classes takes are reported as "
                                           "doubtful (a body part that stood still).")] = None,
 ) -> None:
-    """Capture the scene's background model: empty, or with the performer moving in it.
+    """Capture the background model: of the empty scene, or with the performer moving in it.
 
     Capture at the camera's full frame size, with the URL the agent will use: the model must
     match the frames the agent reads. For the simulator use the empty room, e.g.
@@ -363,6 +363,11 @@ def colours_learn(
         help="Pixels of CLASS (the tracker's classes: skin, shirt, sock, trousers) in the rectangle at x,y "
              "(top-left, px) of w×h px, in every --image, or with @N only in the N-th --image (from 0). "
              "Repeatable.")] = None,
+    blob: Annotated[list[str] | None, typer.Option(
+        "--blob", "-b", metavar="CLASS=BLOB", help="The blob CLASS makes: head, hands, feet or torso (e.g. cap=head "
+                                                   "for a head of its own colour, which skin then leaves to it; "
+                                                   "head+hands as skin does). Default by name: skin the head and "
+                                                   "hands, sock the feet, shirt the torso. Repeatable.")] = None,
 ) -> None:
     """Learn the colour model (paper eq. 1-3) from example pixels of each class.
 
@@ -378,7 +383,7 @@ def colours_learn(
     with `blobcap-edge record --camera sim://...`): every class's pixels from the label images.
     Both may be given; their pixels are pooled.
     """
-    from edge.colour import diagnose, learn, save_colours, take_samples
+    from edge.colour import diagnose, learn, save_colours, take_blobs, take_samples
     from hal.errors import ConfigError
 
     images, regions = list(image or []), [_parse_region(r, len(image or [])) for r in region or []]
@@ -388,23 +393,34 @@ def colours_learn(
         raise typer.BadParameter("--image needs at least one --region CLASS=x,y,w,h", param_hint="'--region'")
     if regions and not images:
         raise typer.BadParameter("--region needs at least one --image IMG", param_hint="'--image'")
+    blobs: dict[str, tuple[str, ...]] = {}
+    for text in blob or []:
+        name, sep, roles = text.partition("=")
+        if not sep or not name.strip() or not roles.strip():
+            raise typer.BadParameter(f"--blob {text!r} is not CLASS=BLOB (head, hands, feet, torso; head+hands)",
+                                     param_hint="'--blob'")
+        blobs[name.strip()] = tuple(r.strip() for r in roles.split("+"))
     samples: dict[str, list] = {}
     if take is not None:
         for cls, pixels in take_samples(take).items():
             samples.setdefault(cls, []).extend(pixels)
+        from hal.take import Take
+
+        blobs = {**take_blobs(Take(take).info.camera), **blobs}
     for cls, pixels in _region_samples(images, regions):
         samples.setdefault(cls, []).append(pixels)
     from edge.blobs import Perception
 
-    missing = [n for n in Perception.CLASS_NAMES if n not in samples]
-    if missing:
-        raise ConfigError(f"colours learn: the tracker needs the classes {', '.join(Perception.CLASS_NAMES)} (head and "
-                          f"hands, feet, torso); no pixels of {', '.join(missing)} were given: add "
-                          + " ".join(f"--region {n}=x,y,w,h" for n in missing))
     try:
-        model = learn(samples)
+        model = learn(samples, blobs=blobs)
     except ValueError as exc:  # too few or unusable training pixels: the user's regions or take
         raise ConfigError(f"colours learn: {exc}") from None
+    try:
+        Perception.labels_of(model)
+    except ValueError as exc:   # a blob no class makes: the tracker could not run on it
+        missing = [n for n in Perception.CLASS_NAMES if n not in samples]
+        hint = (": add " + " ".join(f"--region {n}=x,y,w,h" for n in missing)) if missing else ""
+        raise ConfigError(f"colours learn: {exc}{hint}") from None
     reports = diagnose(model, samples)
     typer.echo(f"{'class':<10} {'pixels':>7} {'error DN²':>15} {'threshold':>9} {'own':>6}  taken by others", err=True)
     for r in reports:

@@ -60,6 +60,8 @@ File (TOML, written with `hal.tomlw`)::
     threshold = 123.4               # DN²
     i_min = 40.0                    # optional, default 0
     i_max = 250.0                   # optional, default 255
+    blobs = ["head"]                # optional: the blobs it makes (head, hands, feet, torso);
+                                    # default by name: skin head and hands, sock feet, shirt torso
 """
 
 from __future__ import annotations
@@ -92,6 +94,10 @@ I_PERCENTILES = (0.5, 99.5)
 I_MARGIN = 0.15
 I_MARGIN_DN = 4.0
 
+# The blobs a class's pixels can make, and what each class makes unless it says (ColourClass.blobs).
+ROLES = ("head", "hands", "feet", "torso")
+DEFAULT_ROLES: dict[str, tuple[str, ...]] = {"skin": ("head", "hands"), "sock": ("feet",), "shirt": ("torso",)}
+
 # Which simulator parts train which class (hal.sim.truth.PART_NAMES). The shirt is long-sleeved:
 # torso and arms share its colour.
 CLASS_PARTS: dict[str, tuple[str, ...]] = {
@@ -100,10 +106,14 @@ CLASS_PARTS: dict[str, tuple[str, ...]] = {
     "shirt": ("torso", "left_upper_arm", "left_forearm", "right_upper_arm", "right_forearm"),
     "trousers": ("pelvis", "left_thigh", "left_shin", "right_thigh", "right_shin"),
 }
+# The same in a cap (sim:// cap=on): the head is a class of its own.
+CAP_CLASS_PARTS: dict[str, tuple[str, ...]] = {"cap": ("head",), "skin": ("left_hand", "right_hand"),
+                                               **{k: v for k, v in CLASS_PARTS.items() if k != "skin"}}
 
-__all__ = ["ColourClass", "ColourModel", "ColourLUT", "ClassReport", "fit_class", "learn", "classify", "class_errors",
+__all__ = ["ROLES", "DEFAULT_ROLES", "ColourClass", "ColourModel", "ColourLUT", "ClassReport", "fit_class", "learn", "classify", "class_errors",
            "diagnose", "two_colours",
-           "save_colours", "load_colours", "region_pixels", "label_samples", "take_samples", "lut_disagreement", "CLASS_PARTS"]
+           "save_colours", "load_colours", "region_pixels", "label_samples", "take_samples", "take_parts", "take_blobs",
+           "lut_disagreement", "CLASS_PARTS", "CAP_CLASS_PARTS"]
 
 
 @dataclass(frozen=True)
@@ -111,7 +121,9 @@ class ColourClass:
     """One colour class of eq. 1.
 
     coeffs: ((R2, G2, B2), (R1, G1, B1)), the paper's order (r, g, b), DN per DN² and per DN.
-    threshold: eq. 3's error bound, DN². i_min, i_max: accepted brightness range, DN.
+    threshold: eq. 3's error bound, DN². i_min, i_max: accepted brightness range, DN. blobs: the
+    blobs this class's pixels make (`ROLES`), () = by its name (`DEFAULT_ROLES`: skin the head
+    and hands, sock the feet, shirt the torso; other names none: they compete in eq. 3 only).
     """
 
     name: str
@@ -119,6 +131,7 @@ class ColourClass:
     threshold: float
     i_min: float = 0.0
     i_max: float = 255.0
+    blobs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):
@@ -135,6 +148,18 @@ class ColourClass:
         if not (0.0 <= self.i_min < self.i_max):
             raise ValueError(f"colour class {self.name}: brightness range i_min={self.i_min}, i_max={self.i_max} "
                              "must satisfy 0 <= i_min < i_max")
+        object.__setattr__(self, "blobs", tuple(self.blobs))
+        bad = [b for b in self.blobs if b not in ROLES]
+        if bad:
+            raise ValueError(f"colour class {self.name}: blobs {bad} are not among {', '.join(ROLES)}")
+        if len(self.blobs) > 1 and set(self.blobs) != {"head", "hands"}:
+            raise ValueError(f"colour class {self.name}: blobs {list(self.blobs)}: a class makes one of "
+                             f"{', '.join(ROLES)}, or the head and hands together (as skin does)")
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        """The blobs it makes: `blobs`, or by its name."""
+        return self.blobs or DEFAULT_ROLES.get(self.name, ())
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,6 +179,18 @@ class ColourModel:
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(c.name for c in self.classes)
+
+    def roles(self) -> dict[str, tuple[int, ...]]:
+        """Blob role -> the labels (1-based) of the classes that make it. A role some class names
+        in its `blobs` is made by those only: a "cap" class with blobs = ["head"] takes the head
+        from skin, which then makes the hands alone."""
+        explicit = {r for c in self.classes for r in c.blobs}
+        out: dict[str, list[int]] = {r: [] for r in ROLES}
+        for k, c in enumerate(self.classes):
+            for r in c.roles:
+                if c.blobs or r not in explicit:
+                    out[r].append(k + 1)
+        return {r: tuple(v) for r, v in out.items()}
 
     def index(self, name: str) -> int:
         """The label of class `name` (1-based, as in `classify`'s output)."""
@@ -227,10 +264,14 @@ def fit_class(name: str, pixels_bgr: np.ndarray, *, percentile: float = THRESHOL
 
 
 def learn(samples: Mapping[str, Sequence[np.ndarray]], *, percentile: float = THRESHOLD_PERCENTILE,
-          margin: float = THRESHOLD_MARGIN) -> ColourModel:
+          margin: float = THRESHOLD_MARGIN, blobs: Mapping[str, Sequence[str]] | None = None) -> ColourModel:
     """A model with one class per entry of `samples` (class name -> list of N×3 BGR pixel arrays),
     in the mapping's order, each fitted by `fit_class`, then tightened where a class takes more
-    than MAX_STOLEN of another class's training pixels (module docstring)."""
+    than MAX_STOLEN of another class's training pixels (module docstring). blobs: class name ->
+    the blobs it makes (`ColourClass.blobs`; unnamed classes by their names)."""
+    unknown = sorted(set(blobs or {}) - set(samples))
+    if unknown:
+        raise ValueError(f"blobs given for {', '.join(unknown)}, which have no training pixels")
     if not samples:
         raise ValueError("learn needs training pixels for at least one colour class")
     pixels: dict[str, np.ndarray] = {}
@@ -240,7 +281,8 @@ def learn(samples: Mapping[str, Sequence[np.ndarray]], *, percentile: float = TH
         if not arrays:
             raise ValueError(f"colour class {name}: no training pixels")
         pixels[name] = np.concatenate(arrays).astype(np.uint8, copy=False)
-    classes = [fit_class(name, p, percentile=percentile, margin=margin) for name, p in pixels.items()]
+    classes = [replace(fit_class(name, p, percentile=percentile, margin=margin), blobs=tuple((blobs or {}).get(name, ())))
+               for name, p in pixels.items()]
     names = list(pixels)
     bright = {name: p.astype(np.float64).sum(axis=1) / 3.0 for name, p in pixels.items()}
     own_err = {name: class_errors(c.coeffs, pixels[name])[0] for name, c in zip(names, classes)}
@@ -414,9 +456,11 @@ def region_pixels(image_bgr: np.ndarray, x: int, y: int, w: int, h: int) -> np.n
 
 
 def label_samples(image_bgr: np.ndarray, labels: np.ndarray, *, erode_px: int = 1,
-                  max_per_class: int = 4000) -> dict[str, np.ndarray]:
-    """Training pixels per class (CLASS_PARTS order) from one simulator frame: H×W×3 BGR uint8
-    image and its H×W uint8 part labels (hal.sim.truth.PART_NAMES). class name -> N×3 BGR.
+                  max_per_class: int = 4000, parts: Mapping[str, tuple[str, ...]] = CLASS_PARTS
+                  ) -> dict[str, np.ndarray]:
+    """Training pixels per class (`parts` order: CLASS_PARTS, or CAP_CLASS_PARTS for a performer
+    in a cap) from one simulator frame: H×W×3 BGR uint8 image and its H×W uint8 part labels
+    (hal.sim.truth.PART_NAMES). class name -> N×3 BGR.
 
     Pixels within `erode_px` of another label are left out (the lens blur mixes colours there);
     at most `max_per_class` pixels per class, evenly subsampled.
@@ -426,9 +470,9 @@ def label_samples(image_bgr: np.ndarray, labels: np.ndarray, *, erode_px: int = 
     part_label = {name: k + 1 for k, name in enumerate(PART_NAMES)}
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * erode_px + 1, 2 * erode_px + 1)) if erode_px > 0 else None
     out: dict[str, np.ndarray] = {}
-    for cname, parts in CLASS_PARTS.items():
+    for cname, members in parts.items():
         lut = np.zeros(256, dtype=np.uint8)
-        lut[[part_label[p] for p in parts]] = 255
+        lut[[part_label[p] for p in members]] = 255
         mask = cv2.LUT(labels, lut)
         if kernel is not None:
             mask = cv2.erode(mask, kernel)
@@ -445,6 +489,8 @@ def take_samples(take_dir: str | os.PathLike, *, frames: Sequence[int] | None = 
     N×3 BGR array per frame used), in CLASS_PARTS order: head and hands train skin, feet sock,
     torso and arms shirt, pelvis and legs trousers (`label_samples` per frame).
 
+    A take of a performer in a cap (``sim://?cap=on``) trains a class "cap" from the head
+    (`CAP_CLASS_PARTS`; learn it with blobs = ["head"]: `take_blobs`), skin from the hands.
     `frames`: which frame indices (default: all). ConfigError when the take has no label images.
     """
     from hal.take import Take
@@ -452,16 +498,33 @@ def take_samples(take_dir: str | os.PathLike, *, frames: Sequence[int] | None = 
     take = Take(take_dir)
     if not take.info.labels:
         raise ConfigError(f"take {take_dir}: has no label images (record a sim:// camera to learn colours from it)")
-    out: dict[str, list[np.ndarray]] = {c: [] for c in CLASS_PARTS}
+    parts = take_parts(take.info.camera)
+    out: dict[str, list[np.ndarray]] = {c: [] for c in parts}
     for index in (range(len(take)) if frames is None else frames):
         labels = take.labels(index)
         if labels is None:
             continue
-        got = label_samples(take.image(index), labels, erode_px=erode_px, max_per_class=max_per_class)
+        got = label_samples(take.image(index), labels, erode_px=erode_px, max_per_class=max_per_class, parts=parts)
         for cname, px in got.items():
             if len(px):
                 out[cname].append(px)
     return out
+
+
+def take_parts(camera_url: str) -> dict[str, tuple[str, ...]]:
+    """Which simulator parts train which class for a take recorded from `camera_url`."""
+    from hal.camera import parse_camera_url
+
+    try:
+        capped = bool(parse_camera_url(camera_url).options.get("cap")) if camera_url.startswith("sim:") else False
+    except Exception:       # a take of another blobcap's options: the plain wardrobe
+        capped = False
+    return CAP_CLASS_PARTS if capped else CLASS_PARTS
+
+
+def take_blobs(camera_url: str) -> dict[str, tuple[str, ...]]:
+    """The classes' blobs for a take from `camera_url`: {"cap": ("head",)} in a cap, else {}."""
+    return {"cap": ("head",)} if take_parts(camera_url) is CAP_CLASS_PARTS else {}
 
 
 # -- file ------------------------------------------------------------------------------------
@@ -537,6 +600,8 @@ def save_colours(model: ColourModel, path: str | os.PathLike) -> None:
     for c in model.classes:
         data["classes"][c.name] = {"coeffs": [list(c.coeffs[0]), list(c.coeffs[1])], "threshold": float(c.threshold),
                                    "i_min": float(c.i_min), "i_max": float(c.i_max)}
+        if c.blobs:
+            data["classes"][c.name]["blobs"] = list(c.blobs)
     text = ("# blobcap colour model (paper eq. 1-3): per class r^(i) = R2 i^2 + R1 i, etc., i = (r+g+b)/3;\n"
             "# coeffs = [[R2, G2, B2], [R1, G1, B1]]; a pixel is in the class when its squared error (DN^2)\n"
             "# is below threshold and i_min <= i <= i_max.\n") + tomlw.dumps(data)

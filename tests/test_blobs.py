@@ -11,6 +11,8 @@ the tracking's (hands seldom hidden) do not hold: each camera's tracker is told 
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 
 import numpy as np
@@ -20,7 +22,7 @@ import edge_scenes as sc
 from edge.background import BackgroundModel
 from edge.blobs import (BlobTrack, Perception, TrackerConfig, TrackState, extract_blobs, initial_state, resize_to,
                         track_class)
-from edge.colour import ColourClass, ColourModel
+from edge.colour import ColourClass, ColourModel, label_samples, learn
 from hal.wire import BLOB_NAMES, Blob, Status
 
 N_MIN_CALIBRATED = TrackerConfig().n_min * 4      # 320×240 from 640×480: one processing px is 4 calibrated px
@@ -403,3 +405,69 @@ def test_sim_kick():
     fig, text = _report(runs, "2DPM on sim cameras 0–3, kick")
     bad = _check(fig, text, blobs=BLOB_NAMES[:5]) + _named_run_by_run(runs)
     assert not bad, "\n".join(bad) + "\n" + text
+
+
+# -- a head of its own colour -----------------------------------------------------------------
+
+def _capped_run(index: int, motion: str, frames: int = 120, cap: bool = True):
+    """(errors T×6 px, NaN where not measured; truth visible T×6) of a run of a performer in a
+    cyan cap, the head tracked from a class "cap" (blobs = ["head"]) and the hands from skin
+    (`cap` False: the plain performer, skin making both)."""
+    from edge.colour import CAP_CLASS_PARTS, CLASS_PARTS
+
+    extra = {"cap": "on"} if cap else {}
+    samples: dict[str, list] = {}
+    for m in sc.MOTIONS:
+        cam = sc.camera(index, m, **extra)
+        for seq in sc.TRAIN_SEQS:
+            f = cam.render(seq)
+            for n, px in label_samples(f.image, f.meta["truth"].labels,
+                                       parts=CAP_CLASS_PARTS if cap else CLASS_PARTS).items():
+                samples.setdefault(n, []).append(px)
+        cam.close()
+    model = learn(samples, blobs={"cap": ("head",)} if cap else None)
+    per = Perception.prepare(sc.background(index), model, sc.tracker_config(index), sc.PROCESSING, (640, 480))
+    assert [g.ids for g in per.groups] == ([(0,), (1, 2), (3, 4)] if cap else [(0, 1, 2), (3, 4)])
+    cam = sc.camera(index, motion, **extra)
+    state, err, seen = None, [], []
+    for seq in range(sc.START.get(motion, 0), sc.START.get(motion, 0) + frames):
+        f = cam.render(seq)
+        blobs, state = extract_blobs(resize_to(f.image, sc.PROCESSING), per, state)
+        t = f.meta["truth"]
+        err.append([math.hypot(b.x_px - t.centroid_px[j, 0], b.y_px - t.centroid_px[j, 1])
+                    if b.reliability > 0 and t.visible_px[j] > 20 else np.nan for j, b in enumerate(blobs)])
+        seen.append(t.visible_px > 20)
+    cam.close()
+    return np.array(err), np.array(seen)
+
+
+def test_a_head_class_of_its_own_makes_the_head_and_skin_the_hands():
+    """A cyan cap over the head, learned as its own class: the head's median error falls from
+    1.13 px (skin, where the face's shading meets the hands' colour) to 0.41 px on camera 0's
+    exercise (measured; kick: 0.48 -> 0.21, walk: 0.34 -> 0.27), the hands stay as they were,
+    found in 95 % of the frames they are visible in against 100 %: skin trained on the hands alone
+    is tighter, and the left hand, half hidden behind the right, falls below n_min 5 frames
+    sooner."""
+    err, seen = _capped_run(0, "exercise")
+    plain, plain_seen = _capped_run(0, "exercise", cap=False)
+    assert np.nanmedian(err[:, 0]) < 0.6 < np.nanmedian(plain[:, 0])
+    for j in (1, 2):
+        assert abs(np.nanmedian(err[:, j]) - np.nanmedian(plain[:, j])) < 0.1
+        found = np.isfinite(err[:, j]).sum() / seen[:, j].sum()
+        assert found >= np.isfinite(plain[:, j]).sum() / plain_seen[:, j].sum() - 0.07
+
+
+def test_blob_roles_that_leave_a_blob_unmade_or_share_the_head_are_refused():
+    rng = np.random.default_rng(0)
+    px = lambda bgr: np.clip(np.array(bgr) * rng.uniform(0.5, 1.0, (200, 1)), 0, 255).astype(np.uint8)  # noqa: E731
+    base = {"skin": [px((90, 130, 210))], "sock": [px((60, 160, 70))], "shirt": [px((180, 60, 30))]}
+    with pytest.raises(ValueError, match="makes the feet"):
+        Perception.labels_of(learn({"skin": base["skin"], "shirt": base["shirt"]}))
+    model = learn({**base, "cap": [px((200, 170, 40))]}, blobs={"cap": ("head",)})
+    _, groups = Perception.labels_of(model)
+    assert groups[0].kinds == ("head",) and groups[1].ids == (1, 2)
+    both = learn({**base, "cap": [px((200, 170, 40))]}, blobs={"cap": ("head",), "skin": ("head", "hands")})
+    with pytest.raises(ValueError, match="makes the head and the hands while another class makes the head"):
+        Perception.labels_of(both)
+    with pytest.raises(ValueError, match="a class makes one of"):
+        learn(base, blobs={"skin": ("hands", "feet")})

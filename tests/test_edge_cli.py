@@ -276,7 +276,7 @@ def test_colours_learn_refuses_a_model_the_tracker_cannot_use_and_warns_of_two_c
     only_skin = blobcap_edge("colours", "learn", "--image", str(img), "--region", "skin=0,0,60,60",
                              "--out", str(tmp_path / "c.toml"))
     assert only_skin.returncode == 1 and not (tmp_path / "c.toml").exists()
-    assert "the tracker needs the classes skin, sock, shirt" in only_skin.stderr
+    assert "no class of the colour model makes the feet, torso" in only_skin.stderr
     assert "--region sock=x,y,w,h --region shirt=x,y,w,h" in only_skin.stderr
     socks = tmp_path / "s.png"
     cv2.imwrite(str(socks), socks_patch())

@@ -87,7 +87,21 @@ class Wardrobe:
     shirt: tuple[float, float, float] = _bgr(0.07, 0.16, 0.55)
     trousers: tuple[float, float, float] = _bgr(0.20, 0.07, 0.22)
     socks: tuple[float, float, float] = _bgr(0.10, 0.52, 0.14)
+    cap: tuple[float, float, float] | None = None      # a head of its own colour (sim:// cap=on)
 
     def table(self) -> np.ndarray:
         """4×3 albedo in CLOTH_NAMES order."""
         return np.array([self.skin, self.shirt, self.trousers, self.socks])
+
+    def part_albedo(self, part_cloth: tuple[int, ...]) -> np.ndarray:
+        """Per body part (`part_cloth`: each part's cloth index, part 0 the head), its albedo:
+        the cloth's, and the cap's for the head when the performer wears one (a close swim cap
+        over the whole head, as the Pose2Sim demo's performer's, face and all: a head class of its
+        own then makes the head)."""
+        out = self.table()[list(part_cloth)].copy()
+        if self.cap is not None:
+            out[0] = self.cap
+        return out
+
+
+CAP = _bgr(0.04, 0.42, 0.60)       # a cyan swim cap

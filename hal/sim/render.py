@@ -163,7 +163,7 @@ class CameraRenderer:
         self.room_bgr.setflags(write=False)
         dirs, cols, amb = lighting.directional()
         self._light_dirs = dirs.T.astype(np.float32)          # 3×2
-        self._albedo = wardrobe.table()[list(PART_CLOTH)].astype(np.float32)  # 15×3
+        self._albedo = wardrobe.part_albedo(PART_CLOTH).astype(np.float32)  # 15×3
         self._lut = lighting.response_lut()
         # Irradiance pre-scaled to LUT indices, so shading ends in one truncation.
         self._light_cols_scaled = (cols * (len(self._lut) - 1)).astype(np.float32)   # 2×3

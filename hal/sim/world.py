@@ -22,6 +22,7 @@ height                      performer stature (m): 1.75 for built-in motions, th
 in_place, bvh_up, bvh_unit  BVH conversion: remove travel (auto: when it exceeds 1 m), the file's
                             up axis and metres per unit (auto: from the joint naming scheme)
 performer                   off renders the empty room (for background models)
+cap                         the performer wears a cyan cap over the whole head
 board, board_path           a calibration board (`hal.intrinsics.Board` form) drawn in the room,
                             waved through the cameras' volume, lying on the floor at the origin, or
                             held near this camera (`hal.sim.board`); with a board the performer is
@@ -36,7 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,7 @@ from hal.errors import BadURL, ConfigError
 from hal.intrinsics import Board
 from hal.sim.board import BoardPath, BoardPose, BoardPrint
 from hal.sim.clip import ClipMotion
-from hal.sim.light import Lighting, Wardrobe
+from hal.sim.light import CAP, Lighting, Wardrobe
 from hal.sim.motions import PROCEDURAL, ProceduralMotion
 from hal.sim.performer import Body, Pose, Solids
 from hal.sim.render import CameraRenderer, Sensor
@@ -64,6 +65,7 @@ SIM_SCHEME = Scheme(
         "motion": Opt(str, "exercise", "exercise|kick|walk|idle or a .bvh file"),
         "height": Opt(float, None, "performer stature m; 1.75, or a BVH clip's own", min=0.5, max=2.5),
         "performer": Opt(bool, True, "off renders the empty room (default off when a board is drawn)"),
+        "cap": Opt(bool, False, "the performer wears a cyan cap over the whole head (a head class of its own)"),
         "board": Opt(str, "", "a calibration board to draw, e.g. charuco:5x7:0.15:0.11 or chessboard:9x6:0.1"),
         "board_path": Opt(str, "wave", "the board waved through the cameras' volume, or lying on the floor at "
                                        "the origin, or held near this camera (its intrinsics)", choices=("wave", "floor", "near")),
@@ -108,6 +110,7 @@ class SimConfig:
     board: str = ""
     board_path: str = "wave"
     board_camera: int = 0
+    cap: bool = False
 
     def __post_init__(self) -> None:
         if not self.is_clip and self.motion not in PROCEDURAL:
@@ -146,7 +149,7 @@ class SimConfig:
                        noise_dn=o["noise"], flicker=o["flicker"], fps=o["fps"], cameras=o["cameras"], rig=o["rig"],
                        in_place=auto[o["in_place"]], bvh_up=None if o["bvh_up"] == "auto" else o["bvh_up"],
                        bvh_unit_m=o["bvh_unit"] or None, board=o["board"], board_path=o["board_path"],
-                       board_camera=o["camera"])
+                       board_camera=o["camera"], cap=o["cap"])
         except ValueError as exc:
             raise bad_url(url.text, str(exc)) from None
 
@@ -168,7 +171,7 @@ class World:
                  lighting: Lighting = Lighting(), wardrobe: Wardrobe = Wardrobe()) -> None:
         self.config = config
         self.lighting = lighting
-        self.wardrobe = wardrobe
+        self.wardrobe = replace(wardrobe, cap=CAP) if config.cap and wardrobe.cap is None else wardrobe
         if rig is None:
             rig = Rig.load(config.rig) if config.rig else arc_rig(config.cameras)
         self.rig = rig
