@@ -849,6 +849,10 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
     heads = [j for j in missing if kinds[j] == "head"]
     if heads:
         top = [k for k in cand if cents[k, 1] <= config.head_top * h]
+        if not top and kinds == ("head",):
+            # A head of its own colour needs no place to be told from the hands: its largest piece
+            # anywhere (a leaning performer, or a rectangle stretched by a flicker above).
+            top = cand
         if top:
             # The head's shaded side can cut it in pieces: every piece within its box is the head.
             box = _grow(stats[top[0]], 2)

@@ -471,3 +471,17 @@ def test_blob_roles_that_leave_a_blob_unmade_or_share_the_head_are_refused():
         Perception.labels_of(both)
     with pytest.raises(ValueError, match="a class makes one of"):
         learn(base, blobs={"skin": ("hands", "feet")})
+
+
+def test_a_head_of_its_own_colour_is_found_wherever_it_is_in_the_rectangle():
+    """The head is started in the rectangle's top 30 % when skin makes it with the hands (the
+    hands are told from it by place); a class of the head's own needs no place: on the Pose2Sim
+    demo's cam04 a leaning performer put the cap below that line, and a flicker above stretched
+    the rectangle, for 79 of 100 frames."""
+    mask = np.zeros((60, 80), np.uint8)
+    _square(mask, 30, 30, 10, 12)                                 # low in the rectangle
+    alone = track_class(mask, (0, 0, 80, 60), (BlobTrack(),), ("head",), TrackerConfig(), 40.0)
+    assert alone.status == (Status.REINITIALISED,) and abs(alone.xy[0][0] - 34.5) < 0.01
+    with_hands = track_class(mask, (0, 0, 80, 60), (BlobTrack(),) * 3, ("head", "left", "right"), TrackerConfig(),
+                             40.0)
+    assert with_hands.status[0] == Status.LOST
