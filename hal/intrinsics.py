@@ -11,8 +11,9 @@ Every step is a function of its inputs (no clock, no camera): `detect` finds the
 in one grey image (sub-pixel: `findChessboardCorners` and `cornerSubPix` with a window sized
 from the corners' spacing for a chessboard, OpenCV's `CharucoDetector` and `matchImagePoints`
 for a ChArUco board); `Views.offer` keeps a view only
-when it is sharp enough (the variance of the Laplacian over the board's region, after the
-corners were found: motion blur drags it down) and not a near copy of one already kept (the mean
+when it is sharp enough (`sharpness`: 1 / the blur of the board's edges, measured across its
+squares' sides and judged as if the view were shrunk until the squares are at most 30 px: motion
+blur and defocus drag it down, big squares do not) and not a near copy of one already kept (the mean
 corner distance to every kept view is above `min_new_px`: a board held still gives the same view
 30 times a second, which weighs that pose 30 times and says nothing new); `coverage` is the
 fraction of the image's cells (8 × 6) some kept corner fell in (calibrations whose corners cover
@@ -107,7 +108,7 @@ class Board:
 class Detection:
     """A board found in one image: image_px N×2 and object_m N×3 (float32, matching rows),
     ids N corner indices into `Board.object_points` (all of them for a chessboard), sharpness
-    (variance of the Laplacian over the board's region)."""
+    (1 / the edges' blur, px⁻¹, at a scale of at most 30 px between corners: see `sharpness`)."""
 
     image_px: np.ndarray
     object_m: np.ndarray
@@ -119,16 +120,123 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
-def sharpness(grey: np.ndarray, corners_px: np.ndarray) -> float:
-    """Variance of the Laplacian over the corners' bounding box: high for a crisp board, low for
-    motion blur or defocus (in grey levels², comparable between views of one camera)."""
-    x0, y0 = np.floor(corners_px.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(corners_px.max(axis=0)).astype(int)
-    h, w = grey.shape[:2]
-    region = grey[max(0, y0):min(h, y1 + 1), max(0, x0):min(w, x1 + 1)]
-    if region.size < 16:
+# The scale at which a view's blur is judged: boards whose corners are further apart than this
+# (px) are judged as if their image had been shrunk until they are not (see `sharpness`).
+SHARPNESS_SPACING_PX = 30.0
+_ALONG = np.array([0.35, 0.425, 0.5, 0.575, 0.65])    # where along a square's side it is profiled
+_STEP_PX = 0.25                                         # the profiles' step, at that scale
+
+
+def sharpness(grey: np.ndarray, corners_px: np.ndarray, ids: np.ndarray, per_row: int) -> float:
+    """1 / the blur of the board's edges (px⁻¹), judged at a scale where the corners are at most
+    30 px apart: high for a crisp board, low for motion blur or defocus, and the same for a board
+    near (big squares) as far. 0 when no side of a square could be profiled.
+
+    `ids` place the corners on a grid `per_row` wide (a chessboard's cols, a ChArUco board's
+    cols − 1). Across the middle of each square's side between two found corners, five grey-level
+    profiles are averaged (reaching half-way across the square, and not as far as its slanted
+    sides); a step of height A blurred by a Gaussian of σ is at most A / (√(2π) σ) steep, so
+    σ = rise / (√(2π) × steepest slope), in px, whatever the contrast or the lighting. The median
+    σ of the sides along the rows and that of the sides along the columns are taken, and the
+    worse (motion smears only the edges across it). When the corners are further apart than
+    30 px, that σ is scaled by 30 / their median spacing, as if the view had been shrunk until
+    they are not (cv2.resize, INTER_AREA): a blur of 1.5 px on 140 px squares is 1 % of a square
+    and leaves the corners as well found as on a crisp view, while on 30 px squares it is 5 % and
+    the view is a blurred one. Measured on crisp views: OpenCV's 640×480 samples (squares of
+    31-46 px) 0.95-1.8, Pose2Sim's 1088×1920 stills (72-167 px) 1.7-3.7, the simulator's boards
+    (8-46 px) 1.0-1.4. Blurred by σ 1.5 px: 0.56-0.79 with squares of 9-43 px, 0.79-0.89 with
+    39-46 px (a σ of ~1 px at the 30 px scale), 1.3-1.9 with Pose2Sim's; by 9 px of motion:
+    0.29-0.61 with squares of up to 50 px.
+
+    (The variance of the Laplacian over the board, which this replaces, fell with the squares'
+    size, there being fewer edges in the region: 13-36 for Pose2Sim's crisp stills with squares
+    of 124-167 px, 190-860 with 72-77 px ones; and it rose with contrast and noise, so that even
+    with the board resized to 30 px squares no one threshold told crisp views from blurred ones:
+    crisp 131-5700, σ 1.5 px 65-1000, 9 px of motion 57-1250.)"""
+    sides = _square_sides(np.asarray(corners_px, np.float64).reshape(-1, 2),
+                          np.asarray(ids).reshape(-1).astype(int), int(per_row))
+    if sides is None:
         return 0.0
-    return float(cv2.Laplacian(region, cv2.CV_64F).var())
+    start, edge, other, family = sides
+    spacing = float(np.median(np.linalg.norm(edge, axis=1)))
+    shrink = min(1.0, SHARPNESS_SPACING_PX / spacing)
+    sigma = _edge_blur_px(grey, start, edge, other, _STEP_PX / shrink)
+    ok = np.isfinite(sigma)
+    worst = [float(np.median(sigma[ok & (family == f)])) for f in (0, 1) if (ok & (family == f)).sum() >= 3]
+    if not worst and ok.any():
+        worst = [float(np.median(sigma[ok]))]
+    if not worst:
+        return 0.0
+    return 1.0 / max(max(worst) * shrink, 0.05)
+
+
+def _square_sides(px: np.ndarray, ids: np.ndarray, per_row: int):
+    """The sides between found neighbouring corners: start, edge (start → the neighbour), other
+    (an adjacent side of the same square, start → the corner across), each N×2 px, and family
+    (0 along the rows, 1 along the columns); None when there are none."""
+    if len(ids) < 2:
+        return None
+    rows = int(ids.max()) // per_row + 1
+    grid = np.full((rows, per_row, 2), np.nan)
+    grid[ids // per_row, ids % per_row] = px
+    right, down = np.diff(grid, axis=1), np.diff(grid, axis=0)
+    gap_row, gap_col = np.full((1, per_row, 2), np.nan), np.full((rows, 1, 2), np.nan)
+    # A row side's square reaches the next row, or the previous one; a column side's, the next
+    # column or the previous one.
+    row_other = _first_known(np.concatenate([down, gap_row]), np.concatenate([gap_row, -down]))[:, :-1]
+    col_other = _first_known(np.concatenate([right, gap_col], axis=1),
+                             np.concatenate([gap_col, -right], axis=1))[:-1]
+    start = np.concatenate([grid[:, :-1].reshape(-1, 2), grid[:-1].reshape(-1, 2)])
+    edge = np.concatenate([right.reshape(-1, 2), down.reshape(-1, 2)])
+    other = np.concatenate([row_other.reshape(-1, 2), col_other.reshape(-1, 2)])
+    family = np.repeat([0, 1], [right[..., 0].size, down[..., 0].size])
+    ok = ~(np.isnan(edge).any(axis=1) | np.isnan(other).any(axis=1))
+    ok[ok] = np.linalg.norm(edge[ok], axis=1) > 2.0
+    if not ok.any():
+        return None
+    return start[ok], edge[ok], other[ok], family[ok]
+
+
+def _first_known(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.where(np.isnan(a), b, a)
+
+
+def _edge_blur_px(grey: np.ndarray, start: np.ndarray, edge: np.ndarray, other: np.ndarray,
+                  step: float) -> np.ndarray:
+    """Each side's blur σ (px) from its profiles sampled every `step` px, NaN where they could not
+    be taken (they leave the image, the square is too thin) or met no edge (far less rise than
+    the others': glare, a finger)."""
+    length = np.linalg.norm(edge, axis=1)
+    normal = np.stack([-edge[:, 1], edge[:, 0]], axis=1) / length[:, None]
+    height = np.abs((other * normal).sum(axis=1))             # the square's extent across the side
+    lean = np.abs((other * edge).sum(axis=1)) / length          # how far its slanted sides lean
+    reach = np.minimum(0.45 * height, 0.9 * _ALONG[0] * length * height / np.maximum(lean, 1e-9))
+    if not reach.max() >= 2.0:
+        return np.full(len(start), np.nan)
+    half = math.ceil(float(reach.max()) / step)
+    t = (np.arange(-half, half + 1) * step).astype(np.float32)
+    h, w = grey.shape[:2]
+    ends = np.concatenate([start, start + edge])
+    lo = np.clip(np.floor(ends.min(axis=0) - reach.max()).astype(int) - 2, 0, (w, h))
+    hi = np.clip(np.ceil(ends.max(axis=0) + reach.max()).astype(int) + 3, 0, (w, h))
+    if (hi - lo < 2).any():
+        return np.full(len(start), np.nan)
+    crop = grey[lo[1]:hi[1], lo[0]:hi[0]].astype(np.float32)
+    mid = (start - lo)[:, None] + _ALONG[None, :, None] * edge[:, None]           # side × along × xy
+    pts = mid[:, :, None].astype(np.float32) + t[None, None, :, None] * normal[:, None, None].astype(np.float32)
+    n = len(start)
+    profile = cv2.remap(crop, pts[..., 0].reshape(n, -1), pts[..., 1].reshape(n, -1), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=math.nan).reshape(pts.shape[:3]).mean(axis=1)
+    within = np.abs(t)[None, :] <= reach[:, None]
+    good = ~(np.isnan(profile) & within).any(axis=1) & (reach >= 2.0)      # inside the image
+    rise = np.where(within, profile, -np.inf).max(axis=1) - np.where(within, profile, np.inf).min(axis=1)
+    slope = np.where(within[:, 1:] & within[:, :-1], np.abs(np.diff(profile, axis=1)), 0.0).max(axis=1) / step
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sigma = rise / (math.sqrt(2 * math.pi) * slope)
+    good &= np.isfinite(sigma)
+    if good.any():
+        good &= rise >= max(10.0, 0.5 * float(np.median(rise[good])))
+    return np.where(good, sigma, np.nan)
 
 
 def detect(image: np.ndarray, board: Board, min_corners: int = 6) -> Detection | None:
@@ -149,7 +257,8 @@ def detect(image: np.ndarray, board: Board, min_corners: int = 6) -> Detection |
         obj, px = charuco.matchImagePoints(corners, ids)
         obj, px = obj.reshape(-1, 3).astype(np.float32), px.reshape(-1, 2).astype(np.float32)
         ids = ids.reshape(-1)
-    return Detection(px, obj, ids, sharpness(grey, px))
+    per_row = board.cols if board.kind == "chessboard" else board.cols - 1
+    return Detection(px, obj, ids, sharpness(grey, px, ids, per_row))
 
 
 def _chessboard(grey: np.ndarray, board: Board) -> np.ndarray | None:
@@ -179,12 +288,15 @@ def _chessboard(grey: np.ndarray, board: Board) -> np.ndarray | None:
 
 @dataclass(frozen=True)
 class ViewPolicy:
-    """Which views are kept. min_sharpness: the Laplacian variance below which a view is blurred
-    (grey levels²; a printed board held still in room light is in the hundreds). min_new_px: the
+    """Which views are kept. min_sharpness: the `sharpness` below which a view is "blurred"
+    (px⁻¹; 0.8: the edges may be blurred by a σ of up to 1.25 px where the corners are 30 px
+    apart, 4 % of a square. Crisp views, near or far, measured 0.95 and up; σ 1.5 px of blur on
+    squares of up to ~40 px, or 9 px of motion on squares of up to 50 px, under 0.8; on bigger
+    squares the same blur is a smaller part of a square and is let through). min_new_px: the
     mean corner distance a view must have from every kept one (a near copy adds weight, not
     information). max_views: stop keeping beyond this many."""
 
-    min_sharpness: float = 20.0
+    min_sharpness: float = 0.8
     min_new_px: float = 15.0
     max_views: int = 40
 

@@ -69,10 +69,8 @@ def test_opencv_sample_views_give_the_reference_intrinsics_within_1_percent_and_
 # With both undone (the same 6 views, k3 fixed) our corners give Calib_scene to 0.001 px: so the
 # bounds below are the measured figures with ~0.5 px to spare, and the exact check pins the corners.
 # The two stills with no board are cam02_06 (the board edge-on) and cam04_04 (a corner off the image).
-#
-# min_sharpness = 0: these are hand-picked stills, and the Laplacian variance over the board falls
-# with the squares' size (16.6-17.9 for cam01's 131-152 px squares, crisp as they are), so the
-# default 20 would call 4 of cam01's 7 stills "blurred" and leave too few views to calibrate.
+# All are kept by the default blur check (sharpness 1.7-3.7 against 0.8: see the test after this
+# one); the Laplacian variance it replaced called 4 of cam01's 7 crisp stills "blurred".
 P2S_SIZE = (1088, 1920)
 P2S_PP_PX = {"01": 2.5, "02": 1.0, "03": 5.5, "04": 2.7}         # |Δcx|, |Δcy| bound against Calib_scene
 P2S_VIEWS = {"01": 7, "02": 6, "03": 7, "04": 6}
@@ -92,7 +90,7 @@ def test_pose2sim_checkerboards_give_calib_scene_intrinsics_within_1_percent_and
     qualisys = _toml(need_shared("pose2sim-demo/S00_Calibration/Calib_qualisys.toml"))[f"cam_{cam}"]
     K_ref, K_qtm = np.array(scene["matrix"]), np.array(qualisys["matrix"])
     assert tuple(scene["size"]) == P2S_SIZE
-    views, kept = Views(Board.parse("chessboard:4x7:0.06"), P2S_SIZE, ViewPolicy(min_sharpness=0.0)), []
+    views, kept = Views(Board.parse("chessboard:4x7:0.06"), P2S_SIZE), []
     for f in sorted((scene_toml.parent / "intrinsics" / f"int_cam{cam}_img").glob("*.jpg")):
         if views.offer(cv2.imread(str(f))) == "used":
             kept.append(f.stem[:8])
@@ -109,6 +107,37 @@ def test_pose2sim_checkerboards_give_calib_scene_intrinsics_within_1_percent_and
                                                 None, None, flags=cv2.CALIB_FIX_K3 | cv2.CALIB_USE_LU)
     assert np.abs(K - K_ref).max() < 0.05, (K, K_ref)
     assert np.abs(dist.reshape(-1)[:4] - np.array(scene["distortions"])).max() < 1e-4, dist
+
+# The blur check judges a view as if shrunk until its corners are at most 30 px apart. Measured on
+# cam01_05 (sides of 131 px), sharpness (1 / the edges' blur in px at that scale; default floor 0.8):
+#   as taken 1.67; Gaussian σ 1.5 px 1.45, σ 6 px 0.68; shrunk 4× (33 px sides) 1.33, then σ 1.5 px
+#   0.63, 9 px of horizontal motion 0.31.
+# The Laplacian variance it replaced gave 16.6 as taken and 201 shrunk 4×: the same view, 12× apart.
+# Over every still here and OpenCV's left*.jpg (31-46 px sides) crisp views score 0.95-3.7; on
+# OpenCV's, σ 1.5 px scores 0.59-0.79 with sides up to 43 px (0.84-0.86 with 44-46 px ones) and
+# 9 px of motion 0.31-0.45 (hal.intrinsics.sharpness has the simulator's boards too).
+def test_the_blur_check_keeps_crisp_big_squares_and_judges_them_as_if_shrunk_to_30_px():
+    board = Board.parse("chessboard:4x7:0.06")
+    image = cv2.imread(str(need_shared("pose2sim-demo/S00_Calibration/intrinsics/int_cam01_img/cam01_05_int.jpg")))
+    views = Views(board, P2S_SIZE)
+    assert views.offer(image) == "used"
+    crisp = views.used[0].sharpness
+    assert 1.4 < crisp < 2.0 and crisp > 1.5 * ViewPolicy().min_sharpness
+    # 1.5 px is 1 % of these squares: the corners are found as well, so it is a view already kept;
+    # 6 px is 4.6 % of them, as 1.4 px would be on 30 px squares: blurred.
+    assert views.offer(cv2.GaussianBlur(image, (0, 0), 1.5)) == "duplicate"
+    assert views.offer(cv2.GaussianBlur(image, (0, 0), 6.0)) == "blurred"
+    assert detect(cv2.GaussianBlur(image, (0, 0), 6.0), board).sharpness < 0.75
+    # Shrunk 4× (33 px sides) the same view scores nearly the same, and 1.5 px or 9 px of motion
+    # now blur it.
+    small = cv2.resize(image, (P2S_SIZE[0] // 4, P2S_SIZE[1] // 4), interpolation=cv2.INTER_AREA)
+    views = Views(board, (P2S_SIZE[0] // 4, P2S_SIZE[1] // 4))
+    assert views.offer(small) == "used"
+    assert 0.7 < views.used[0].sharpness / crisp < 1.0
+    assert views.offer(cv2.GaussianBlur(small, (0, 0), 1.5)) == "blurred"
+    assert views.offer(cv2.filter2D(small, -1, np.full((1, 9), 1 / 9))) == "blurred"
+    assert views.counts == {"used": 1, "no board": 0, "blurred": 2, "duplicate": 0, "full": 0}
+
 
 def _charuco_view(board: Board, K: np.ndarray, rvec, tvec, supersample: int = 4) -> np.ndarray:
     """A grey 640×480 image of the ChArUco board at pose (rvec, tvec): its printed image warped
@@ -154,8 +183,7 @@ def test_blurred_repeated_and_empty_views_are_left_out():
     assert views.offer(image) == "duplicate"                       # the board held still
     shifted = np.roll(image, 40, axis=1)
     assert views.offer(shifted) == "used"                          # moved 40 px: a new view
-    views.policy = type(views.policy)(min_sharpness=1e6)
-    assert views.offer(cv2.GaussianBlur(np.roll(image, -40, axis=1), (0, 0), 1.5)) == "blurred"
+    assert views.offer(cv2.GaussianBlur(np.roll(image, -40, axis=1), (0, 0), 1.5)) == "blurred"   # 34 px squares
     assert views.offer(np.full_like(image, 128)) == "no board"
     assert views.counts == {"used": 2, "no board": 1, "blurred": 1, "duplicate": 1, "full": 0}
     assert detect(np.full((480, 640), 0, np.uint8), Board.parse("charuco:5x7:0.04:0.03")) is None
