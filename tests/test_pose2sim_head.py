@@ -1,12 +1,17 @@
 # SPDX-License-Identifier: MIT
-"""The edge on real video: the Pose2Sim demo's balancing trial (`../shared/data/pose2sim-demo`,
+"""The edge and the host's fusion on real video: the Pose2Sim demo's balancing trial (`../shared/data/pose2sim-demo`,
 four portrait 1088×1920 cameras, a performer in a cyan swim cap in every frame), set up with the
 tools a user has: the background from the occupied scene (`build_background_occupied`), colour
 classes from rectangles drawn on one frame with the cap as the head's own class, the processing
 size from the camera's aspect. The head blob is scored against the cap's centroid as a plain HSV
-threshold on its cyan finds it (the largest such component in the frame)."""
+threshold on its cyan finds it (the largest such component in the frame); the fused 3-D head
+against Pose2Sim's own `.trc` Head marker, whose frame is the calibration's with its axes
+permuted to y up: (X, Y, Z)_trc = (y, z, x) (found by triangulating OpenPose's Head keypoints,
+which Pose2Sim triangulated, with our fusion: 8.6 mm median between the two)."""
 
 from __future__ import annotations
+
+import json
 
 import cv2
 import numpy as np
@@ -16,9 +21,13 @@ from edge.background import build_background_occupied
 from edge.blobs import Perception, TrackerConfig, extract_blobs, resize_to
 from edge.colour import learn, region_pixels
 from edge.config import processing_size_for
+from hal.calibration import Rig
 from helpers import need_shared
+from host.fusion import FusionConfig, Observations, RigCache, fuse_lsq, rays
 
-VIDEOS = "pose2sim-demo/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial/videos"
+TRIAL = "pose2sim-demo/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial"
+VIDEOS = f"{TRIAL}/videos"
+CAMERAS = ("01", "02", "03", "04")
 # Rectangles a user draws on frame 0 (x, y, w, h px): inside the cap, per camera (its light
 # differs between cameras), and the other classes once, on cam01: a hand, a bare foot (the
 # feet's class), the bare chest (the torso's) and the black shorts.
@@ -49,26 +58,112 @@ def _cap_centroid(frame: np.ndarray) -> np.ndarray | None:
     return centroids[1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))] if n > 1 else None
 
 
-@pytest.mark.parametrize("camera", ["01", "02", "03", "04"])
-def test_the_cap_makes_the_head_blob_on_the_pose2sim_videos(camera):
+@pytest.fixture(scope="module")
+def heads() -> dict[str, np.ndarray]:
+    """Per camera, the head blob of every frame: N×3 (x px, y px, R) in the video's pixels."""
     first = _frames("01")[0]
-    frames = _frames(camera)
-    assert len(frames) == 100
-    model = learn({"cap": [region_pixels(frames[0], *CAP[camera])],
-                   **{k: [region_pixels(first, *r)] for k, r in CAM01.items()}}, blobs={"cap": ("head",)})
-    size = (frames[0].shape[1], frames[0].shape[0])
-    background = build_background_occupied(frames[::3]).model
-    assert background.unseen is not None and 0.02 < background.unseen.mean() < 0.08   # 3.9-6.4 %
-    proc, warning = processing_size_for(size)
-    assert warning is None and proc[1] > proc[0]                                      # portrait kept
-    perception = Perception.prepare(background, model, TrackerConfig(), proc, size)
-    state, dist = None, []
-    for frame in frames:
-        blobs, state = extract_blobs(resize_to(frame, proc), perception, state)
-        ref, head = _cap_centroid(frame), blobs[0]
-        dist.append(np.hypot(head.x_px - ref[0], head.y_px - ref[1]) if ref is not None and head.reliability > 0
-                    else np.inf)
-    dist = np.array(dist)
+    out = {}
+    for camera in CAMERAS:
+        frames = _frames(camera)
+        assert len(frames) == 100
+        model = learn({"cap": [region_pixels(frames[0], *CAP[camera])],
+                       **{k: [region_pixels(first, *r)] for k, r in CAM01.items()}}, blobs={"cap": ("head",)})
+        size = (frames[0].shape[1], frames[0].shape[0])
+        background = build_background_occupied(frames[::3]).model
+        assert background.unseen is not None and 0.02 < background.unseen.mean() < 0.08   # 3.9-6.4 %
+        proc, warning = processing_size_for(size)
+        assert warning is None and proc[1] > proc[0]                                      # portrait kept
+        perception = Perception.prepare(background, model, TrackerConfig(), proc, size)
+        state, rows = None, []
+        for frame in frames:
+            blobs, state = extract_blobs(resize_to(frame, proc), perception, state)
+            rows.append((blobs[0].x_px, blobs[0].y_px, blobs[0].reliability, *_or_nan(_cap_centroid(frame))))
+        out[camera] = np.array(rows)
+    return out
+
+
+def _or_nan(p):
+    return (np.nan, np.nan) if p is None else (float(p[0]), float(p[1]))
+
+
+@pytest.mark.parametrize("camera", CAMERAS)
+def test_the_cap_makes_the_head_blob_on_the_pose2sim_videos(camera, heads):
+    h = heads[camera]
+    dist = np.where(h[:, 2] > 0, np.hypot(h[:, 0] - h[:, 3], h[:, 1] - h[:, 4]), np.inf)
+    dist = np.where(np.isnan(dist), np.inf, dist)
     share, median = MEASURED[camera]
     assert (dist <= 15).mean() >= share - 0.03
     assert np.median(dist) <= median + 1.0
+
+
+def _trc_head() -> np.ndarray:
+    path = need_shared(f"{TRIAL}/pose-3d/S00_P00_T01_BalancingTrial_0-100.trc")
+    names = [n for n in path.read_text().splitlines()[3].split("\t")[2:] if n]
+    j = names.index("Head")
+    return np.loadtxt(path, skiprows=5)[:, 2 + 3 * j:5 + 3 * j]                  # 100×3 m, y up
+
+
+def _fuse_heads(rig: Rig, px_rel: list[np.ndarray], vl_3d_m: float = 0.1, follow: bool = True) -> np.ndarray:
+    """100×3 fused head points (calibration frame, NaN where not fused) from per-camera N×3
+    (x, y, R) in the rig's pixels, through the host's fusion. follow: each frame's rays weighed
+    by their depth from the previous point, as live (else each frame alone, every depth 1 m)."""
+    cache, prev, out = RigCache.of(rig), np.full((6, 3), np.nan), []
+    for k in range(len(px_rel[0])):
+        px, rel = np.zeros((len(rig), 6, 2)), np.zeros((len(rig), 6))
+        for i, a in enumerate(px_rel):
+            px[i, 0], rel[i, 0] = a[k, :2], a[k, 2]
+        f = fuse_lsq(rays(cache, Observations(px, rel)), prev, FusionConfig(method="lsq", vl_3d_m=vl_3d_m))
+        out.append(f.points_m[0] if f.valid[0] else np.full(3, np.nan))
+        prev = f.points_m if follow else prev
+    return np.array(out)
+
+
+def _trc_frame(p: np.ndarray) -> np.ndarray:
+    return np.column_stack([p[:, 1], p[:, 2], p[:, 0]])
+
+
+def test_our_fusion_of_openpose_head_keypoints_gives_pose2sims_trc_head():
+    """The same 2-D input Pose2Sim triangulated (OpenPose BODY_25B keypoint 18, Head, of the
+    performer in each camera's JSON), fused by `host.fusion` with the Qualisys calibration:
+    8.6 mm median from the `.trc`'s Head (measured)."""
+    rig = Rig.load(need_shared("pose2sim-demo/S00_Calibration/Calib_qualisys.toml"))
+    per_camera = []
+    for c in CAMERAS:
+        folder = need_shared(f"{TRIAL}/pose/cam{c}_json/cam{c}.0000.json").parent
+        rows = []
+        for f in sorted(folder.glob("*.json")):
+            people = json.loads(f.read_text())["people"]
+            # The performer, not the person behind: the one whose head keypoint is nearest where
+            # the cap is in the first frame (the performer balances on the spot).
+            x, y, w, h = CAP[c]
+            best = min(people, key=lambda p: np.hypot(p["pose_keypoints_2d"][54] - (x + w / 2),
+                                                      p["pose_keypoints_2d"][55] - (y + h / 2)))
+            k = best["pose_keypoints_2d"]
+            rows.append((k[54], k[55], 100.0 * k[56]))
+        per_camera.append(np.array(rows))
+    # Each frame alone, as Pose2Sim triangulates: 8.6 mm; following the previous point, 16.8 mm.
+    fused = _fuse_heads(rig, per_camera, vl_3d_m=0.3, follow=False)
+    d = np.linalg.norm(_trc_frame(fused) - _trc_head(), axis=1)
+    assert np.isfinite(d).all() and np.median(d) < 0.012
+
+
+def test_the_fused_cap_lies_a_few_cm_from_the_trc_head(heads):
+    """The cap's head blobs of the four cameras, fused: 92 mm median from the `.trc` Head marker
+    (measured), most of it a constant offset of (−34, −47, −53) mm (trc frame, y up: the cap's
+    centroid sits 47 mm below the top of the head that marker is, and the cameras see mostly its
+    near side); 43 mm median once that offset is taken out. The rays meet within 17-22 mm."""
+    rig = Rig.load(need_shared("pose2sim-demo/S00_Calibration/Calib_qualisys.toml"))
+    per_camera = []
+    for i, c in enumerate(CAMERAS):
+        h = heads[c].copy()
+        w_video = 1080 if c == "01" else 1088            # cam01's video is 1080 wide, its calibration 1088
+        sx = rig[i].size[0] / w_video
+        h[:, 0] = (h[:, 0] + 0.5) * sx - 0.5             # pixel centres as cv2.resize maps them
+        per_camera.append(h[:, :3])
+    fused = _trc_frame(_fuse_heads(rig, per_camera))
+    off = fused - _trc_head()
+    assert np.isfinite(off).all()
+    assert np.median(np.linalg.norm(off, axis=1)) < 0.1
+    mean = off.mean(axis=0)
+    assert -0.06 < mean[1] < -0.035                        # below the head's top, by about the cap's half-height
+    assert np.median(np.linalg.norm(off - mean, axis=1)) < 0.05
