@@ -363,6 +363,11 @@ def colours_learn(
         help="Pixels of CLASS (the tracker's classes: skin, shirt, sock, trousers) in the rectangle at x,y "
              "(top-left, px) of w×h px, in every --image, or with @N only in the N-th --image (from 0). "
              "Repeatable.")] = None,
+    point: Annotated[list[str] | None, typer.Option(
+        "--point", "-p", metavar="CLASS=x,y[@N]",
+        help="Pixels of CLASS in the patch a click at x,y points at: the pixels connected to it of its colour "
+             "(its shading followed, another colour's edge not crossed; within 60 px), in every --image or "
+             "only the N-th. Repeatable.")] = None,
     blob: Annotated[list[str] | None, typer.Option(
         "--blob", "-b", metavar="CLASS=BLOB", help="The blob CLASS makes: head, hands, feet or torso (e.g. cap=head "
                                                    "for a head of its own colour, which skin then leaves to it; "
@@ -387,12 +392,14 @@ def colours_learn(
     from hal.errors import ConfigError
 
     images, regions = list(image or []), [_parse_region(r, len(image or [])) for r in region or []]
+    regions += [_parse_point(p, len(images)) for p in point or []]
     if take is None and not images:
         raise typer.BadParameter("give --take DIR, or --image IMG with --region CLASS=x,y,w,h", param_hint="'--take'")
     if images and not regions:
-        raise typer.BadParameter("--image needs at least one --region CLASS=x,y,w,h", param_hint="'--region'")
+        raise typer.BadParameter("--image needs at least one --region CLASS=x,y,w,h (or --point CLASS=x,y)",
+                                 param_hint="'--region'")
     if regions and not images:
-        raise typer.BadParameter("--region needs at least one --image IMG", param_hint="'--image'")
+        raise typer.BadParameter("--region and --point need at least one --image IMG", param_hint="'--image'")
     blobs: dict[str, tuple[str, ...]] = {}
     for text in blob or []:
         name, sep, roles = text.partition("=")
@@ -462,11 +469,30 @@ def _parse_region(text: str, n_images: int) -> tuple[str, tuple[int, int, int, i
     return cls.strip(), (x, y, w, h), n
 
 
+def _parse_point(text: str, n_images: int) -> tuple[str, tuple[int, int], int | None]:
+    """``CLASS=x,y[@N]`` -> (class, (x, y), N or None)."""
+    form = f"--point {text!r} is not CLASS=x,y or CLASS=x,y@N (pixels; N: the --image's position from 0)"
+    cls, sep, rest = text.partition("=")
+    where, at, index = rest.partition("@")
+    try:
+        x, y = (int(v) for v in where.split(","))
+        n = int(index) if at else None
+    except ValueError:
+        raise typer.BadParameter(form, param_hint="'--point'") from None
+    if not sep or not cls.strip() or x < 0 or y < 0:
+        raise typer.BadParameter(form, param_hint="'--point'")
+    if n is not None and not 0 <= n < n_images:
+        raise typer.BadParameter(f"--point {text!r}: @{n} names no image; there are {n_images} --image options",
+                                 param_hint="'--point'")
+    return cls.strip(), (x, y), n
+
+
 def _region_samples(images: list[Path], regions: list) -> Iterator[tuple[str, np.ndarray]]:
-    """(class, N×3 BGR pixels) for each region in each image it applies to."""
+    """(class, N×3 BGR pixels) for each region (x, y, w, h) or point (x, y) in each image it
+    applies to."""
     import cv2
 
-    from edge.colour import region_pixels
+    from edge.colour import point_pixels, region_pixels
     from hal.errors import ConfigError
 
     for i, path in enumerate(images):
@@ -474,9 +500,16 @@ def _region_samples(images: list[Path], regions: list) -> Iterator[tuple[str, np
         picture = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
         if picture is None:
             raise ConfigError(f"image {path}: {'cannot be read as an image' if path.is_file() else 'not found'}")
-        for cls, (x, y, w, h), n in regions:
+        for cls, rect, n in regions:
             if n is not None and n != i:
                 continue
+            if len(rect) == 2:
+                try:
+                    yield cls, point_pixels(picture, *rect)
+                except ValueError as exc:
+                    raise ConfigError(f"--point {cls}={rect[0]},{rect[1]} in image {path}: {exc}") from None
+                continue
+            x, y, w, h = rect
             if x + w > picture.shape[1] or y + h > picture.shape[0]:
                 raise ConfigError(f"--region {cls}={x},{y},{w},{h}: outside image {path}, which is "
                                   f"{picture.shape[1]}×{picture.shape[0]} px")

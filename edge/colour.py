@@ -112,7 +112,7 @@ CAP_CLASS_PARTS: dict[str, tuple[str, ...]] = {"cap": ("head",), "skin": ("left_
 
 __all__ = ["ROLES", "DEFAULT_ROLES", "ColourClass", "ColourModel", "ColourLUT", "ClassReport", "fit_class", "learn", "classify", "class_errors",
            "diagnose", "two_colours",
-           "save_colours", "load_colours", "region_pixels", "label_samples", "take_samples", "take_parts", "take_blobs",
+           "save_colours", "load_colours", "region_pixels", "point_pixels", "label_samples", "take_samples", "take_parts", "take_blobs",
            "lut_disagreement", "CLASS_PARTS", "CAP_CLASS_PARTS"]
 
 
@@ -453,6 +453,44 @@ def region_pixels(image_bgr: np.ndarray, x: int, y: int, w: int, h: int) -> np.n
     if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > W or y + h > H:
         raise ValueError(f"region x={x} y={y} w={w} h={h} is empty or outside the {W}×{H} image")
     return np.ascontiguousarray(img[y:y + h, x:x + w].reshape(-1, 3))
+
+
+def point_pixels(image_bgr: np.ndarray, x: int, y: int, *, chroma_tol: float = 10.0, reach_px: int = 60,
+                 blur_px: float = 1.0, min_brightness: float = 12.0) -> np.ndarray:
+    """N×3 BGR uint8 pixels of the patch a click at (x, y) px points at (for ``colours learn
+    --point``): the pixels connected to it whose chromaticity (b, g, r)/(b + g + r), in 1/255,
+    is within `chroma_tol` of the clicked pixel's on every channel, within `reach_px` of the
+    click, and not darker than `min_brightness` DN (where chromaticity is noise). Chromaticity,
+    because eq. 1 follows a colour through its shading: a hand's lit and shaded sides are one
+    patch, its edge against a shirt is not. The fill runs on a copy smoothed by `blur_px` (so
+    sensor noise does not stop it); the pixels returned are the image's own. ValueError when the
+    point is outside the image or too dark to have a colour."""
+    img = np.ascontiguousarray(np.asarray(image_bgr))
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"point_pixels needs an H×W×3 BGR image, not {img.shape}")
+    H, W = img.shape[:2]
+    if not (0 <= x < W and 0 <= y < H):
+        raise ValueError(f"point x={x} y={y} is outside the {W}×{H} image")
+    x0, y0 = max(0, x - reach_px), max(0, y - reach_px)
+    x1, y1 = min(W, x + reach_px + 1), min(H, y + reach_px + 1)
+    crop = img[y0:y1, x0:x1]
+    f = crop.astype(np.float32)
+    if blur_px > 0:
+        f = cv2.GaussianBlur(f, (0, 0), blur_px)
+    total = f.sum(axis=2, keepdims=True)
+    if total[y - y0, x - x0, 0] / 3.0 < min_brightness:
+        raise ValueError(f"point x={x} y={y} is too dark ({total[y - y0, x - x0, 0] / 3.0:.0f} DN) to have a "
+                         f"colour; click a lit part of the patch")
+    chroma = np.clip(255.0 * f / np.maximum(total, 1.0), 0, 255).astype(np.uint8)
+    chroma[total[..., 0] / 3.0 < min_brightness] = 0            # too dark: never joined
+    mask = np.zeros((crop.shape[0] + 2, crop.shape[1] + 2), np.uint8)
+    d = (chroma_tol,) * 3
+    cv2.floodFill(chroma, mask, (x - x0, y - y0), (0, 0, 0), d, d,
+                  4 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | (255 << 8))
+    inside = mask[1:-1, 1:-1] > 0
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    inside &= (xx - x) ** 2 + (yy - y) ** 2 <= reach_px ** 2     # a disc, not the crop's square
+    return np.ascontiguousarray(crop[inside])
 
 
 def label_samples(image_bgr: np.ndarray, labels: np.ndarray, *, erode_px: int = 1,

@@ -11,7 +11,8 @@ import pytest
 
 import edge_scenes as sc
 from edge.colour import (CLASS_PARTS, ColourClass, ColourLUT, ColourModel, classify, diagnose, fit_class, label_samples,
-                         learn, load_colours, lut_disagreement, region_pixels, save_colours, take_samples, two_colours)
+                         learn, load_colours, lut_disagreement, point_pixels, region_pixels, save_colours, take_samples,
+                         two_colours)
 from hal.errors import ConfigError
 from helpers import need_shared
 
@@ -293,3 +294,37 @@ def test_the_pose2sim_cap_and_hands_as_one_skin_class_are_two_colours():
     swim_cap, hand = region_pixels(frame, 465, 335, 50, 30), region_pixels(frame, 250, 750, 35, 35)
     assert two_colours(np.concatenate([swim_cap, hand]))[1] > 7.0
     assert two_colours(swim_cap)[1] < 5.0 and two_colours(hand)[1] < 5.0
+
+
+def test_a_click_takes_the_patch_of_its_colour_through_its_shading_and_not_across_its_edge():
+    # Two shaded patches side by side (brightness ramps 0.45-1.0 across each), as in the CLI tests.
+    rng = np.random.default_rng(0)
+    shade = np.linspace(0.45, 1.0, 60)[None, :, None]
+    image = np.zeros((60, 120, 3))
+    image[:, :60] = np.array([90.0, 130.0, 210.0]) * shade
+    image[:, 60:] = np.array([180.0, 60.0, 30.0]) * shade
+    image = np.clip(image + rng.normal(0, 1.5, image.shape), 0, 255).astype(np.uint8)
+    got = point_pixels(image, 30, 30, reach_px=200)
+    assert 0.95 * 3600 <= len(got) <= 3600                      # the whole left patch, lit and shaded
+    assert np.abs(got.astype(float).mean(axis=0) - image[:, :60].reshape(-1, 3).mean(axis=0)).max() < 3
+    near = point_pixels(image, 30, 30, reach_px=10)
+    assert len(near) <= np.pi * 10 ** 2 + 40                    # within its reach
+    with pytest.raises(ValueError, match="outside the 120×60 image"):
+        point_pixels(image, 130, 10)
+    with pytest.raises(ValueError, match="too dark"):
+        point_pixels(np.zeros((20, 20, 3), np.uint8), 5, 5)
+
+
+def test_a_click_on_the_pose2sim_cap_takes_one_colour():
+    """On the real video a click on the cyan cap takes 2575 px of one colour (separation 2.6),
+    and a class learned from it needs a threshold of 358 DN², where a rectangle taking the cap
+    and a hand as one "skin" needed 2704 (the issue's figure)."""
+    video = need_shared("pose2sim-demo/S00_P00_SingleParticipant/S00_P00_T01_BalancingTrial/videos/cam01.mp4")
+    cap = cv2.VideoCapture(str(video))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok
+    px = point_pixels(frame, 488, 352)
+    assert 2000 < len(px) < 3500 and two_colours(px)[1] < 5.0
+    assert px.astype(float).mean(axis=0)[2] < 40                # red low: cyan, not the skin around it
+    assert fit_class("cap", px).threshold < 500

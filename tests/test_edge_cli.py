@@ -353,3 +353,18 @@ def test_background_capture_says_when_the_scene_was_not_empty_and_what_an_occupi
     wrong = blobcap_edge("background", "capture", "--camera", "sim://?camera=1&rate=max", "--colours", "c.toml",
                          "--out", str(tmp_path / "x.npz"))
     assert wrong.returncode == 2 and "--colours checks an --occupied background" in wrong.stderr
+
+
+def test_colours_learn_from_clicks(tmp_path):
+    img, socks = tmp_path / "a.png", tmp_path / "s.png"
+    cv2.imwrite(str(img), shaded_patches(0, 1.0))
+    cv2.imwrite(str(socks), socks_patch())
+    out = tmp_path / "c.toml"
+    result = blobcap_edge("colours", "learn", "--image", str(img), "--image", str(socks), "--point", "skin=30,30@0",
+                          "--point", "shirt=90,30@0", "--point", "sock=20,20@1", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "warning" not in result.stderr
+    model = load_colours(out)
+    assert model.names == ("skin", "shirt", "sock")
+    bad = blobcap_edge("colours", "learn", "--image", str(img), "--point", "skin=30", "--out", str(out))
+    assert bad.returncode == 2 and "is not CLASS=x,y" in bad.stderr
