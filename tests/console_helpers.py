@@ -242,7 +242,8 @@ def stream_clients(address: tuple[str, int], n: int, want: int, *, boundary: str
     """`n` clients of ``path`` read by one selector: every connection opened at once (the burst
     that a listen backlog of 5 could not take), then read until each streaming one has `want`
     frames, every refused one its body, or `stop` is set, or `deadline_s` passes (a failure bound,
-    not a measure). on_ready(statuses): once every client has its response status. Per client:
+    not a measure). on_ready(statuses): once every client has its response status and every
+    refused one its body. Per client:
     status, frames, bad (malformed parts), body, first_s (seconds from the burst to its first
     whole frame, None without one)."""
     sel = selectors.DefaultSelector()
@@ -284,7 +285,10 @@ def stream_clients(address: tuple[str, int], n: int, want: int, *, boundary: str
                     r.status = r.status or -1
                     open_.discard(sock)
                     sel.unregister(sock)
-            if not ready and all(r.status is not None for r in readers.values()):
+            # Ready once every client has its status and every refused one its whole body (the
+            # server closes it after the body): a refusal's status can come a read before its body.
+            if not ready and all(r.status is not None and (r.status == 200 or sock not in open_)
+                                 for sock, r in readers.items()):
                 ready = True
                 if on_ready is not None:
                     on_ready([r.status for r in readers.values()])
