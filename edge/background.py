@@ -161,10 +161,8 @@ def changing(model: BackgroundModel, spread_dn: float = 10.0) -> np.ndarray:
 
 def box_of(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     """(x, y, w, h) px around the set pixels of an H×W mask; None when none is set."""
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
-        return None
-    return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+    x, y, w, h = cv2.boundingRect(np.asarray(mask).astype(np.uint8))
+    return (x, y, w, h) if w and h else None
 
 
 @dataclass(frozen=True, eq=False)

@@ -453,38 +453,33 @@ def colours_learn(
 
 def _parse_region(text: str, n_images: int) -> tuple[str, tuple[int, int, int, int], int | None]:
     """``CLASS=x,y,w,h[@N]`` -> (class, (x, y, w, h), N or None)."""
-    form = f"--region {text!r} is not CLASS=x,y,w,h or CLASS=x,y,w,h@N (pixels; N: the --image's position from 0)"
-    cls, sep, rest = text.partition("=")
-    rect, at, index = rest.partition("@")
-    try:
-        x, y, w, h = (int(v) for v in rect.split(","))
-        n = int(index) if at else None
-    except ValueError:
-        raise typer.BadParameter(form, param_hint="'--region'") from None
-    if not sep or not cls.strip() or w <= 0 or h <= 0 or x < 0 or y < 0:
-        raise typer.BadParameter(form, param_hint="'--region'")
-    if n is not None and not 0 <= n < n_images:
-        raise typer.BadParameter(f"--region {text!r}: @{n} names no image; there are {n_images} --image "
-                                 f"options, @0 to @{n_images - 1}", param_hint="'--region'")
-    return cls.strip(), (x, y, w, h), n
+    return _parse_place(text, n_images, "--region", "x,y,w,h")
 
 
 def _parse_point(text: str, n_images: int) -> tuple[str, tuple[int, int], int | None]:
     """``CLASS=x,y[@N]`` -> (class, (x, y), N or None)."""
-    form = f"--point {text!r} is not CLASS=x,y or CLASS=x,y@N (pixels; N: the --image's position from 0)"
+    return _parse_place(text, n_images, "--point", "x,y")
+
+
+def _parse_place(text: str, n_images: int, option: str, fields: str) -> tuple[str, tuple[int, ...], int | None]:
+    """``CLASS=<fields>[@N]`` (pixels; `fields` "x,y,w,h" or "x,y") -> (class, numbers, N or None);
+    typer.BadParameter naming `option` and the form."""
+    form = f"{option} {text!r} is not CLASS={fields} or CLASS={fields}@N (pixels; N: the --image's position from 0)"
     cls, sep, rest = text.partition("=")
     where, at, index = rest.partition("@")
     try:
-        x, y = (int(v) for v in where.split(","))
+        numbers = tuple(int(v) for v in where.split(","))
         n = int(index) if at else None
     except ValueError:
-        raise typer.BadParameter(form, param_hint="'--point'") from None
-    if not sep or not cls.strip() or x < 0 or y < 0:
-        raise typer.BadParameter(form, param_hint="'--point'")
+        raise typer.BadParameter(form, param_hint=f"'{option}'") from None
+    sizes_ok = len(numbers) == 2 or (len(numbers) == 4 and numbers[2] > 0 and numbers[3] > 0)
+    if (not sep or not cls.strip() or len(numbers) != len(fields.split(",")) or not sizes_ok
+            or numbers[0] < 0 or numbers[1] < 0):
+        raise typer.BadParameter(form, param_hint=f"'{option}'")
     if n is not None and not 0 <= n < n_images:
-        raise typer.BadParameter(f"--point {text!r}: @{n} names no image; there are {n_images} --image options",
-                                 param_hint="'--point'")
-    return cls.strip(), (x, y), n
+        raise typer.BadParameter(f"{option} {text!r}: @{n} names no image; there are {n_images} --image "
+                                 f"options, @0 to @{n_images - 1}", param_hint=f"'{option}'")
+    return cls.strip(), numbers, n
 
 
 def _region_samples(images: list[Path], regions: list) -> Iterator[tuple[str, np.ndarray]]:

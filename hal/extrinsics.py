@@ -48,7 +48,7 @@ from hal.errors import ConfigError
 from hal.intrinsics import Board
 
 __all__ = ["BoardView", "SolvePolicy", "RigSolution", "view_pose", "solve_rig", "board_pose", "on_floor",
-           "floor_transform", "pose_difference"]
+           "floor_transform", "reframe", "in_frame_of", "pose_difference"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,9 +116,13 @@ def view_pose(camera: CameraModel, view: BoardView) -> tuple[np.ndarray, np.ndar
     rvec, tvec = rvec.reshape(3), tvec.reshape(3)
     if (obj @ cv2.Rodrigues(rvec)[0].T + tvec)[:, 2].min() <= 0:
         return None
-    px, _ = cv2.projectPoints(obj, rvec, tvec, camera.matrix, camera.dist)
-    rms = float(np.sqrt(np.mean(np.sum((px.reshape(-1, 2) - img) ** 2, axis=1))))
-    return rvec, tvec, rms
+    return rvec, tvec, float(np.sqrt(np.mean(_sq_px(camera, view, rvec, tvec))))
+
+
+def _sq_px(camera: CameraModel, view: BoardView, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """N squared reprojection errors (px²) of a view's corners for a board → camera pose."""
+    px, _ = cv2.projectPoints(np.asarray(view.object_m, np.float64), rvec, tvec, camera.matrix, camera.dist)
+    return np.sum((px.reshape(-1, 2) - view.image_px) ** 2, axis=1)
 
 
 # -- poses as 4×4 ------------------------------------------------------------------------------
@@ -239,15 +243,27 @@ def on_floor(cameras: Sequence[CameraModel], board_rvec: np.ndarray, board_tvec:
              board: Board) -> list[CameraModel]:
     """`cameras` re-expressed in the floor world of a board at (board_rvec, board_tvec).
     ConfigError when most cameras would stand below the floor (the board was read from beneath)."""
-    T = _inv(floor_transform(board_rvec, board_tvec, board))       # floor world → old world
-    out = []
-    for cam in cameras:
-        rvec, tvec = _rt(_T(cam.rvec, cam.tvec) @ T)
-        out.append(replace(cam, rvec=rvec, tvec=tvec))
+    out = reframe(cameras, _inv(floor_transform(board_rvec, board_tvec, board)))
     heights = np.array([c.centre[2] for c in out])
     if np.median(heights) < 0:
         raise ConfigError("the floor board puts the cameras below the floor: it must lie printed face up")
     return out
+
+
+def reframe(cameras: Sequence[CameraModel], new_to_old: np.ndarray) -> list[CameraModel]:
+    """`cameras` re-expressed in another world: `new_to_old` (4×4) takes a point of the new
+    world to the old one (the cameras' poses are world → camera)."""
+    out = []
+    for cam in cameras:
+        rvec, tvec = _rt(_T(cam.rvec, cam.tvec) @ new_to_old)
+        out.append(replace(cam, rvec=rvec, tvec=tvec))
+    return out
+
+
+def in_frame_of(cameras: Sequence[CameraModel], reference: int) -> list[CameraModel]:
+    """`cameras` with camera `reference`'s own frame as the world (its pose the identity): how a
+    rig solved without a floor is expressed, so two rigs can be compared camera by camera."""
+    return reframe(cameras, _inv(_T(cameras[reference].rvec, cameras[reference].tvec)))
 
 
 def pose_difference(a: CameraModel, b: CameraModel) -> tuple[float, float]:
@@ -325,10 +341,7 @@ def _initial_boards(poses, cams: dict[int, np.ndarray]) -> dict[int, np.ndarray]
 
 
 def _view_rms(camera: CameraModel, T_cam: np.ndarray, T_board: np.ndarray, pv) -> float:
-    v = pv[0]
-    rvec, tvec = _rt(T_cam @ T_board)
-    px, _ = cv2.projectPoints(np.asarray(v.object_m, np.float64), rvec, tvec, camera.matrix, camera.dist)
-    return float(np.sqrt(np.mean(np.sum((px.reshape(-1, 2) - v.image_px) ** 2, axis=1))))
+    return float(np.sqrt(np.mean(_sq_px(camera, pv[0], *_rt(T_cam @ T_board)))))
 
 
 def _residuals(camera: CameraModel, rc, tc, rb, tb, v: BoardView, jac: bool):
@@ -435,10 +448,7 @@ def _solution(cameras, use, cams, boards, dropped, fixed: Collection[int] = ()) 
     cnt = np.zeros(n)
     views = np.zeros(n, dtype=np.int64)
     for c, f, pv in use:
-        rvec, tvec = _rt(cams[c] @ boards[f])
-        px, _ = cv2.projectPoints(np.asarray(pv[0].object_m, np.float64), rvec, tvec, cameras[c].matrix,
-                                  cameras[c].dist)
-        d2 = np.sum((px.reshape(-1, 2) - pv[0].image_px) ** 2, axis=1)
+        d2 = _sq_px(cameras[c], pv[0], *_rt(cams[c] @ boards[f]))
         sq[c] += d2.sum()
         cnt[c] += len(d2)
         views[c] += 1

@@ -89,6 +89,14 @@ class Board:
             detail = f": {exc}" if str(exc) else ""
             raise ConfigError(f"board {text!r}{detail}; give {form}") from None
 
+    @property
+    def text(self) -> str:
+        """The board in `parse`'s form (``parse(board.text) == board``)."""
+        text = f"{self.kind}:{self.cols}x{self.rows}:{self.square_m:g}"
+        if self.kind == "charuco":
+            text += f":{self.marker_m:g}:{self.dictionary}" + (":legacy" if self.legacy else "")
+        return text
+
     def charuco(self):
         """The cv2.aruco.CharucoBoard (charuco boards only)."""
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))

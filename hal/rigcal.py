@@ -207,7 +207,7 @@ def calibrate_takes(takes: Sequence[Take], board: Board, intrinsics: Sequence[Ca
                 fviews.append(BoardView(j, i, d.ids, d.image_px.astype(np.float64), d.object_m.astype(np.float64)))
         rvec, tvec, floor_rms = board_pose(solved, fviews, policy)
         solved = on_floor(solved, rvec, tvec, fb)
-    metadata = {"calibrated_by": "blobcap-host calibrate rig", "board": _board_text(board),
+    metadata = {"calibrated_by": "blobcap-host calibrate rig", "board": board.text,
                 "rms_px": round(solution.rms_px, 4)}
     if floor_takes:
         metadata["floor_rms_px"] = round(floor_rms, 4)
@@ -225,10 +225,3 @@ def _spread(views: list[Detection], n: int) -> list[Detection]:
         return views
     idx = np.linspace(0, len(views) - 1, n).round().astype(int)
     return [views[i] for i in idx]
-
-
-def _board_text(board: Board) -> str:
-    text = f"{board.kind}:{board.cols}x{board.rows}:{board.square_m:g}"
-    if board.kind == "charuco":
-        text += f":{board.marker_m:g}:{board.dictionary}" + (":legacy" if board.legacy else "")
-    return text

@@ -559,11 +559,11 @@ def _intrinsics_for(files: list[Path] | None, n: int) -> list:
 def _camera_index(rig, which: str) -> int:
     from hal.errors import ConfigError
 
-    if which.isdigit() and int(which) < len(rig):
-        return int(which)
-    if which in rig.names:
-        return rig.names.index(which)
-    raise ConfigError(f"--moved {which!r}: not a camera of the kept rig ({', '.join(rig.names)})")
+    try:
+        cam = rig[int(which)] if which.isdigit() else rig[which]       # an index, a name or a table key
+    except (IndexError, KeyError):
+        raise ConfigError(f"--moved {which!r}: not a camera of the kept rig ({', '.join(rig.names)})") from None
+    return list(rig).index(cam)
 
 
 @app.command("export")

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from hal.calibration import Rig, arc_rig, ring_rig
 from hal.camera import open_camera
 from hal.errors import ConfigError
-from hal.extrinsics import BoardView, board_pose, floor_transform, on_floor, pose_difference, solve_rig
+from hal.extrinsics import BoardView, board_pose, floor_transform, in_frame_of, on_floor, pose_difference, solve_rig
 from hal.intrinsics import Board, Views, calibrate, detect
 from hal.sim.board import BoardPath
 from hal.sim.world import World
@@ -60,26 +60,12 @@ def _unposed(rig: Rig) -> list:
     return [replace(c, rvec=np.zeros(3), tvec=np.zeros(3)) for c in rig]
 
 
-def _in_frame_of(cams, ref: int) -> list:
-    """`cams` re-expressed with camera `ref` as the world (its pose the identity)."""
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cams[ref].R, cams[ref].tvec
-    Tinv = np.linalg.inv(T)
-    out = []
-    for c in cams:
-        M = np.eye(4)
-        M[:3, :3], M[:3, 3] = c.R, c.tvec
-        M = M @ Tinv
-        out.append(replace(c, rvec=cv2.Rodrigues(M[:3, :3])[0].reshape(3), tvec=M[:3, 3]))
-    return out
-
-
 @pytest.mark.parametrize("rig", [arc_rig(4), ring_rig(4), arc_rig(6)], ids=["arc4", "ring4", "arc6"])
 def test_projected_views_give_every_camera_exactly_and_within_3_mm_with_noise(rig):
     """Exact corners give the poses exactly; with 0.1 px of noise per coordinate, within 3 mm
     and 0.05° (measured: 0.1–0.5 mm on the arcs, up to 1.9 mm for the ring's camera opposite the
     reference, which only reaches it through the others)."""
-    truth = _in_frame_of(list(rig), 0)
+    truth = in_frame_of(list(rig), 0)
     sol = solve_rig(_unposed(rig), _projected_views(rig), board=BOARD)
     for got, want in zip(sol.cameras, truth):
         mm, deg = pose_difference(got, want)
@@ -116,7 +102,7 @@ def test_a_misdetected_view_is_left_out():
     views[i] = replace(v, image_px=v.image_px[::-1].copy())     # ids read backwards: a 180° misreading
     sol = solve_rig(_unposed(rig), views, board=BOARD)
     assert sol.dropped >= 1
-    for got, want in zip(sol.cameras, _in_frame_of(list(rig), 0)):
+    for got, want in zip(sol.cameras, in_frame_of(list(rig), 0)):
         mm, deg = pose_difference(got, want)
         assert mm < 1.0 and deg < 0.05
 
@@ -140,7 +126,7 @@ def test_the_floor_board_gives_the_simulators_world_exactly():
     obj = FLOOR.object_points().astype(np.float64)
     pw = obj @ pose.R_bw.T + pose.t_m
     views = [BoardView(c, 0, np.arange(len(obj)), cam.project(pw), obj) for c, cam in enumerate(rig)]
-    local = _in_frame_of(list(rig), 1)
+    local = in_frame_of(list(rig), 1)
     rvec, tvec, rms = board_pose(local, views)
     assert rms < 1e-3
     for got, want in zip(on_floor(local, rvec, tvec, FLOOR), rig):
@@ -167,7 +153,7 @@ def test_caliscope_detections_give_its_rig_within_4_mm():
     cams = [rig[f"cam_{p}"] for p in order]
     sol = solve_rig(_unposed(Rig.of(cams)), views)
     assert sol.rms_px < 1.0 and sol.frames >= 40
-    for got, want in zip(sol.cameras, _in_frame_of(cams, 0)):
+    for got, want in zip(sol.cameras, in_frame_of(cams, 0)):
         mm, deg = pose_difference(got, want)
         assert mm < 4.5 and deg < 0.4, (got.name, mm, deg)
 
