@@ -189,12 +189,20 @@ def calibrate_takes(takes: Sequence[Take], board: Board, intrinsics: Sequence[Ca
         cams.append(k)
     views, n_groups, moving = _views(boards, max_motion_px)
     if progress is not None:
-        progress(f"{len(views)} views in {n_groups} instants; solving")
+        progress(f"{len(views)} views in {n_groups} instants ({moving} left out: the board moved between the "
+                 f"cameras' instants); solving")
     fixed: list[int] = []
     if keep is not None:
         cams = [replace(c, rvec=keep[j].rvec, tvec=keep[j].tvec) for j, c in enumerate(cams)]
         fixed = [j for j in range(len(cams)) if j not in set(moved)]
-    solution = solve_rig(cams, views, fixed=fixed, board=board, policy=policy)
+    try:
+        solution = solve_rig(cams, views, fixed=fixed, board=board, policy=policy)
+    except ConfigError as exc:
+        if moving:      # the likeliest cause: free-running cameras and a board that never stood still
+            raise ConfigError(f"{exc}; {moving} views were left out because the board moved more than "
+                              f"{max_motion_px:g} px between the cameras' capture instants (free-running cameras): "
+                              f"hold the board still for a moment at each pose") from None
+        raise
     solved = list(solution.cameras)
     floor_rms = math.nan
     if floor_takes:

@@ -227,3 +227,21 @@ def test_the_simulated_board_is_drawn_where_the_camera_model_projects_it():
     e = np.concatenate(errs)
     assert len(errs) >= 10
     assert np.median(e) < 0.1 and np.percentile(e, 95) < 0.3
+
+
+def test_free_running_cameras_and_a_board_that_never_stands_still_are_told_to_hold_it(tmp_path):
+    """Cameras on random capture phases (free-running, up to half a 4 fps period apart) and a
+    board carried without pause: nearly every view is left out as moved (the 96-frame take kept
+    25 of 200), and the error says why and what to do."""
+    wave = []
+    for c in range(4):
+        with open_camera(f"sim://?camera={c}&rate=max&t0_ns=1000000000&phase=random&board={BOARD_TEXT}&fps=4") as cam:
+            record(cam, tmp_path / f"cam{c}", 24, png_level=1)
+        wave.append(str(tmp_path / f"cam{c}"))
+    truth = Rig.load(tmp_path / "cam0" / "rig.toml")
+    Rig.of(list(truth)).dump(tmp_path / "intrinsics.toml")
+    result = CliRunner().invoke(app, ["calibrate", "rig", *wave, "--board", BOARD_TEXT, "--intrinsics",
+                                      str(tmp_path / "intrinsics.toml"), "--out", str(tmp_path / "rig.toml")])
+    assert isinstance(result.exception, ConfigError), result.output
+    assert "the board moved more than 0.3 px between the cameras' capture instants" in str(result.exception)
+    assert "hold the board still" in str(result.exception)
