@@ -245,3 +245,15 @@ def test_free_running_cameras_and_a_board_that_never_stands_still_are_told_to_ho
     assert isinstance(result.exception, ConfigError), result.output
     assert "the board moved more than 0.3 px between the cameras' capture instants" in str(result.exception)
     assert "hold the board still" in str(result.exception)
+
+
+def test_takes_on_different_clocks_are_refused(tmp_path):
+    paths = _record_rig(tmp_path, f"board={BOARD_TEXT}&fps=4", 2)
+    manifest = paths[1] / "take.toml"
+    text = manifest.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("timeline"))
+    manifest.write_text(text.replace(line, 'timeline = "monotonic:another-pc"'))
+    result = CliRunner().invoke(app, ["calibrate", "rig", *map(str, paths), "--board", BOARD_TEXT,
+                                      "--out", str(tmp_path / "rig.toml")])
+    assert isinstance(result.exception, ConfigError)
+    assert "recorded on different clocks" in str(result.exception) and "--sync" in str(result.exception)
