@@ -231,8 +231,8 @@ def test_the_simulated_board_is_drawn_where_the_camera_model_projects_it():
 
 def test_free_running_cameras_and_a_board_that_never_stands_still_are_told_to_hold_it(tmp_path):
     """Cameras on random capture phases (free-running, up to half a 4 fps period apart) and a
-    board carried without pause: nearly every view is left out as moved (the 96-frame take kept
-    25 of 200), and the error says why and what to do."""
+    board carried without pause: nearly every view is left out as moved (a 96-frame take kept 25
+    of 195), and the error says why and what to do."""
     wave = []
     for c in range(4):
         with open_camera(f"sim://?camera={c}&rate=max&t0_ns=1000000000&phase=random&board={BOARD_TEXT}&fps=4") as cam:
