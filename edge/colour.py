@@ -29,6 +29,19 @@ Rules chosen here (the paper leaves them open):
   A class therefore only accepts pixels with i in [i_min, i_max], the 0.5th to 99.5th percentile
   of its training brightness widened by ``I_MARGIN`` (15 %, and 4 DN). This is an addition to
   the paper, stored in the file beside the six parameters; a file without it accepts 0–255.
+* Curvature from a patch of one brightness: the i² terms are fitted only when the training
+  brightness spans at least as far as the range above reaches beyond it on either side. A patch
+  of nearly one brightness (a rectangle inside a uniformly lit cap) determines the colour but not
+  how it bends with brightness: its i² terms fit the patch's noise and, extrapolated, turn into
+  errors of hundreds of DN² a few DN outside it (the Pose2Sim demo's cam03 cap, trained over
+  70–76 DN: the curve's r/i ran from 0.39 to 0.78 over 64–108 DN, the cap's own stayed at
+  0.43–0.49, and as the performer leant away and the cap caught the light 85–89 % of it went
+  unclassified: the head blob drifted up to 36 px, on the few pixels left). Such a class is the
+  straight curve (R2 = G2 = B2 = 0: one chromaticity, as shading gives a matte surface), fitted
+  by the same least squares, and as that holds across shading its brightest accepted pixel is
+  where its brightest channel saturates (255 DN), not the patch's 99.5th percentile + 15 %;
+  i_min stays (the curves still meet near black). The simulator's classes, trained over a body
+  part's shading (spans of 1.5–2.9×), keep the paper's curve.
 * Classes must not swallow each other: `learn` classifies every class's training pixels with
   the model and, while a class A takes more than ``MAX_STOLEN`` (0.5 %) of another class B's,
   tightens A, one step at a time. As the curves meet near black, the overlap is usually with a
@@ -251,13 +264,22 @@ def fit_class(name: str, pixels_bgr: np.ndarray, *, percentile: float = THRESHOL
     if np.linalg.matrix_rank(A) < 2:
         raise ValueError(f"colour class {name}: training pixels all have one brightness; "
                          "give a patch with some shading")
-    coeffs, *_ = np.linalg.lstsq(A, rgb, rcond=None)
+    lo, hi = (float(v) for v in np.percentile(i, I_PERCENTILES))
+    i_min = max(0.0, lo * (1.0 - I_MARGIN) - I_MARGIN_DN)
+    i_max = min(255.0, hi * (1.0 + I_MARGIN) + I_MARGIN_DN)
+    if max(lo - i_min, i_max - hi) <= hi - lo:
+        coeffs, *_ = np.linalg.lstsq(A, rgb, rcond=None)
+    else:
+        # A patch of nearly one brightness: the accepted range would reach farther beyond it than
+        # it spans, and a curvature fitted over a few DN is its noise extrapolated (module
+        # docstring). The straight curve (one chromaticity) holds under shading until a channel
+        # saturates.
+        line = (i @ rgb) / (i @ i)
+        coeffs = np.vstack([np.zeros(3), line])
+        i_max = max(i_max, min(255.0, 255.0 / float(line.max())))
     err, _ = class_errors(coeffs, p)
     threshold = margin * float(np.percentile(err, percentile))
     threshold = max(threshold, 1.0)  # a perfectly flat synthetic patch still needs a bound
-    lo, hi = np.percentile(i, I_PERCENTILES)
-    i_min = max(0.0, float(lo) * (1.0 - I_MARGIN) - I_MARGIN_DN)
-    i_max = min(255.0, float(hi) * (1.0 + I_MARGIN) + I_MARGIN_DN)
     if i_max <= i_min:
         i_max = min(255.0, i_min + 1.0)
     return ColourClass(name, (tuple(coeffs[0]), tuple(coeffs[1])), threshold, i_min, i_max)

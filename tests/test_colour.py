@@ -328,3 +328,35 @@ def test_a_click_on_the_pose2sim_cap_takes_one_colour():
     assert 2000 < len(px) < 3500 and two_colours(px)[1] < 5.0
     assert px.astype(float).mean(axis=0)[2] < 40                # red low: cyan, not the skin around it
     assert fit_class("cap", px).threshold < 500
+
+
+def _matte(chroma_bgr, brightness, rng):
+    """N×3 BGR pixels of one matte colour (chromaticity `chroma_bgr`, summing to 3) at the given
+    brightnesses, with ±1 DN of sensor noise."""
+    px = np.outer(brightness, chroma_bgr) + rng.integers(-1, 2, (len(brightness), 3))
+    return np.clip(np.rint(px), 0, 255).astype(np.uint8)
+
+
+def test_a_patch_of_nearly_one_brightness_makes_a_class_that_holds_under_other_light():
+    """A rectangle inside a uniformly lit cap spans a few DN of brightness: it gives the colour,
+    not how it bends with brightness. Its class keeps that colour when the cap catches the light
+    (measured on the Pose2Sim demo's cam03: the cap trained over 70-76 DN, lit up to 108 DN
+    when the performer leant away; the curved fit lost 85-89 % of it)."""
+    rng = np.random.default_rng(3)
+    cyan = np.array([1.45, 1.1, 0.45])                       # B, G, R
+    patch = _matte(cyan, rng.uniform(70, 76, 2000), rng)
+    c = fit_class("cap", patch)
+    assert c.coeffs[0] == (0.0, 0.0, 0.0)                     # no curvature fitted to noise
+    model = ColourModel((c,))
+    lit = _matte(cyan, rng.uniform(60, 150, 2000), rng)       # the same cap, shaded and lit
+    assert np.mean(classify(model, lit.reshape(1, -1, 3)) == 1) > 0.97
+    other = _matte(np.array([0.6, 1.0, 1.4]), rng.uniform(60, 150, 2000), rng)   # skin-like: refused
+    assert np.mean(classify(model, other.reshape(1, -1, 3)) == 1) < 0.01
+
+
+def test_a_patch_with_its_shading_keeps_the_paper_s_curve():
+    rng = np.random.default_rng(4)
+    patch = _matte(np.array([0.7, 0.9, 1.4]), rng.uniform(60, 160, 2000), rng)
+    c = fit_class("skin", patch)
+    assert c.coeffs[0] != (0.0, 0.0, 0.0)
+    assert 60 * 0.85 - 4 - 1 < c.i_min < 61 and 159 < c.i_max < 160 * 1.15 + 4 + 1

@@ -35,9 +35,12 @@ CAP = {"01": (465, 351, 41, 43), "02": (519, 414, 34, 33), "03": (585, 440, 54, 
 CAM01 = {"skin": (250, 750, 35, 35), "sock": (310, 1005, 30, 40), "shirt": (400, 520, 80, 80),
          "trousers": (350, 720, 120, 120)}
 # Measured: share of the 100 frames with the head blob within 15 px of the cap's centroid, and
-# the median distance (px). cam03 sees the performer from behind and leaning away: its head
-# blob drifts up to 36 px from the cyan's centroid for 40 frames; cam04's leans are 11-17 px.
-MEASURED = {"01": (1.00, 2.5), "02": (1.00, 5.8), "03": (0.61, 7.6), "04": (0.94, 3.8)}
+# the median distance (px); the largest is 5.6, 13.7, 3.9 and 4.3 px. The cap rectangles of
+# cam01, cam03 and cam04 span little brightness (cam03's 70-76 DN), so the cap's class is the
+# straight curve (`edge.colour`): with the paper's curve fitted to them, cam03's head (seen from
+# behind, leaning away, the cap catching the light) drifted up to 36 px for 40 frames (61 %,
+# median 7.6 px) and cam04's 11-17 px (94 %, 3.8 px).
+MEASURED = {"01": (1.00, 1.3), "02": (1.00, 5.8), "03": (1.00, 2.5), "04": (1.00, 1.9)}
 
 
 def _frames(camera: str) -> list[np.ndarray]:
@@ -148,10 +151,12 @@ def test_our_fusion_of_openpose_head_keypoints_gives_pose2sims_trc_head():
 
 
 def test_the_fused_cap_lies_a_few_cm_from_the_trc_head(heads):
-    """The cap's head blobs of the four cameras, fused: 92 mm median from the `.trc` Head marker
-    (measured), most of it a constant offset of (−34, −47, −53) mm (trc frame, y up: the cap's
-    centroid sits 47 mm below the top of the head that marker is, and the cameras see mostly its
-    near side); 43 mm median once that offset is taken out. The rays meet within 17-22 mm."""
+    """The cap's head blobs of the four cameras, fused: 104 mm median from the `.trc` Head marker
+    (measured), most of it a constant offset of (−39, −55, −70) mm (trc frame, y up: the cap's
+    centroid sits 55 mm below the top of the head that marker is, and the cameras see mostly its
+    near side); 37 mm median once that offset is taken out. The rays meet within 20-29 mm (10th-
+    90th percentile). The cyan threshold's own centroids, fused alike, lie 100 mm from the marker,
+    offset (−38, −45, −64) mm, 34 mm without it, rays within 18-26 mm."""
     rig = Rig.load(need_shared("pose2sim-demo/S00_Calibration/Calib_qualisys.toml"))
     per_camera = []
     for i, c in enumerate(CAMERAS):
@@ -163,7 +168,29 @@ def test_the_fused_cap_lies_a_few_cm_from_the_trc_head(heads):
     fused = _trc_frame(_fuse_heads(rig, per_camera))
     off = fused - _trc_head()
     assert np.isfinite(off).all()
-    assert np.median(np.linalg.norm(off, axis=1)) < 0.1
+    assert np.median(np.linalg.norm(off, axis=1)) < 0.11
     mean = off.mean(axis=0)
     assert -0.06 < mean[1] < -0.035                        # below the head's top, by about the cap's half-height
     assert np.median(np.linalg.norm(off - mean, axis=1)) < 0.05
+
+
+def test_the_fused_cap_blob_lies_on_the_fused_cyan_centroid_and_that_is_not_the_trc_head(heads):
+    """What the 3-D head target can be held to. The cyan threshold's own centroids (the 2-D
+    reference above), fused alike, are themselves 103 mm median from the `.trc` Head marker
+    (offset about (−38, −45, −64) mm: the marker is the top of the head, the cap's visible
+    centroid is not): no head made from the cap's centroid can be within 50 mm of that marker.
+    Our fused head blob lies 15.5 mm median (90th percentile 19.7 mm) from the fused cyan
+    centroid (measured)."""
+    rig = Rig.load(need_shared("pose2sim-demo/S00_Calibration/Calib_qualisys.toml"))
+    blobs, cyan = [], []
+    for c in CAMERAS:
+        h = heads[c]
+        blobs.append(h[:, :3])
+        ok = np.isfinite(h[:, 3])
+        cyan.append(np.column_stack([np.where(ok, h[:, 3], 0), np.where(ok, h[:, 4], 0), np.where(ok, 1000.0, 0)]))
+    ours, reference = _trc_frame(_fuse_heads(rig, blobs)), _trc_frame(_fuse_heads(rig, cyan))
+    to_marker = np.linalg.norm(reference - _trc_head(), axis=1)
+    assert np.median(to_marker[np.isfinite(to_marker)]) > 0.09
+    apart = np.linalg.norm(ours - reference, axis=1)
+    assert np.isfinite(apart).mean() > 0.95
+    assert np.nanmedian(apart) < 0.025
