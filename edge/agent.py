@@ -398,7 +398,8 @@ def _flags(frame: Frame, lost: int) -> int:
 
 def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perception, config: EdgeConfig, *,
         clock: Clock, camera: Camera | None = None, frames: int | None = None,
-        stop: threading.Event | None = None, sync: Any = None, notifier: Notifier | None = None) -> AgentStats:
+        stop: threading.Event | None = None, sync: Any = None, notifier: Notifier | None = None,
+        setup: Any = None) -> AgentStats:
     """Capture, extract and send until `frames` packets went out, `stop` is set or the camera ends.
 
     open_camera: makes a new camera (the first, unless `camera` is given, and every reopen).
@@ -411,7 +412,9 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
     before each frame the newest one is applied (the tracker's hands or feet renamed, its view of
     the subject updated), so the 2-D tracking continues under the names every view agrees on;
     None without clock sync. notifier: systemd's (`hal.sdnotify`): READY, STATUS, WATCHDOG and
-    STOPPING as the module docstring says; None: none.
+    STOPPING as the module docstring says; None: none. setup: the console's set-up of this edge
+    (`edge.setup.EdgeSetup`, started by the caller): it is offered every frame and its blobs, and
+    a perception it made from new models is used from the next frame on; None: none.
     Returns the run's statistics (also logged as the final summary line).
     """
     if frames is not None and frames < 0:
@@ -488,6 +491,10 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
                 if correction.view_deg is not None:
                     perception = perception.with_view(correction.view_deg)
                     host_view = correction.view_deg
+            if setup is not None:
+                fresh = setup.take_perception()
+                if fresh is not None:    # new models from the console: this frame on, the view kept
+                    perception = fresh if host_view is None else fresh.with_view(host_view)
             t_got_ns = clock.now_ns()
             image = resize_to(frame.image, perception.processing_size)
             t_resized_ns = clock.now_ns()
@@ -504,6 +511,8 @@ def run(open_camera: Callable[[], Camera], sender: Sender, perception: Perceptio
             else:
                 send_errors += 1
             t_done_ns = clock.now_ns()
+            if setup is not None:
+                setup.offer(frame.image, frame.t_capture_ns, tuple(blobs), t_done_ns, frame.seq)
             processed += 1
             if processed == 1:
                 # Camera open, models right, first packet out: the service is doing its job.

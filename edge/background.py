@@ -62,6 +62,7 @@ KIND = "blobcap-background"
 VERSION = 1
 
 __all__ = ["BackgroundModel", "Occupied", "build_background", "build_background_occupied", "changing", "box_of",
+           "capture_warnings",
            "save_background", "load_background", "thresholds", "foreground", "clean", "bounding_rect", "KIND",
            "VERSION"]
 
@@ -307,6 +308,33 @@ def bounding_rect(mask: np.ndarray, clean_px: int, margin_px: int = 0) -> tuple[
 
 
 # -- files -----------------------------------------------------------------------------------
+
+
+def capture_warnings(model: BackgroundModel, doubtful: np.ndarray | None = None, *, occupied: bool = False
+                     ) -> list[str]:
+    """What a user must know of a captured background, one line each (without "warning: "):
+    for an occupied capture, what was never seen empty and what may be a still body part
+    (`doubtful`); for a plain one, that the scene changed while it was averaged."""
+    out = []
+    if occupied:
+        if model.unseen is not None:
+            x, y, bw, bh = box_of(model.unseen)
+            out.append(f"{model.unseen.mean():.1%} of the image was never seen empty (within x {x}..{x + bw}, "
+                       f"y {y}..{y + bh} px): there every pixel is foreground and only the colour classes decide; "
+                       f"capture again with the performer elsewhere to model it")
+        if doubtful is not None and doubtful.any():
+            x, y, bw, bh = box_of(doubtful)
+            out.append(f"{doubtful.mean():.1%} of the image near the performer has the colour of one of its classes "
+                       f"in the background model (within x {x}..{x + bw}, y {y}..{y + bh} px): a body part that "
+                       f"stood still there more than half the time; the performer is not seen there")
+    else:
+        moving = changing(model)
+        if moving.mean() > 0.002:
+            x, y, bw, bh = box_of(moving)
+            out.append(f"the scene changed while it was captured ({moving.mean():.1%} of the image, within "
+                       f"x {x}..{x + bw}, y {y}..{y + bh} px, varied by more than 10 DN): someone or something moved "
+                       f"in view and is averaged into the model; capture the empty scene, or use --occupied")
+    return out
 
 
 def save_background(model: BackgroundModel, path: str | os.PathLike) -> None:

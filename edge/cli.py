@@ -206,11 +206,22 @@ def run(
             # would start off by the clock offset. A host that does not answer costs this wait
             # (and the client's warning), and capture times stay this PC's.
             sync.wait_synced(timeout_s=3.0)
+        setup = None
+        if sync is not None:
+            # The console's set-up (edge.setup): requests come on the same link, signed as the rest.
+            from edge.setup import EdgeSetup
+
+            size = tuple(cam.size)
+            setup = closing.enter_context(EdgeSetup(
+                sender.send, config.camera_id, sync.epoch, background_model, colour_model, perception, size,
+                lambda bg, col: agent.prepare_perception(bg, col, config, size, config.camera), clock,
+                paths=(config.background, config.colours)))
+            sync.on_setup = setup.handle
         # Under a Type=notify unit: readiness, status and watchdog (a no-op without $NOTIFY_SOCKET).
         notifier = closing.enter_context(Notifier())
         with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
             agent.run(lambda: open_camera(config.camera, clock=clock, timeline=sync), sender, perception, config,
-                      clock=clock, camera=cam, frames=frames, stop=stop, sync=sync, notifier=notifier)
+                      clock=clock, camera=cam, frames=frames, stop=stop, sync=sync, notifier=notifier, setup=setup)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
 
@@ -261,7 +272,7 @@ def background_capture(
     classes alone decide; the command says how much of the image that is and where. Ctrl-C
     aborts and writes nothing.
     """
-    from edge.background import box_of, build_background, build_background_occupied, changing, save_background
+    from edge.background import build_background, build_background_occupied, capture_warnings, save_background
     from hal.camera import open_camera
 
     if colours is not None and not occupied:
@@ -299,27 +310,8 @@ def background_capture(
     save_background(model, out)  # atomically: a crash or Ctrl-C now leaves no half file
     typer.echo(f"background of {model.frames} frames {model.size[0]}×{model.size[1]} from {camera} "
                f"written to {out}", err=True)
-    w, h = model.size
-    if occupied:
-        if model.unseen is not None:
-            x, y, bw, bh = box_of(model.unseen)
-            typer.echo(f"warning: {model.unseen.mean():.1%} of the image was never seen empty (within x {x}..{x + bw}, "
-                       f"y {y}..{y + bh} px): there every pixel is foreground and only the colour classes decide; "
-                       f"capture again with the performer elsewhere to model it", err=True)
-        if doubtful is not None and doubtful.any():
-            x, y, bw, bh = box_of(doubtful)
-            typer.echo(f"warning: {doubtful.mean():.1%} of the image near the performer has the colour of one of its "
-                       f"classes "
-                       f"in the background model (within x {x}..{x + bw}, y {y}..{y + bh} px): a body part that "
-                       f"stood still there more than half the time; the performer is not seen there", err=True)
-    else:
-        moving = changing(model)
-        if moving.mean() > 0.002:
-            x, y, bw, bh = box_of(moving)
-            typer.echo(f"warning: the scene changed while it was captured ({moving.mean():.1%} of the image, within "
-                       f"x {x}..{x + bw}, y {y}..{y + bh} px, varied by more than 10 DN): someone or something moved "
-                       f"in view and is averaged into the model; capture the empty scene, or use --occupied",
-                       err=True)
+    for line in capture_warnings(model, doubtful, occupied=occupied):
+        typer.echo(f"warning: {line}", err=True)
 
 
 def _images(cam: Camera, frames: int, progress: _Progress, stop: threading.Event | None = None, every: int = 1
@@ -388,7 +380,7 @@ def colours_learn(
     with `blobcap-edge record --camera sim://...`): every class's pixels from the label images.
     Both may be given; their pixels are pooled.
     """
-    from edge.colour import diagnose, learn, save_colours, take_blobs, take_samples
+    from edge.colour import diagnose, learn, report_lines, save_colours, take_blobs, take_samples
     from hal.errors import ConfigError
 
     images, regions = list(image or []), [_parse_region(r, len(image or [])) for r in region or []]
@@ -428,24 +420,8 @@ def colours_learn(
         missing = [n for n in Perception.CLASS_NAMES if n not in samples]
         hint = (": add " + " ".join(f"--region {n}=x,y,w,h" for n in missing)) if missing else ""
         raise ConfigError(f"colours learn: {exc}{hint}") from None
-    reports = diagnose(model, samples)
-    typer.echo(f"{'class':<10} {'pixels':>7} {'error DN²':>15} {'threshold':>9} {'own':>6}  taken by others", err=True)
-    for r in reports:
-        others = ", ".join(f"{k} {v:.1%}" for k, v in sorted(r.taken.items(), key=lambda kv: -kv[1]) if v >= 0.001)
-        typer.echo(f"{r.name:<10} {r.pixels:>7} {r.error_median_dn2:>6.0f} / {r.error_p99_dn2:>6.0f} "
-                   f"{r.threshold_dn2:>9.0f} {r.own:>6.1%}  {others or '-'}", err=True)
-    typer.echo("(error DN²: median / 99th percentile of the class's training pixels; own: the share of them "
-               "it keeps)", err=True)
-    for r in reports:
-        if r.two_colours is not None:
-            typer.echo(f"warning: class {r.name} holds two colours ({r.two_colours[0]:.0%} of its pixels apart from "
-                       f"the rest, separation {r.two_colours[1]:.1f}): its threshold ({r.threshold_dn2:.0f} DN²) "
-                       f"spans both and will take other colours; train each as a class of its own", err=True)
-        for other, share in r.taken.items():
-            if other != "none" and share > 0.05:
-                typer.echo(f"warning: class {other} takes {share:.0%} of {r.name}'s training pixels: the two "
-                           f"colours overlap; give regions that hold only each class, or expect the tracker "
-                           f"to tell them apart by place alone", err=True)
+    for line in report_lines(diagnose(model, samples)):
+        typer.echo(line, err=True)
     save_colours(model, out)
     counts = ", ".join(f"{name} {sum(len(p) for p in samples[name])} px" for name in model.names)
     typer.echo(f"colour model ({counts}) written to {out}", err=True)

@@ -123,7 +123,7 @@ CLASS_PARTS: dict[str, tuple[str, ...]] = {
 CAP_CLASS_PARTS: dict[str, tuple[str, ...]] = {"cap": ("head",), "skin": ("left_hand", "right_hand"),
                                                **{k: v for k, v in CLASS_PARTS.items() if k != "skin"}}
 
-__all__ = ["ROLES", "DEFAULT_ROLES", "ColourClass", "ColourModel", "ColourLUT", "ClassReport", "fit_class", "learn", "classify", "class_errors",
+__all__ = ["ROLES", "DEFAULT_ROLES", "ColourClass", "ColourModel", "ColourLUT", "ClassReport", "report_lines", "fit_class", "learn", "classify", "class_errors",
            "diagnose", "two_colours",
            "save_colours", "load_colours", "region_pixels", "point_pixels", "label_samples", "take_samples", "take_parts", "take_blobs",
            "lut_disagreement", "CLASS_PARTS", "CAP_CLASS_PARTS"]
@@ -639,9 +639,13 @@ def two_colours(pixels_bgr: np.ndarray) -> tuple[float, float]:
 
 
 def diagnose(model: ColourModel, samples: Mapping[str, Sequence[np.ndarray]]) -> tuple[ClassReport, ...]:
-    """A `ClassReport` per class of `model` from the training pixels it was learned from."""
+    """A `ClassReport` per class of `model` that has training pixels in `samples` (the pixels it
+    was learned from; a class without any, e.g. one kept from an earlier model, is not reported,
+    but still counts as one that may take the others' pixels)."""
     out = []
     for k, c in enumerate(model.classes):
+        if not samples.get(c.name):
+            continue
         p = np.concatenate([_as_pixels(a, f"colour class {c.name}") for a in samples[c.name]]).astype(np.uint8)
         err, _ = class_errors(c.coeffs, p)
         got = _classify_pixels(model, p)
@@ -652,6 +656,30 @@ def diagnose(model: ColourModel, samples: Mapping[str, Sequence[np.ndarray]]) ->
         out.append(ClassReport(c.name, len(p), float(np.median(err)), float(np.percentile(err, 99)), c.threshold,
                                float(np.mean(got == k + 1)), taken, split))
     return tuple(out)
+
+
+def report_lines(reports: Sequence[ClassReport]) -> list[str]:
+    """What `colours learn` (and the console) show of `diagnose`'s reports: a table of each
+    class's pixels, training error, threshold, the share it keeps and who takes the rest, then a
+    "warning: ..." line per class that holds two colours or whose pixels another class takes."""
+    lines = [f"{'class':<10} {'pixels':>7} {'error DN²':>15} {'threshold':>9} {'own':>6}  taken by others"]
+    for r in reports:
+        others = ", ".join(f"{k} {v:.1%}" for k, v in sorted(r.taken.items(), key=lambda kv: -kv[1]) if v >= 0.001)
+        lines.append(f"{r.name:<10} {r.pixels:>7} {r.error_median_dn2:>6.0f} / {r.error_p99_dn2:>6.0f} "
+                     f"{r.threshold_dn2:>9.0f} {r.own:>6.1%}  {others or '-'}")
+    lines.append("(error DN²: median / 99th percentile of the class's training pixels; own: the share of them "
+                 "it keeps)")
+    for r in reports:
+        if r.two_colours is not None:
+            lines.append(f"warning: class {r.name} holds two colours ({r.two_colours[0]:.0%} of its pixels apart from "
+                         f"the rest, separation {r.two_colours[1]:.1f}): its threshold ({r.threshold_dn2:.0f} DN²) "
+                         f"spans both and will take other colours; train each as a class of its own")
+        for other, share in r.taken.items():
+            if other != "none" and share > 0.05:
+                lines.append(f"warning: class {other} takes {share:.0%} of {r.name}'s training pixels: the two "
+                             f"colours overlap; give regions that hold only each class, or expect the tracker "
+                             f"to tell them apart by place alone")
+    return lines
 
 
 def save_colours(model: ColourModel, path: str | os.PathLike) -> None:

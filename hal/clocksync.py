@@ -35,10 +35,11 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
-from hal import auth, wire
+from hal import auth, setupwire, wire
 from hal.clock import Anchor, Clock, ClockModel, IDENTITY, SyncState, SystemClock, domain_id
 from hal.errors import WireError
 
@@ -257,6 +258,9 @@ class SyncClient:
         self._host_has_model = False            # the host answered one of those: it converts with it
         self._send_now = False
         self._correction: wire.Correction | None = None   # the host's newest, not yet taken
+        # The console's set-up requests (hal.setupwire) go to this (edge.setup.EdgeSetup.handle);
+        # None: they are ignored.
+        self.on_setup: Callable[[Any], None] | None = None
         self.corrections = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -341,6 +345,10 @@ class SyncClient:
             reply = wire.decode_message(data)
         except WireError as exc:
             logger.debug("clock sync camera %d: bad datagram from the host: %s", self.camera_id, exc)
+            return
+        if isinstance(reply, setupwire.SetupRequest):
+            if self.on_setup is not None:
+                self.on_setup(reply)
             return
         if isinstance(reply, wire.Correction):
             with self._lock:

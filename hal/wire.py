@@ -119,6 +119,9 @@ times with, and, for replayed takes, a request to place the take on the host's s
      32   4  view_deg, float32: where this camera stands as the subject now faces it
      36   4  reserved, 0
      40   4  CRC-32 of bytes 0..39
+
+Types 6, 7 and 8 (the console's set-up requests, the edge's replies and its preview slices)
+share this header too; their layout is in `hal.setupwire`, which `decode_message` hands them to.
 """
 
 from __future__ import annotations
@@ -128,6 +131,7 @@ import math
 import struct
 import zlib
 from dataclasses import dataclass, field
+from typing import Any
 
 from hal.clock import ClockModel
 from hal.auth import TAG_SIZE, RigKey
@@ -142,7 +146,9 @@ MSG_SYNC_REQUEST = 2
 MSG_SYNC_REPLY = 3
 MSG_END_OF_STREAM = 4
 MSG_CORRECTION = 5
-MESSAGE_TYPES = (MSG_BLOBS, MSG_SYNC_REQUEST, MSG_SYNC_REPLY, MSG_END_OF_STREAM, MSG_CORRECTION)
+MSG_SETUP, MSG_SETUP_REPLY, MSG_PREVIEW = 6, 7, 8    # hal.setupwire: the console's set-up of an edge
+MESSAGE_TYPES = (MSG_BLOBS, MSG_SYNC_REQUEST, MSG_SYNC_REPLY, MSG_END_OF_STREAM, MSG_CORRECTION, MSG_SETUP,
+                 MSG_SETUP_REPLY, MSG_PREVIEW)
 MAX_DATAGRAM = 1200
 
 FLAG_DAMAGED_FRAME = 0x1
@@ -367,7 +373,7 @@ class Correction:
     view_deg: float | None = None
 
 
-Message = BlobPacket | SyncRequest | SyncReply | EndOfStream | Correction
+Message = BlobPacket | SyncRequest | SyncReply | EndOfStream | Correction | Any   # Any: hal.setupwire's three
 
 
 def _u32_ns(value: int) -> int:
@@ -408,6 +414,10 @@ def encode_message(message: Message) -> bytes:
     except struct.error as exc:
         raise WireError(f"{type(message).__name__} from camera {getattr(message, 'camera_id', '?')}: "
                         f"a field is out of range ({exc})") from exc
+    if type(message).__module__ == "hal.setupwire":
+        from hal import setupwire
+
+        return setupwire.encode(message)
     raise TypeError(f"not a blobcap message: {message!r}")
 
 
@@ -449,7 +459,9 @@ class AuthError(WireError):
 AUTH_CAUSES = ("unsigned", "wrong key", "bad tag", "malformed")
 _TAG_LEN_AT = 10                 # every message but the blob packet: tag length, key id at 10, 11
 _BLOB_TAG_LEN_AT = 52            # the blob packet: at 52, 53 (its bytes 10..11 are the blob count)
-_MIN_MESSAGE = min(CORRECTION_SIZE, END_OF_STREAM_SIZE, SYNC_REPLY_SIZE, SYNC_REQUEST_SIZE, HEADER_SIZE + _CRC.size)
+_SETUP_MIN_SIZE = 24 + _CRC.size      # hal.setupwire's header and CRC, with no payload
+_MIN_MESSAGE = min(CORRECTION_SIZE, END_OF_STREAM_SIZE, SYNC_REPLY_SIZE, SYNC_REQUEST_SIZE, HEADER_SIZE + _CRC.size,
+                   _SETUP_MIN_SIZE)
 
 
 def _auth_at(data: bytes | bytearray) -> int:
@@ -546,4 +558,8 @@ def decode_message(data: bytes) -> Message:
             raise WireError(f"correction for camera {cam}: view_deg {view!r} is not an angle in [-180, 180]")
         return Correction(cam, epoch, sequence, bool(what & SWAP_HANDS), bool(what & SWAP_FEET), t_cap,
                           float(view) if what & VIEW_VALID else None)
+    if kind in (MSG_SETUP, MSG_SETUP_REPLY, MSG_PREVIEW):
+        from hal import setupwire    # its own module (its layout there); imports this one
+
+        return setupwire.decode(data)
     raise WireError(f"blobcap message: unknown message type {kind}")

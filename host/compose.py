@@ -112,6 +112,13 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
         edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
             board.attach(stats=receiver.stats)
+            if feedback and hasattr(receiver, "send_to_camera"):
+                # The console's set-up of the edges (host.setup): live only, like the feedback.
+                from host.setup import SetupHub
+
+                hub = SetupHub(receiver.send_to_camera, receiver.sync_epoch, rig.names, clock)
+                receiver.setup = hub
+                board.attach(setup=hub)
         yield Host(rig=rig, config=pipeline, receiver=receiver, pipeline=pipe,
                    feedback=edge_feedback, relay=robot, view=view, recorder=recorder, export_sinks=list(export_sinks),
                    board=board)

@@ -1018,6 +1018,8 @@ class Receiver:
         self.link = link
         self.tap = tap
         self.key = key
+        # host.setup.SetupHub: takes the edges' set-up replies and previews (None: counted as strays).
+        self.setup: Any = None
         self.config = config or ReceiverConfig()
         self.clock = clock or getattr(link, "clock", None) or SystemClock()
         self.assembler = self.config.assembler(camera_ids, offsets_ns)
@@ -1078,6 +1080,8 @@ class Receiver:
                 self._answer(message, t_received_ns, source)
             elif isinstance(message, wire.EndOfStream):
                 return self.assembler.end_of_stream(message, t_received_ns)
+            elif self.setup is not None and self.setup.on_message(message, t_received_ns):
+                pass       # an edge's set-up reply or preview slice, for the console
             else:  # a reply is the host's own kind of message: nothing sends one to a host
                 self.assembler.note_malformed(source)
             return self.assembler.poll(t_received_ns)

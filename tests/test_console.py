@@ -225,7 +225,7 @@ def test_page_status_and_single_frame_endpoints(served):
         assert r.headers["Content-Type"].startswith("text/html")
         assert "default-src 'self'" in r.headers["Content-Security-Policy"]
         page = r.read()
-    assert page == page_html() and b'src="stream.mjpg"' in page and b"status.json" in page
+    assert page == page_html() and b'"stream.mjpg"' in page and b"status.json" in page
     with urllib.request.urlopen(server.url + "status.json", timeout=5) as r:
         assert r.headers["Content-Type"] == "application/json" and r.headers["Cache-Control"] == "no-store"
         s = strict_json(r.read())
@@ -509,9 +509,10 @@ def test_page_needs_nothing_from_the_network():
     assert page.count('"http://www.w3.org/2000/svg"') == 1
     assert not re.search(r"(?i)\b(?:https?|wss?|ftp):", page.replace('"http://www.w3.org/2000/svg"', '""'))
     assert not re.search(r"""(?i)(?:src|href|action)\s*=\s*["']?//""", page)
-    assert not re.search(r"(?i)@import|url\(", page)
+    # CSS url(...) (not a script's URL.createObjectURL / revokeObjectURL of a fetched preview)
+    assert not re.search(r"(?i)@import|(?<![.\w])url\(", page)
     assert page.count("<script") == 1 and "<script src" not in page and "<link" not in page
-    assert "fetch(\"status.json\"" in page and 'src="stream.mjpg"' in page
+    assert "fetch(\"status.json\"" in page and '"stream.mjpg"' in page
 
 
 # -- the CLI ----------------------------------------------------------------------------------------------

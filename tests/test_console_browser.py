@@ -157,3 +157,54 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
     assert not live.errors
     severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
     assert not severe, severe                                             # no script error, nothing blocked
+
+
+def test_an_operator_teaches_a_running_edge_a_colour_class_by_drawing_on_its_preview(browser, tmp_path):
+    """The set-up panel in the browser, on a live edge process whose shirt class was learned from
+    the wall (its torso lost): Look shows the edge's preview; a rectangle dragged over the shirt
+    with the mouse and Learn class make the edge find the torso, with no restart."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from setup_helpers import live_edge
+
+    with live_edge(tmp_path) as edge:
+        _, tracked_before = edge.torso_error_px()
+        assert tracked_before < 0.5
+        browser.get(edge.url)
+        wait_until(lambda: browser.find_element("id", "setup").is_displayed(), "the set-up panel", 15, POLL_S)
+        browser.find_element("id", "setuplook").click()
+        wait_until(lambda: browser.execute_script(
+            "const i = document.getElementById('setupimg'); return i.complete && i.naturalWidth === 480;"),
+            "the edge's preview on the page", 30, POLL_S)
+        wait_until(lambda: browser.execute_script(
+            "return (setup.cameras[0] || {}).status !== null && (setup.cameras[0] || {}).status !== undefined;"),
+            "the edge's status (its calibrated size)", 15, POLL_S)
+        # Drag over the torso where the simulator says it is in the frame shown (calibrated 640
+        # px wide -> shown width): the page holds that preview still while regions are drawn.
+        # (Look is turned off first, so the test knows which frame it draws on.)
+        browser.find_element("id", "setuplook").click()
+        seq = browser.execute_script("return setup.shownSeq;")
+        x, y = edge.torso_box(seq)
+        canvas = browser.find_element("id", "setupdraw")
+        # Wholly in view: WebDriver's offsets are from the centre of the element's visible part.
+        browser.execute_script("arguments[0].scrollIntoView({block: 'center'});", canvas)
+        shown_w = canvas.size["width"]
+        scale = shown_w / 640.0
+        left, top = -canvas.size["width"] / 2, -canvas.size["height"] / 2      # offsets are from its centre
+        (ActionChains(browser).move_to_element_with_offset(canvas, int(left + x * scale + 1), int(top + y * scale + 1))
+         .click_and_hold().move_by_offset(int(20 * scale) - 2, int(20 * scale) - 2).release().perform())
+        assert browser.find_element("id", "setupnreg").text.startswith("1 (on preview")
+        name = browser.find_element("id", "setupclass")
+        name.clear()
+        name.send_keys("shirt")
+        browser.find_element("css selector", ".setuprole[value='torso']").click()
+        browser.find_element("id", "setuplearn").click()
+        log = wait_until(lambda: (lambda t: t if "learn done" in t or "learn failed" in t else None)(
+            browser.find_element("id", "setuplog").text), "the edge's answer on the page", 60, POLL_S)
+        assert "learn done" in log and "shirt" in log, log
+        after, tracked_after = edge.torso_error_px()
+        # Measured: about 1 px median, tracked in every packet.
+        assert tracked_after == 1.0 and after < 5.0
+        wait_until(lambda: "not saved: colours" in browser.find_element("id", "setupunsaved").text,
+                   "the page to say the model is not saved", 15, POLL_S)
+    severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
+    assert not severe, severe

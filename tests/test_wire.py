@@ -107,7 +107,7 @@ def _corrupt(data: bytes, offset: int, value: bytes, fix_crc: bool = True) -> by
     (lambda d: d + bytes(MAX_DATAGRAM), "more than the 1200-byte maximum"),
     (lambda d: _corrupt(d, 0, b"XXXX"), "bad magic"),
     (lambda d: _corrupt(d, 4, b"\x02"), "version 2, this host reads version 1"),
-    (lambda d: _corrupt(d, 5, b"\x07"), "unknown message type 7"),
+    (lambda d: _corrupt(d, 5, b"\x09"), "unknown message type 9"),
     (lambda d: _corrupt(d, 100, b"\xff", fix_crc=False), "bad checksum"),
     (lambda d: _corrupt(d, 56 + 32, b"\x00"), "bad or repeated blob id 0"),
     (lambda d: _corrupt(d, 56, b"\x09"), "bad or repeated blob id 9"),

@@ -173,6 +173,7 @@ class StatusBoard:
         self._robot = _Cached("robot", None, self._max_age_s)
         self._frames: Callable[[], tuple[int, bytes] | None] | None = None
         self._frames_warned = False
+        self.setup: Any = None      # host.setup.SetupHub: the cameras' set-up (None: not offered)
 
     # -- wiring ------------------------------------------------------------------------------------
 
@@ -180,8 +181,11 @@ class StatusBoard:
                frames: Callable[[], tuple[int, bytes] | None] | None = None,
                scene: Callable[[], Mapping[str, Any]] | None = None,
                robot: Callable[[], Mapping[str, Any] | None] | None = None,
-               camera_names: Sequence[str] | None = None) -> "StatusBoard":
-        """Set the providers given (the others stay as they are). Safe while readers run."""
+               camera_names: Sequence[str] | None = None, setup: Any = None) -> "StatusBoard":
+        """Set the providers given (the others stay as they are). Safe while readers run.
+        setup: the `host.setup.SetupHub` the console's set-up panel talks to."""
+        if setup is not None:
+            self.setup = setup
         if stats is not None:
             self._stats.fn = stats
         if scene is not None:

@@ -4,7 +4,7 @@
     with ConsoleServer(board, ConsoleConfig.parse("127.0.0.1:8080")).start() as server:
         print(server.url)           # http://127.0.0.1:8080/
 
-Endpoints (GET; anything else is 404, other methods 501):
+Endpoints (GET, and the one POST below; anything else is 404, other methods 501):
 
 * ``/`` (and ``/index.html``): the page, one self-contained HTML file (no external URL: it works
   on a closed network). It polls ``status.json`` about 10 times a second and shows the view.
@@ -19,6 +19,16 @@ Endpoints (GET; anything else is 404, other methods 501):
   when its closing boundary has arrived. At most `max_streams` clients at once; beyond that 503
   (with ``Retry-After``).
 * ``/frame.jpg``: the latest frame alone (503 while there is none).
+* ``/setup/cameras.json``: the cameras' set-up state (`host.setup.SetupHub.cameras`, and its
+  counters as ``stats``); ``"available": false`` and the reason in a run without live edges.
+* ``/setup/preview.jpg?camera=N&mode=frame|mask|classes&width=W``: camera N's newest preview
+  (asking its edge for them while polled; ``X-Preview-Size: WxH``); 204 with ``X-Preview-Wait``
+  until one has come.
+* ``/setup/reply.json?id=K``: what set-up request K got so far (state, the edge's lines).
+* POST ``/setup/request``: ``{"camera": N, "op": "background"|"learn"|"save", "args": {...}}``
+  (`hal.setupwire.SetupRequest`) -> ``{"id": K}``; 409 with the reason when the edge cannot take
+  it. Only with ``Content-Type: application/json`` and ``X-Blobcap-Console: 1``, which no other
+  site's page can make a browser send (403 otherwise).
 
 Real-time rules: the server only reads the board; it never holds a lock the fusion loop waits
 for longer than the board's few stores. Requests are parsed on their own threads (a
@@ -69,6 +79,8 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_ADDRESS = "127.0.0.1:8080"
 _STATUS_MAX_AGE_S = 0.05
+SETUP_HEADER = "X-Blobcap-Console"
+_MAX_BODY = 16384
 _TOKEN_RE = re.compile(r"[A-Za-z0-9_.~-]{8,256}")    # URL- and cookie-safe as is: no quoting anywhere
 
 
@@ -248,19 +260,25 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         logger.debug("console: %s %s", self.address_string(), format % args)
 
+    def _admit(self, console: "ConsoleServer", query: str) -> bool:
+        """The access check of every request: False when refused (the refusal is sent)."""
+        access = check_token(console.token, query=query, cookie=self.headers.get("Cookie"),
+                             cookie_name=console.cookie_name, authorization=self.headers.get("Authorization"))
+        self._set_cookie = None
+        if not access.allowed:
+            self._refuse(access)
+            return False
+        if access is Access.QUERY:
+            # HttpOnly: no script needs it; SameSite=Strict: another site's page cannot use it.
+            self._set_cookie = f"{console.cookie_name}={console.token}; Path=/; HttpOnly; SameSite=Strict"
+        return True
+
     def do_GET(self) -> None:  # noqa: N802 - the base class's name
         console = self.server.console
         path, _, query = self.path.partition("?")
         try:
-            access = check_token(console.token, query=query, cookie=self.headers.get("Cookie"),
-                                 cookie_name=console.cookie_name, authorization=self.headers.get("Authorization"))
-            self._set_cookie = None
-            if not access.allowed:
-                self._refuse(access)
+            if not self._admit(console, query):
                 return
-            if access is Access.QUERY:
-                # HttpOnly: no script needs it; SameSite=Strict: another site's page cannot use it.
-                self._set_cookie = f"{console.cookie_name}={console.token}; Path=/; HttpOnly; SameSite=Strict"
             if path in ("/", "/index.html"):
                 self._send(HTTPStatus.OK, "text/html; charset=utf-8", console.page)
             elif path == "/status.json":
@@ -273,12 +291,112 @@ class _Handler(BaseHTTPRequestHandler):
                     self._send(HTTPStatus.SERVICE_UNAVAILABLE, "text/plain; charset=utf-8", b"no frame yet\n")
                 else:
                     self._send(HTTPStatus.OK, "image/jpeg", frame[1])
+            elif path.startswith("/setup/"):
+                self._setup_get(console, path, parse_qs(query))
             elif path == "/favicon.ico":
                 self._send(HTTPStatus.NO_CONTENT, "image/x-icon", b"")
             else:
                 self._send(HTTPStatus.NOT_FOUND, "text/plain; charset=utf-8", b"not found\n")
         except (ConnectionError, TimeoutError):   # the client left, or took nothing for send_timeout_s
             self.close_connection = True
+
+    def do_POST(self) -> None:  # noqa: N802 - the base class's name
+        console = self.server.console
+        path, _, query = self.path.partition("?")
+        try:
+            if not self._admit(console, query):
+                return
+            if path != "/setup/request":
+                self._send(HTTPStatus.NOT_FOUND, "text/plain; charset=utf-8", b"not found\n")
+                return
+            # A header no cross-site form can send, and JSON only: another site's page cannot
+            # make a logged-in browser set an edge up (it would need a CORS preflight we never answer).
+            if self.headers.get(SETUP_HEADER) != "1" or not (self.headers.get("Content-Type") or "").startswith(
+                    "application/json"):
+                self._text(HTTPStatus.FORBIDDEN, f"console: a set-up request needs Content-Type application/json "
+                                                 f"and the header {SETUP_HEADER}: 1 (the console page sends both)")
+                return
+            length = int(self.headers.get("Content-Length") or 0)
+            if not 0 < length <= _MAX_BODY:
+                self._text(HTTPStatus.BAD_REQUEST, f"console: a set-up request body of {length} bytes; give 1.."
+                                                   f"{_MAX_BODY} bytes of JSON")
+                return
+            try:
+                body = json.loads(self.rfile.read(length))
+                camera, op, args = int(body["camera"]), str(body["op"]), body.get("args") or {}
+            except (ValueError, KeyError, TypeError) as exc:
+                self._text(HTTPStatus.BAD_REQUEST, f"console: a set-up request is JSON {{\"camera\": N, \"op\": "
+                                                   f"OP, \"args\": {{...}}}}: {exc}")
+                return
+            hub = self._hub(console)
+            if hub is None:
+                return
+            from host.setup import SetupError
+
+            try:
+                rid = hub.request(camera, op, args)
+            except SetupError as exc:
+                self._text(HTTPStatus.CONFLICT, str(exc))
+                return
+            self._send(HTTPStatus.OK, "application/json", json.dumps({"id": rid}).encode())
+        except (ConnectionError, TimeoutError):
+            self.close_connection = True
+
+    def _text(self, status: HTTPStatus, text: str) -> None:
+        self._send(status, "text/plain; charset=utf-8", (text.rstrip("\n") + "\n").encode())
+
+    def _hub(self, console: "ConsoleServer", path: str = "") -> Any:
+        hub = getattr(console.board, "setup", None)
+        if hub is None:
+            self._text(HTTPStatus.NOT_FOUND, "console: no camera set-up in this run (it needs live edges: "
+                                             "blobcap-host run or demo)")
+        return hub
+
+    def _setup_get(self, console: "ConsoleServer", path: str, q: dict[str, list[str]]) -> None:
+        if path == "/setup/cameras.json" and getattr(console.board, "setup", None) is None:
+            # Not an error for the page, which asks in every run: the panel is just not shown.
+            self._send(HTTPStatus.OK, "application/json", json.dumps(
+                {"cameras": [], "available": False, "reason": "no camera set-up in this run (it needs live edges: "
+                                                              "blobcap-host run or demo)"}).encode())
+            return
+        hub = self._hub(console)
+        if hub is None:
+            return
+        from host.setup import SetupError
+
+        def arg(name: str, default: str | None = None) -> str:
+            v = q.get(name, [default])[0]
+            if v is None:
+                raise ValueError(f"{name} is missing")
+            return v
+
+        try:
+            if path == "/setup/cameras.json":
+                self._send(HTTPStatus.OK, "application/json",
+                           json.dumps({"cameras": hub.cameras(), "stats": hub.stats(), "available": True}).encode())
+            elif path == "/setup/reply.json":
+                got = hub.reply(int(arg("id")))
+                if got is None:
+                    self._text(HTTPStatus.NOT_FOUND, f"console: no set-up request {arg('id')} (too old, or not "
+                                                     f"this host's)")
+                else:
+                    self._send(HTTPStatus.OK, "application/json", json.dumps(got).encode())
+            elif path == "/setup/preview.jpg":
+                camera, mode, width = int(arg("camera")), arg("mode", "frame"), int(arg("width", "320"))
+                preview = hub.preview(camera, mode, width)
+                if preview is None:    # asked for: 204 (no error for a page that polls), and why
+                    self._send(HTTPStatus.NO_CONTENT, "text/plain; charset=utf-8", b"",
+                               (("X-Preview-Wait", f"waiting for camera {camera}'s {mode} preview"),))
+                else:
+                    self._send(HTTPStatus.OK, "image/jpeg", preview.jpeg,
+                               (("X-Preview-Size", f"{preview.size[0]}x{preview.size[1]}"),
+                                ("X-Preview-Number", str(preview.number)), ("X-Preview-Seq", str(preview.seq))))
+            else:
+                self._text(HTTPStatus.NOT_FOUND, "not found")
+        except ValueError as exc:
+            self._text(HTTPStatus.BAD_REQUEST, f"console: {path}: {exc}")
+        except SetupError as exc:
+            self._text(HTTPStatus.CONFLICT, str(exc))
 
     def _refuse(self, access: Access) -> None:
         if access is Access.MISSING:
