@@ -247,6 +247,27 @@ def test_free_running_cameras_and_a_board_that_never_stands_still_are_told_to_ho
     assert "hold the board still" in str(result.exception)
 
 
+def test_free_running_cameras_and_a_board_held_still_at_each_pose_calibrate_within_5_mm(tmp_path):
+    """The same free-running cameras with the board held still at each pose for 1.5 s and carried
+    to the next in 0.5 s (`board_path=poses`), the floor board as before, true intrinsics: the
+    views of a board standing still are paired across cameras (126 of 195 kept, measured), and
+    every camera comes within 5 mm and 0.2° (measured: 1.6-3.4 mm, 0.03-0.07°)."""
+    wave = _record_rig(tmp_path / "wave", f"phase=random&board={BOARD_TEXT}&board_path=poses&fps=4", 96)
+    floor = _record_rig(tmp_path / "floor", f"phase=random&board={FLOOR_TEXT}&board_path=floor&fps=4", 8)
+    truth = Rig.load(wave[0] / "rig.toml")
+    Rig.of(list(truth)).dump(tmp_path / "intrinsics.toml")
+    args = ["calibrate", "rig", *map(str, wave), "--board", BOARD_TEXT, "--floor-board", FLOOR_TEXT,
+            "--intrinsics", str(tmp_path / "intrinsics.toml"), "--out", str(tmp_path / "rig.toml")]
+    for f in floor:
+        args += ["--floor", str(f)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "left out: the board moved between the cameras' instants" in result.output
+    for got, want in zip(Rig.load(tmp_path / "rig.toml"), truth):
+        mm, deg = pose_difference(got, want)
+        assert mm < 5.0 and deg < 0.2, (got.name, mm, deg)
+
+
 def test_takes_on_different_clocks_are_refused(tmp_path):
     paths = _record_rig(tmp_path, f"board={BOARD_TEXT}&fps=4", 2)
     manifest = paths[1] / "take.toml"

@@ -21,6 +21,10 @@ the board is plain card). Paths:
 * ``near``: held in front of one camera (the URL's ``camera``), near enough to span about half
   its image, moved across it towards the corners and tilted up to ±30° each way: the views that
   camera's intrinsic calibration needs (`blobcap-edge calibrate intrinsics`).
+* ``poses``: the ``wave`` path held still: the board stands at each pose for 1.5 s, then is
+  carried to the next in 0.5 s (one pose per 2 s of the wave: the same volume and turns). What
+  an operator does for free-running cameras, whose frames of one instant are up to a frame
+  period apart: only views of a board standing still can be paired.
 * ``floor``: lying flat on the floor, its centre at the world origin, its x along world x, printed
   face up: the view that puts a calibrated rig's world where the simulator's is.
 
@@ -40,7 +44,8 @@ from hal.intrinsics import Board
 
 __all__ = ["BoardPose", "BoardPath", "BoardPrint", "PATHS", "volume_centre"]
 
-PATHS = ("wave", "floor", "near")
+PATHS = ("wave", "poses", "floor", "near")
+_HOLD_S, _MOVE_S = 1.5, 0.5           # poses: still, then carried to the next
 
 _TEXELS_PER_SQUARE = 40
 _CARD_BGR = (205, 205, 205)        # the back of the board: plain grey card
@@ -86,7 +91,7 @@ def _frame(face: np.ndarray, roll_rad: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class BoardPath:
-    """Where the board is over time. kind: "wave" or "floor". centre_m: the volume's centre (wave),
+    """Where the board is over time. kind: one of PATHS. centre_m: the volume's centre (wave),
     azimuths_rad: the cameras' bearings from it, size_m: the board's (width, height) and its
     centre in the board frame (m)."""
 
@@ -136,6 +141,12 @@ class BoardPath:
         t = float(t_s)
         if self.kind == "near":
             return self._near(t, bc)
+        if self.kind == "poses":
+            # Wave time in steps: constant while held, a smooth ramp to the next pose while carried.
+            period = _HOLD_S + _MOVE_S
+            k, into = divmod(t, period)
+            u = min(1.0, max(0.0, (into - _HOLD_S) / _MOVE_S))
+            t = period * (k + 0.5 * (1.0 - math.cos(math.pi * u)))
         az = self._sweep(t)
         el = self.elevation_rad + math.radians(20.0) * math.sin(2 * math.pi * t / 7.0)
         face = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])

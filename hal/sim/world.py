@@ -67,8 +67,10 @@ SIM_SCHEME = Scheme(
         "performer": Opt(bool, True, "off renders the empty room (default off when a board is drawn)"),
         "cap": Opt(bool, False, "the performer wears a cyan cap over the whole head (a head class of its own)"),
         "board": Opt(str, "", "a calibration board to draw, e.g. charuco:5x7:0.15:0.11 or chessboard:9x6:0.1"),
-        "board_path": Opt(str, "wave", "the board waved through the cameras' volume, or lying on the floor at "
-                                       "the origin, or held near this camera (its intrinsics)", choices=("wave", "floor", "near")),
+        "board_path": Opt(str, "wave", "the board waved through the cameras' volume (poses: held still at "
+                                       "each pose, for free-running cameras), or lying on the floor at the "
+                                       "origin, or held near this camera (its intrinsics)",
+                          choices=("wave", "poses", "floor", "near")),
         "seed": Opt(int, 0, "sensor noise seed", min=0),
         "noise": Opt(float, 2.0, "sensor noise sigma DN", min=0.0, max=50.0),
         "flicker": Opt(float, 0.0, "global gain flicker amplitude", min=0.0, max=0.5),
