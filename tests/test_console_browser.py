@@ -159,10 +159,12 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
     assert not severe, severe                                             # no script error, nothing blocked
 
 
-def test_an_operator_teaches_a_running_edge_a_colour_class_by_drawing_on_its_preview(browser, tmp_path):
+@pytest.mark.parametrize("mark", ["drag", "click"])
+def test_an_operator_teaches_a_running_edge_a_colour_class_by_drawing_on_its_preview(browser, tmp_path, mark):
     """The set-up panel in the browser, on a live edge process whose shirt class was learned from
     the wall (its torso lost): Look shows the edge's preview; a rectangle dragged over the shirt
-    with the mouse and Learn class make the edge find the torso, with no restart."""
+    with the mouse (or one click on it: the patch of its colour around the click) and Learn class
+    make the edge find the torso, with no restart."""
     from selenium.webdriver.common.action_chains import ActionChains
     from setup_helpers import live_edge
 
@@ -190,8 +192,12 @@ def test_an_operator_teaches_a_running_edge_a_colour_class_by_drawing_on_its_pre
         shown_w = canvas.size["width"]
         scale = shown_w / 640.0
         left, top = -canvas.size["width"] / 2, -canvas.size["height"] / 2      # offsets are from its centre
-        (ActionChains(browser).move_to_element_with_offset(canvas, int(left + x * scale + 1), int(top + y * scale + 1))
-         .click_and_hold().move_by_offset(int(20 * scale) - 2, int(20 * scale) - 2).release().perform())
+        if mark == "drag":
+            (ActionChains(browser).move_to_element_with_offset(canvas, int(left + x * scale + 1), int(top + y * scale + 1))
+             .click_and_hold().move_by_offset(int(20 * scale) - 2, int(20 * scale) - 2).release().perform())
+        else:
+            (ActionChains(browser).move_to_element_with_offset(canvas, int(left + (x + 10) * scale),
+                                                               int(top + (y + 10) * scale)).click().perform())
         assert browser.find_element("id", "setupnreg").text.startswith("1 (on preview")
         name = browser.find_element("id", "setupclass")
         name.clear()
