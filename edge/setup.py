@@ -95,7 +95,8 @@ def render_preview(image_bgr: np.ndarray, perception: Perception, colours: Colou
                 x, y, rw, rh = rect
                 cv2.rectangle(view, (x, y), (x + rw - 1, y + rh - 1), (0, 200, 255), 1)
         elif mode == "classes":
-            labels = classify(colours, small)
+            # The model's own table (built once per model, as 2DPM's is): class labels, not the tracker's.
+            labels = colours.lut(perception.config.lut_bits).classify(small)
             view = np.zeros_like(small)
             view[fg > 0] = (90, 90, 90)
             for k in range(len(colours.classes)):
