@@ -31,8 +31,9 @@ TORSO, HEAD = wire.BLOB_NAMES.index("torso"), wire.BLOB_NAMES.index("head")
 # -- the bytes ---------------------------------------------------------------------------------------
 
 GOLDEN_LEARN = bytes.fromhex(
-    "424c424301060000020000000403020107000000030052007b22636c617373223a22636170222c22626c6f6273223a5b2268656164"
-    "225d2c22726567696f6e73223a5b5b31302c32302c33302c34305d5d2c22706f696e7473223a5b5d2c22616464223a66616c73657d")
+    "424c424301060000020000000403020107000000030061007b22636c617373223a22636170222c22626c6f6273223a5b2268656164"
+    "225d2c22726567696f6e73223a5b5b31302c32302c33302c34305d5d2c22706f696e7473223a5b5d2c22616464223a66616c73652c"
+    "2270726576696577223a6e756c6c7d")
 
 
 def test_golden_bytes_of_a_learn_request_and_its_round_trip():
@@ -40,11 +41,11 @@ def test_golden_bytes_of_a_learn_request_and_its_round_trip():
                                                            "regions": [[10, 20, 30, 40]]})
     data = setupwire.encode(r)
     assert data[:-4] == GOLDEN_LEARN
-    assert len(data) == 24 + 82 + 4
+    assert len(data) == 24 + 97 + 4
     back = wire.decode_message(data)
     assert back == setupwire.SetupRequest(2, 0x01020304, 7, "learn", {"class": "cap", "blobs": ["head"],
                                                                       "regions": [[10, 20, 30, 40]], "points": [],
-                                                                      "add": False})
+                                                                      "add": False, "preview": None})
 
 
 def test_a_reply_and_a_preview_round_trip_and_a_long_reply_is_cut_to_fit():
