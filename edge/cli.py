@@ -666,14 +666,35 @@ def bench(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     frames: Annotated[int | None, typer.Option("--frames", "-n", min=1, metavar="N",
                                                help="Frames per size [default: the benchmark's own].")] = None,
+    usb: Annotated[bool, typer.Option("--usb", help="Time the usb:// drivers instead: the PS3 Eye at 320×240 "
+                                                    "and USB3 Vision at 1280×1024 Mono8, on their simulated "
+                                                    "devices with pre-made transfers.")] = False,
 ) -> None:
     """Time 2DPM on simulated frames at 320×240 and 640×480: fps and milliseconds per stage.
 
     With --json stdout holds exactly one JSON object, {"320x240": {"2dpm_fps": ..., "stages_ms":
-    {...}}, "640x480": {...}}; logs go to stderr.
+    {...}}, "640x480": {...}}; logs go to stderr. --usb times the USB camera drivers' cost per
+    frame (reassembly, conversion, hand-over) instead.
     """
     import json
 
+    if usb:
+        from hal.camera import ps3eye, u3v
+
+        n = frames or 200
+        eye, vision = ps3eye.bench(n), u3v.bench(n)
+        result = {"ps3eye_320x240": eye, "u3v_1280x1024_mono8": vision}
+        if as_json:
+            typer.echo(json.dumps(result, sort_keys=True))
+            return
+        typer.echo(f"PS3 Eye 320×240 YUYV ({n} frames): driver {eye['core_ms']:.3f} ms/frame ({eye['core_fps']:.0f} "
+                   f"fps), through pyusb and the simulated device {eye['pyusb_ms']:.3f} ms ({eye['pyusb_fps']:.0f} fps); "
+                   f"the camera's 187 fps leaves {1e3 / 187:.2f} ms a frame ({eye['pyusb_share_of_187fps_period']:.0%} "
+                   f"used)")
+        typer.echo(f"USB3 Vision 1280×1024 Mono8 ({n} frames): read {vision['read_ms_median']:.3f} ms/frame, of which "
+                   f"the simulated device {vision['device_ms_median']:.3f} ms: driver {vision['driver_ms_median']:.3f} ms "
+                   f"({1e3 / vision['driver_ms_median']:.0f} fps); incomplete blocks {vision['incomplete']}")
+        return
     from edge import bench as edge_bench
 
     result = edge_bench.run() if frames is None else edge_bench.run(frames=frames)

@@ -3,7 +3,7 @@
 
 One case per scheme in hal.camera.BACKENDS: sim:// runs as soon as hal/camera/simulated.py exists,
 replay:// plays a tiny take made here, v4l2:// needs a real camera named by BLOBCAP_TEST_V4L2,
-usb:// is reserved and must say so.
+usb:// opens a device that is there and names the URL of one that is not.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from camera_helpers import write_png_folder
 from hal import take as takes
 from hal.camera import BACKENDS, Camera, open_camera, parse_camera_url
 from hal.camera import _backend as backend_class
-from hal.errors import NotSupported
+from hal.errors import DeviceError
 
 N_FRAMES = 5
 
@@ -38,12 +38,14 @@ def sample_url(request, tmp_path):
         if not url:
             pytest.skip("no camera: set BLOBCAP_TEST_V4L2 to a URL such as v4l2:///dev/video0")
         return url
-    if scheme == "usb":
-        return "usb://1415:2000"
+    if scheme == "usb":            # a PS3 Eye: the simulated device behind pyusb (hal.usbfake)
+        return "usb://1415:2000?backend=sim&camera=0"
+    if scheme == "usb-u3v":        # a USB3 Vision camera, simulated alike
+        return "usb://1209:0001?backend=sim&camera=0&pixel_format=bayer_rg8"
     pytest.fail(f"no sample URL for the scheme {scheme}://: add one to this test")
 
 
-OPENS = [s for s in BACKENDS if s != "usb"]
+OPENS = list(BACKENDS) + ["usb-u3v"]
 
 
 @pytest.mark.parametrize("sample_url", OPENS, indirect=True)
@@ -68,11 +70,10 @@ def test_close_without_reading(sample_url):
     open_camera(sample_url).close()
 
 
-@pytest.mark.parametrize("sample_url", ["usb"], indirect=True)
-def test_usb_is_reserved(sample_url):
-    assert parse_camera_url(sample_url + "?serial=ABC&index=1").options == {"serial": "ABC", "index": 1}
-    with pytest.raises(NotSupported, match=r"usb:// cameras are not supported yet.*v4l2:///dev/videoN"):
-        open_camera(sample_url)
+def test_a_usb_camera_that_is_not_there_names_its_url():
+    assert parse_camera_url("usb://1415:2000?serial=ABC&index=1").options["serial"] == "ABC"
+    with pytest.raises(DeviceError, match=r"usb://1415:2001: no USB device 1415:2001 .index 0: 0 found.*lsusb"):
+        open_camera("usb://1415:2001")
 
 
 @pytest.mark.parametrize("scheme", list(BACKENDS))

@@ -36,7 +36,8 @@ def test_a_mistyped_camera_option_is_one_line_naming_the_nearest(url, line):
 def test_an_option_like_none_lists_the_known_ones():
     with pytest.raises(BadURL) as info:
         parse_camera_url("usb://1415:2000?zzz=1")
-    assert str(info.value) == "camera usb://1415:2000?zzz=1: unknown option 'zzz' (known: serial, index)"
+    assert str(info.value) == ("camera usb://1415:2000?zzz=1: unknown option 'zzz' (known: serial, index, backend, "
+                               "camera, motion, performer, mode, fps, pixel_format, exposure, gain, wb, trigger)")
 
 
 @pytest.mark.parametrize("url, line", MISTYPED)

@@ -83,7 +83,7 @@ def test_refuses_a_non_empty_out_unless_forced(tmp_path, pngs):
     ("nope://x", "unknown scheme nope://"),
     ("replay://x?speed=3", "unknown option 'speed'"),
     ("v4l2:///dev/video93", "v4l2:///dev/video93: no such device /dev/video93; run `blobcap-edge devices list`"),
-    ("usb://1415:2000", "usb:// cameras are not supported yet"),
+    ("usb://1415:2001", "usb://1415:2001: no USB device 1415:2001"),
 ])
 def test_a_bad_camera_is_one_line_and_exit_1(tmp_path, url, fragment):
     result = blobcap_edge("record", "--camera", url, "--frames", "1", "--out", str(tmp_path / "t"))

@@ -1,23 +1,47 @@
 # SPDX-License-Identifier: MIT
-"""USB cameras driven directly over libusb: ``usb://VID:PID[?serial=TEXT&index=INT]`` (reserved).
+"""USB cameras driven directly over libusb (pyusb): ``usb://VID:PID[?serial=TEXT&index=INT&...]``.
 
-VID and PID are the vendor and product id in hex, as ``lsusb`` prints them (``usb://1415:2000`` is
-the PS3 Eye). ``serial`` picks the camera with that iSerialNumber, ``index`` the n-th of several
-matching ones (0-based). The URL parses and validates today; opening raises `NotSupported`: a
-bulk-transfer driver (PS3 Eye class) is a later issue. USB webcams on Linux work now through
-``v4l2:///dev/videoN`` (uvcvideo); see ``blobcap-edge devices list``.
+VID and PID are the vendor and product id in hex, as ``lsusb`` prints them. ``serial`` picks the
+camera with that iSerialNumber, ``index`` the n-th of several matching ones (0-based). Which
+driver runs is decided by the device:
+
+* ``usb://1415:2000``: the PS3 Eye (OV534 bridge, OV7725 sensor), `hal.camera.ps3eye`;
+* a device with a USB3 Vision interface (class 0xEF, subclass 0x05), `hal.camera.u3v`;
+* a UVC webcam (video class 0x0E) streams isochronously, which pyusb cannot do at video rates
+  (`../shared/reference/hal.md` §2.4): the error names its ``v4l2://`` URL instead.
+
+``backend=sim`` opens a simulated device of that id instead of libusb (`hal.usbfake`: the same
+pyusb calls, answered byte for byte by `hal.camera.ps3eye_sim` / `hal.camera.u3v_sim`), serving
+the simulator's frames of ``camera`` and ``motion``: ``usb://1415:2000?backend=sim&camera=0``
+is a PS3 Eye watching simulated camera 0; ``usb://1209:0001?backend=sim`` a USB3 Vision camera.
+
+Access: a user needs the udev rule ``deploy/udev/60-blobcap-usb.rules``; without it opening is a
+one-line error saying so. A kernel driver holding the camera (gspca_ov534) is detached while
+blobcap has it and reattached on close.
 """
 
 from __future__ import annotations
 
+import errno
+import importlib
 import re
+from typing import Any
 
 from hal.camera import CameraBase
 from hal.clock import Clock
-from hal.errors import BadURL, NotSupported
+from hal.errors import BadURL, DeviceError, NotSupported
 from hal.url import DeviceURL, Opt, Scheme
 
+__all__ = ["UsbCamera", "parse_target", "find_device", "usb_backend", "sim_source", "UDEV_RULE", "PS3EYE", "SIM_U3V"]
+
 _VID_PID = re.compile(r"^([0-9A-Fa-f]{4}):([0-9A-Fa-f]{4})$")
+PS3EYE = (0x1415, 0x2000)
+SIM_U3V = (0x1209, 0x0001)            # pid.codes' id for private testing: the simulated USB3 Vision camera
+U3V_CLASS = (0xEF, 0x05)
+UVC_CLASS = 0x0E
+UDEV_RULE = "deploy/udev/60-blobcap-usb.rules"
+# The simulated devices by id (backend=sim): "module:Class", each with from_url(url) -> FakeDevice.
+SIM_DEVICES = {PS3EYE: "hal.camera.ps3eye_sim:SimPS3Eye", SIM_U3V: "hal.camera.u3v_sim:SimU3V"}
 
 
 def parse_target(url: DeviceURL) -> tuple[int, int]:
@@ -29,24 +53,159 @@ def parse_target(url: DeviceURL) -> tuple[int, int]:
     return int(match.group(1), 16), int(match.group(2), 16)
 
 
+def usb_backend(url: DeviceURL) -> Any:
+    """The pyusb backend for `url`: a simulated device (backend=sim), else libusb 1.0 (the
+    system's, or the `libusb-package` wheel's). DeviceError naming the fix when there is none."""
+    if url["backend"] == "sim":
+        from hal.usbfake import FakeBackend
+
+        ids = parse_target(url)
+        if ids not in SIM_DEVICES:
+            known = ", ".join(f"{v:04x}:{p:04x}" for v, p in SIM_DEVICES)
+            raise BadURL(f"camera URL {url.text!r}: no simulated USB device {ids[0]:04x}:{ids[1]:04x}; "
+                         f"backend=sim has {known}")
+        module, _, cls = SIM_DEVICES[ids].partition(":")
+        return FakeBackend([getattr(importlib.import_module(module), cls).from_url(url)])
+    import usb.backend.libusb1
+
+    backend = usb.backend.libusb1.get_backend()
+    if backend is None:
+        try:
+            import libusb_package
+
+            backend = usb.backend.libusb1.get_backend(find_library=libusb_package.find_library)
+        except ImportError:
+            backend = None
+    if backend is None:
+        raise DeviceError(f"camera {url.text}: no libusb 1.0 on this machine; install it (apt install libusb-1.0-0, "
+                          f"or pip install libusb-package)")
+    return backend
+
+
+def sim_source(url: DeviceURL, **options: Any) -> Any:
+    """The `SimCamera` a simulated USB device (backend=sim) serves frames of: the URL's camera,
+    motion and performer, read as fast as the device asks (it paces itself), plus `options`."""
+    from hal.camera.simulated import SimCamera
+    from hal.url import build
+
+    return SimCamera.from_url(build("sim", camera=url["camera"], motion=url["motion"], performer=url["performer"],
+                                    rate="max", t0_ns=0, **options))
+
+
+def find_device(url: DeviceURL, backend: Any) -> Any:
+    """The `usb.core.Device` the URL names (VID:PID, then serial, then index). DeviceError naming
+    the URL when it is not there, or when it cannot be read for want of permission."""
+    import usb.core
+    import usb.util
+
+    vid, pid = parse_target(url)
+    found = list(usb.core.find(find_all=True, idVendor=vid, idProduct=pid, backend=backend))
+    if url["serial"] is not None:
+        def serial(dev: Any) -> str | None:
+            try:
+                return usb.util.get_string(dev, dev.iSerialNumber) if dev.iSerialNumber else None
+            except (usb.core.USBError, ValueError) as exc:
+                if getattr(exc, "errno", None) == errno.EACCES:
+                    raise DeviceError(_no_access(url)) from None
+                return None
+        found = [d for d in found if serial(d) == url["serial"]]
+    if url["index"] >= len(found):
+        which = f" with serial {url['serial']!r}" if url["serial"] is not None else ""
+        raise DeviceError(f"camera {url.text}: no USB device {vid:04x}:{pid:04x}{which} (index {url['index']}: "
+                          f"{len(found)} found); check the cable and `lsusb`, or blobcap-edge devices list")
+    return found[url["index"]]
+
+
+def _no_access(url: DeviceURL) -> str:
+    return (f"camera {url.text}: permission denied opening the USB device; install the udev rule "
+            f"(sudo cp {UDEV_RULE} /etc/udev/rules.d/ && sudo udevadm control --reload && sudo udevadm trigger) "
+            f"and replug the camera, or run as root")
+
+
+def _interface_classes(dev: Any) -> set[tuple[int, int]]:
+    out = set()
+    for cfg in dev:
+        for intf in cfg:
+            out.add((intf.bInterfaceClass, intf.bInterfaceSubClass))
+    return out
+
+
 class UsbCamera(CameraBase):
-    """Reserved: parses ``usb://`` URLs, refuses to open them."""
+    """Opens ``usb://`` URLs: finds the device and hands it to the driver its kind needs."""
 
     SCHEME = Scheme(
         "usb", target="VID:PID", target_required=True,
-        summary="a USB camera over libusb, reserved: not supported yet, use v4l2://",
+        summary="a USB camera over libusb: the PS3 Eye (1415:2000), USB3 Vision cameras",
         options={
             "serial": Opt(str, None, "the camera's serial number (iSerialNumber)"),
             "index": Opt(int, 0, "which of several matching cameras, 0-based", min=0),
+            "backend": Opt(str, "libusb", "libusb, or sim: a simulated device of this id serving the simulator's "
+                                          "frames", choices=("libusb", "sim")),
+            "camera": Opt(int, 0, "backend=sim: the simulated camera whose frames it serves", min=0),
+            "motion": Opt(str, "exercise", "backend=sim: the simulated performer's motion"),
+            "performer": Opt(str, "on", "backend=sim: off renders the empty room (for background models)",
+                             choices=("on", "off")),
+            "mode": Opt(str, None, "frame size WxH (PS3 Eye: 320x240 or 640x480; USB3 Vision: the sensor's "
+                                   "region) [default: the largest]"),
+            "fps": Opt(float, None, "frame rate [default: the mode's highest]", min=0.1),
+            "pixel_format": Opt(str, None, "USB3 Vision: mono8, bayer_rg8, bayer_gr8, bayer_gb8, bayer_bg8, rgb8 "
+                                           "or bgr8 [default: the camera's]"),
+            "exposure": Opt(float, None, "exposure time in µs (auto exposure off) [default: the camera's]", min=0.0),
+            "gain": Opt(float, None, "analogue gain (PS3 Eye 0-63; USB3 Vision dB) (auto gain off)", min=0.0),
+            "wb": Opt(str, None, "PS3 Eye: white balance R,G,B gains 0-255 (auto white balance off)"),
+            "trigger": Opt(str, "off", "USB3 Vision: off (free-running), line0 (hardware), software",
+                           choices=("off", "line0", "software")),
         },
     )
 
     @classmethod
-    def open(cls, url: DeviceURL, clock: Clock) -> "UsbCamera":
-        parse_target(url)
-        raise NotSupported("usb:// cameras are not supported yet; for a USB webcam on Linux use "
-                           "v4l2:///dev/videoN (see blobcap-edge devices list)")
+    def open(cls, url: DeviceURL, clock: Clock) -> Any:
+        import usb.core
+
+        backend = usb_backend(url)
+        dev = find_device(url, backend)
+        try:
+            classes = _interface_classes(dev)
+        except usb.core.USBError as exc:
+            if exc.errno == errno.EACCES:
+                raise DeviceError(_no_access(url)) from None
+            raise DeviceError(f"camera {url.text}: reading its descriptors failed: {exc}") from None
+        ids = (dev.idVendor, dev.idProduct)
+        if ids == PS3EYE:
+            from hal.camera.ps3eye import PS3EyeCamera
+
+            return PS3EyeCamera.open_device(dev, url, clock)
+        if U3V_CLASS in classes:
+            from hal.camera.u3v import U3VCamera
+
+            return U3VCamera.open_device(dev, url, clock)
+        if any(c == UVC_CLASS for c, _ in classes):
+            raise NotSupported(f"camera {url.text} is a UVC webcam: it streams isochronously, which pyusb cannot do "
+                               f"at video rates; open it through the kernel's driver, v4l2:///dev/videoN (see "
+                               f"blobcap-edge devices list)")
+        raise NotSupported(f"camera {url.text}: no driver for USB device {ids[0]:04x}:{ids[1]:04x} (not a PS3 Eye "
+                           f"nor a USB3 Vision camera); for a webcam use v4l2:///dev/videoN")
 
     @classmethod
     def discover(cls) -> list[tuple[str, str]]:
-        return []
+        """The PS3 Eyes and USB3 Vision cameras on this machine's buses ([] without libusb)."""
+        try:
+            import usb.backend.libusb1
+            import usb.core
+
+            backend = usb.backend.libusb1.get_backend()
+            if backend is None:
+                return []
+            out = []
+            for dev in usb.core.find(find_all=True, backend=backend):
+                ids = (dev.idVendor, dev.idProduct)
+                try:
+                    kind = "PS3 Eye" if ids == PS3EYE else ("USB3 Vision" if U3V_CLASS in _interface_classes(dev)
+                                                            else None)
+                except usb.core.USBError:
+                    kind = None
+                if kind:
+                    out.append((f"usb://{ids[0]:04x}:{ids[1]:04x}", f"{kind} on bus {dev.bus} address {dev.address}"))
+            return out
+        except Exception:  # noqa: BLE001 - discovery must never fail a listing
+            return []
