@@ -14,7 +14,8 @@ A `FakeDevice` subclass gives its descriptors (`DeviceDesc`, `ConfigDesc`, `Inte
 `EndpointDesc`; the fields pyusb copies) and answers `control_in` / `control_out` (vendor and
 class requests; the standard GET_DESCRIPTOR for strings is answered here from `strings`),
 `bulk_in` / `bulk_out`. Faults a test sets: `unplugged` (every call then fails as a removed device
-does, errno ENODEV), `stalled` (endpoint addresses that answer with a STALL, errno EPIPE, until
+does, errno ENODEV), `denied` (opening fails for want of permission, errno EACCES), `stalled`
+(endpoint addresses that answer with a STALL, errno EPIPE, until
 `clear_halt`), and `kernel_driver` (interfaces a kernel driver holds until detached).
 """
 
@@ -121,6 +122,7 @@ class FakeDevice:
     def __init__(self) -> None:
         self.strings: dict[int, str] = {1: "blobcap", 2: "simulated device", 3: "SIM0001"}
         self.unplugged = False
+        self.denied = False            # opening fails as libusb's does without permission (EACCES)
         self.stalled: set[int] = set()
         self.kernel_driver: set[int] = set()
         self.claimed: set[int] = set()
@@ -199,7 +201,9 @@ class FakeBackend(usb.backend.IBackend):
         return desc.endpoints[ep]
 
     def open_device(self, dev):
-        self._alive(dev).opened += 1
+        if self._alive(dev).denied:
+            raise usb_error(errno.EACCES, "Access denied (insufficient permissions)")
+        dev.opened += 1
         return dev
 
     def close_device(self, dev_handle):

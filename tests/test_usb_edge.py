@@ -92,3 +92,97 @@ def test_the_usb_bench_prints_both_drivers_costs():
     got = json.loads(result.stdout)
     assert got["ps3eye_320x240"]["core_ms"] > 0 and got["u3v_1280x1024_mono8"]["driver_ms_median"] > 0
     assert got["u3v_1280x1024_mono8"]["incomplete"] == 0
+
+
+def test_a_usb_camera_unplugged_mid_stream_is_reopened_by_the_agent(monkeypatch, tmp_path, caplog):
+    """The PS3 Eye unplugged halfway through frame 3: the agent says so, waits its backoff, opens
+    the camera again (a new device on the bus) and goes on: every frame asked for is sent."""
+    import logging
+
+    from edge import agent
+    from edge.config import EdgeConfig
+    from edge_scenes import background
+    from hal.camera import open_camera
+    from hal.camera.ps3eye_sim import SimPS3Eye
+    from hal.clock import FakeClock
+    from hal.link import open_receiver, open_sender
+
+    made: list = []
+    original = SimPS3Eye.from_url.__func__
+
+    def from_url(cls, url):
+        dev = original(cls, url)
+        if not made:
+            dev.unplug_at = 3
+        made.append(dev)
+        return dev
+
+    monkeypatch.setattr(SimPS3Eye, "from_url", classmethod(from_url))
+    url = DEVICES["ps3eye"][0]
+    clock = FakeClock(10_000_000_000)
+    cfg = EdgeConfig(camera=url, camera_id=0, host="mem://usb-unplug", background=tmp_path / "bg.npz",
+                     colours=tmp_path / "c.toml", reopen_initial_s=0.5)
+    perception = agent.prepare_perception(background(0), colours(0), cfg, (640, 480))
+    caplog.set_level(logging.INFO, logger="edge.agent")
+    with open_sender(cfg.host) as sender, open_receiver(cfg.host):
+        stats = agent.run(lambda: open_camera(url, clock=clock), sender, perception, cfg, clock=clock, frames=8)
+    assert stats.frames == 8 and stats.camera_failures >= 1 and stats.reopens == 1
+    assert len(made) == 2 and made[0].unplugged
+    assert "unplugged" in caplog.text and f"camera {url}: reopened" in caplog.text
+
+
+def _fake(kind: str):
+    from hal.usbfake import ConfigDesc, DeviceDesc, EndpointDesc, FakeDevice, InterfaceDesc
+
+    class Device(FakeDevice):
+        descriptor = DeviceDesc(0x046D, 0x0825)
+        configuration = ConfigDesc([InterfaceDesc(0, 0x0E, 0x01), InterfaceDesc(1, 0x0E, 0x02,
+                                                                                endpoints=[EndpointDesc(0x81, 0x05)])]
+                                   if kind == "uvc" else [InterfaceDesc(0, 0xFF, endpoints=[EndpointDesc(0x81)])])
+
+    dev = Device()
+    dev.denied = kind.startswith("denied")
+    return dev
+
+
+@pytest.mark.parametrize("kind, url, words", [
+    ("uvc", "usb://046d:0825", "is a UVC webcam: it streams isochronously.*v4l2:///dev/videoN"),
+    ("other", "usb://046d:0825", "no driver for USB device 046d:0825"),
+    ("denied", "usb://046d:0825?serial=X1", "1 such device.s. whose serial could not be read: if that is "
+                                            "permission, install the udev rule deploy/udev/60-blobcap-usb.rules"),
+])
+def test_usb_devices_blobcap_cannot_drive_are_one_line_errors_naming_the_fix(kind, url, words):
+    from hal.camera.usb import UsbCamera
+    from hal.clock import SystemClock
+    from hal.errors import HalError
+    from hal.url import parse
+    from hal.usbfake import FakeBackend
+
+    with pytest.raises(HalError, match=words):
+        UsbCamera.open_with(parse(url, {"usb": UsbCamera.SCHEME}, kind="camera"), SystemClock(),
+                            FakeBackend([_fake(kind)]))
+
+
+def test_this_machine_has_a_libusb_for_pyusb():
+    from hal.camera.usb import UsbCamera, usb_backend
+    from hal.url import parse
+
+    assert usb_backend(parse("usb://1415:2000", {"usb": UsbCamera.SCHEME}, kind="camera")) is not None
+
+
+@pytest.mark.parametrize("url", ["usb://1415:2000?backend=sim&camera=0", "usb://1209:0001?backend=sim&camera=0"])
+def test_a_camera_this_user_may_not_open_names_the_udev_rule(url):
+    import importlib
+
+    from hal.camera.usb import SIM_DEVICES, UsbCamera, parse_target
+    from hal.clock import SystemClock
+    from hal.errors import DeviceError
+    from hal.url import parse
+    from hal.usbfake import FakeBackend
+
+    u = parse(url, {"usb": UsbCamera.SCHEME}, kind="camera")
+    module, _, cls = SIM_DEVICES[parse_target(u)].partition(":")
+    dev = getattr(importlib.import_module(module), cls).from_url(u)
+    dev.denied = True
+    with pytest.raises(DeviceError, match="permission denied.*60-blobcap-usb.rules"):
+        UsbCamera.open_with(u, SystemClock(), FakeBackend([dev]))

@@ -623,10 +623,15 @@ class U3VCamera(CameraBase):
         import usb.util
 
         try:
-            cfg = self.device.get_active_configuration()
-        except usb.core.USBError:
-            self.device.set_configuration()
-            cfg = self.device.get_active_configuration()
+            try:
+                cfg = self.device.get_active_configuration()
+            except usb.core.USBError as exc:
+                if exc.errno == errno.EACCES:
+                    raise
+                self.device.set_configuration()
+                cfg = self.device.get_active_configuration()
+        except usb.core.USBError as exc:
+            raise Transport(self.device, self.url)._fail(exc, "opening it") from None
         control = stream = None
         for intf in cfg:
             if (intf.bInterfaceClass, intf.bInterfaceSubClass) != (U3V_CLASS, U3V_SUBCLASS):

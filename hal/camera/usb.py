@@ -100,19 +100,24 @@ def find_device(url: DeviceURL, backend: Any) -> Any:
 
     vid, pid = parse_target(url)
     found = list(usb.core.find(find_all=True, idVendor=vid, idProduct=pid, backend=backend))
+    unreadable = 0
     if url["serial"] is not None:
         def serial(dev: Any) -> str | None:
+            nonlocal unreadable
             try:
                 return usb.util.get_string(dev, dev.iSerialNumber) if dev.iSerialNumber else None
-            except (usb.core.USBError, ValueError) as exc:
-                if getattr(exc, "errno", None) == errno.EACCES:
-                    raise DeviceError(_no_access(url)) from None
+            except (usb.core.USBError, ValueError):
+                # pyusb says "no langid" both for a device without strings and for one it may
+                # not open: which, only the error below can suggest.
+                unreadable += 1
                 return None
         found = [d for d in found if serial(d) == url["serial"]]
     if url["index"] >= len(found):
         which = f" with serial {url['serial']!r}" if url["serial"] is not None else ""
+        hint = (f"; {unreadable} such device(s) whose serial could not be read: if that is permission, install "
+                f"the udev rule {UDEV_RULE} and replug") if unreadable else ""
         raise DeviceError(f"camera {url.text}: no USB device {vid:04x}:{pid:04x}{which} (index {url['index']}: "
-                          f"{len(found)} found); check the cable and `lsusb`, or blobcap-edge devices list")
+                          f"{len(found)} found{hint}); check the cable and `lsusb`, or blobcap-edge devices list")
     return found[url["index"]]
 
 
@@ -160,9 +165,13 @@ class UsbCamera(CameraBase):
 
     @classmethod
     def open(cls, url: DeviceURL, clock: Clock) -> Any:
+        return cls.open_with(url, clock, usb_backend(url))
+
+    @classmethod
+    def open_with(cls, url: DeviceURL, clock: Clock, backend: Any) -> Any:
+        """`open` on a given pyusb backend (libusb's, or `hal.usbfake`'s)."""
         import usb.core
 
-        backend = usb_backend(url)
         dev = find_device(url, backend)
         try:
             classes = _interface_classes(dev)
@@ -205,7 +214,10 @@ class UsbCamera(CameraBase):
                 except usb.core.USBError:
                     kind = None
                 if kind:
-                    out.append((f"usb://{ids[0]:04x}:{ids[1]:04x}", f"{kind} on bus {dev.bus} address {dev.address}"))
+                    what = ("320x240 up to 187 fps, 640x480 up to 60 fps" if ids == PS3EYE
+                            else "its features are in its GenICam XML, read when opened")
+                    out.append((f"usb://{ids[0]:04x}:{ids[1]:04x}",
+                                f"{kind} on bus {dev.bus} address {dev.address}: {what}"))
             return out
         except Exception:  # noqa: BLE001 - discovery must never fail a listing
             return []
