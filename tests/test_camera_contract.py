@@ -42,10 +42,12 @@ def sample_url(request, tmp_path):
         return "usb://1415:2000?backend=sim&camera=0"
     if scheme == "usb-u3v":        # a USB3 Vision camera, simulated alike
         return "usb://1209:0001?backend=sim&camera=0&pixel_format=bayer_rg8"
+    if scheme == "usb-uvc":        # a bulk-streaming UVC camera, simulated alike
+        return "usb://1209:0002?backend=sim&camera=0&mode=320x240"
     pytest.fail(f"no sample URL for the scheme {scheme}://: add one to this test")
 
 
-OPENS = list(BACKENDS) + ["usb-u3v"]
+OPENS = list(BACKENDS) + ["usb-u3v", "usb-uvc"]
 
 
 @pytest.mark.parametrize("sample_url", OPENS, indirect=True)

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: MIT
-"""The edge agent end to end on usb:// cameras: the simulated PS3 Eye and USB3 Vision camera behind
+"""The edge agent end to end on usb:// cameras: the simulated PS3 Eye, USB3 Vision and bulk UVC cameras behind
 pyusb (`hal.usbfake`), through the real commands: `blobcap-edge background capture` of the empty
 room through the device, then `blobcap-edge run` sending UDP to a host receiver. The blobs in the
 packets are those 2DPM finds on the simulator's own frame of the same seq (as the device shows it:
@@ -19,14 +19,13 @@ from edge.blobs import Perception, TrackerConfig, extract_blobs, resize_to
 from edge.colour import save_colours
 from edge.config import processing_size_for
 from hal.camera.simulated import SimCamera
-from hal.clock import SystemClock
 from hal.url import build
 from host.demo.edges import edge_command
-from host.receiver import Receiver, ReceiverConfig
 
 DEVICES = {
     "ps3eye": ("usb://1415:2000?backend=sim&camera=0&mode=640x480&fps=30", 30.0, None),
     "u3v": ("usb://1209:0001?backend=sim&camera=0&pixel_format=bgr8", None, "sensor"),
+    "uvc": ("usb://1209:0002?backend=sim&camera=0&mode=640x480&fps=30", 30.0, None),
 }
 
 
@@ -52,19 +51,28 @@ def test_the_edge_agent_runs_on_a_usb_camera_and_finds_the_blobs_the_simulator_s
     made = subprocess.run(edge_command() + ["background", "capture", "--camera", url + "&performer=off", "--frames",
                                             "4", "--out", str(bg)], capture_output=True, text=True, timeout=300)
     assert made.returncode == 0, made.stderr
-    # Every group kept for the test (a live host keeps the newest two), however the test is scheduled.
-    with Receiver.open("udp://127.0.0.1:0", (0,), ReceiverConfig(handoff_depth=64), clock=SystemClock()) as receiver:
-        receiver.start()
-        with Child(edge_command() + ["run", "--camera", url, "--camera-id", "0", "--host",
-                                     f"udp://127.0.0.1:{receiver.address[1]}", "--background", str(bg),
-                                     "--colours", str(col), "--frames", "12"]) as child:
-            packets: list = []
+    # Every packet the edge sends, straight off the socket: no host grouping (whose deadlines a
+    # busy machine may miss), so each packet is compared. Nobody answers the edge's clock sync:
+    # it waits 3 s for it, says so, and sends on its own clock.
+    from hal import wire
+    from hal.link import open_receiver
 
-            wait_until(lambda: child.proc.poll() is not None, f"the edge on {url} to send its 12 frames", timeout_s=240)
+    with open_receiver("udp://127.0.0.1:0") as link:
+        with Child(edge_command() + ["run", "--camera", url, "--camera-id", "0", "--host",
+                                     f"udp://127.0.0.1:{link.address[1]}", "--background", str(bg),
+                                     "--colours", str(col), "--frames", "12"]) as child:
+            messages: list = []
+
+            def ended():
+                got = link.recv(0.2)
+                if got is not None:
+                    messages.append(wire.decode_message(got[0]))
+                return any(isinstance(m, wire.EndOfStream) for m in messages)
+
+            wait_until(ended, f"the edge on {url} to send its 12 frames and end", timeout_s=240)
             assert child.wait(60) == 0, child.err.text
-            wait_until(receiver.all_ended, "the edge's end of stream at the host", timeout_s=30)
-            packets = [g.packets[0] for g in receiver.drain() if 0 in g.packets]
-    assert len(packets) >= 10, len(packets)          # 12 sent; the first may come after its group's deadline
+    packets = [m for m in messages if isinstance(m, wire.BlobPacket)]
+    assert len(packets) == 12, len(packets)
     model = load_background(bg)
     size = model.size
     proc, _ = processing_size_for(size)

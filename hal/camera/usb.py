@@ -7,13 +7,16 @@ driver runs is decided by the device:
 
 * ``usb://1415:2000``: the PS3 Eye (OV534 bridge, OV7725 sensor), `hal.camera.ps3eye`;
 * a device with a USB3 Vision interface (class 0xEF, subclass 0x05), `hal.camera.u3v`;
-* a UVC webcam (video class 0x0E) streams isochronously, which pyusb cannot do at video rates
+* a UVC camera (video class 0x0E) whose streaming interface is bulk (one alternate setting, a
+  bulk IN endpoint: some machine-vision cameras, UVC gadgets), `hal.camera.uvcbulk`;
+* a UVC webcam streaming isochronously, which pyusb cannot do at video rates
   (`../shared/reference/hal.md` §2.4): the error names its ``v4l2://`` URL instead.
 
 ``backend=sim`` opens a simulated device of that id instead of libusb (`hal.usbfake`: the same
 pyusb calls, answered byte for byte by `hal.camera.ps3eye_sim` / `hal.camera.u3v_sim`), serving
 the simulator's frames of ``camera`` and ``motion``: ``usb://1415:2000?backend=sim&camera=0``
-is a PS3 Eye watching simulated camera 0; ``usb://1209:0001?backend=sim`` a USB3 Vision camera.
+is a PS3 Eye watching simulated camera 0; ``usb://1209:0001?backend=sim`` a USB3 Vision camera,
+``usb://1209:0002?backend=sim`` a bulk UVC camera.
 
 Access: a user needs the udev rule ``deploy/udev/60-blobcap-usb.rules``; without it opening is a
 one-line error saying so. A kernel driver holding the camera (gspca_ov534) is detached while
@@ -36,12 +39,14 @@ __all__ = ["UsbCamera", "parse_target", "find_device", "usb_backend", "sim_sourc
 
 _VID_PID = re.compile(r"^([0-9A-Fa-f]{4}):([0-9A-Fa-f]{4})$")
 PS3EYE = (0x1415, 0x2000)
-SIM_U3V = (0x1209, 0x0001)            # pid.codes' id for private testing: the simulated USB3 Vision camera
+SIM_U3V = (0x1209, 0x0001)            # pid.codes' ids for private testing: the simulated USB3 Vision camera,
+SIM_UVC = (0x1209, 0x0002)            # and the simulated bulk-streaming UVC camera
 U3V_CLASS = (0xEF, 0x05)
 UVC_CLASS = 0x0E
 UDEV_RULE = "deploy/udev/60-blobcap-usb.rules"
 # The simulated devices by id (backend=sim): "module:Class", each with from_url(url) -> FakeDevice.
-SIM_DEVICES = {PS3EYE: "hal.camera.ps3eye_sim:SimPS3Eye", SIM_U3V: "hal.camera.u3v_sim:SimU3V"}
+SIM_DEVICES = {PS3EYE: "hal.camera.ps3eye_sim:SimPS3Eye", SIM_U3V: "hal.camera.u3v_sim:SimU3V",
+               SIM_UVC: "hal.camera.uvcbulk_sim:SimUvcBulk"}
 
 
 def parse_target(url: DeviceURL) -> tuple[int, int]:
@@ -140,7 +145,7 @@ class UsbCamera(CameraBase):
 
     SCHEME = Scheme(
         "usb", target="VID:PID", target_required=True,
-        summary="a USB camera over libusb: the PS3 Eye (1415:2000), USB3 Vision cameras",
+        summary="a USB camera over libusb: the PS3 Eye (1415:2000), USB3 Vision cameras, bulk UVC cameras",
         options={
             "serial": Opt(str, None, "the camera's serial number (iSerialNumber)"),
             "index": Opt(int, 0, "which of several matching cameras, 0-based", min=0),
@@ -151,7 +156,7 @@ class UsbCamera(CameraBase):
             "performer": Opt(str, "on", "backend=sim: off renders the empty room (for background models)",
                              choices=("on", "off")),
             "mode": Opt(str, None, "frame size WxH (PS3 Eye: 320x240 or 640x480; USB3 Vision: the sensor's "
-                                   "region) [default: the largest]"),
+                                   "region; UVC: one of its frame sizes) [default: the largest]"),
             "fps": Opt(float, None, "frame rate [default: the mode's highest]", min=0.1),
             "pixel_format": Opt(str, None, "USB3 Vision: mono8, bayer_rg8, bayer_gr8, bayer_gb8, bayer_bg8, rgb8 "
                                            "or bgr8 [default: the camera's]"),
@@ -189,6 +194,10 @@ class UsbCamera(CameraBase):
 
             return U3VCamera.open_device(dev, url, clock)
         if any(c == UVC_CLASS for c, _ in classes):
+            from hal.camera.uvcbulk import UvcBulkCamera, bulk_streaming_interface
+
+            if bulk_streaming_interface(dev) is not None:      # one altsetting with a bulk IN endpoint
+                return UvcBulkCamera.open_device(dev, url, clock)
             raise NotSupported(f"camera {url.text} is a UVC webcam: it streams isochronously, which pyusb cannot do "
                                f"at video rates; open it through the kernel's driver, v4l2:///dev/videoN (see "
                                f"blobcap-edge devices list)")
@@ -209,13 +218,21 @@ class UsbCamera(CameraBase):
             for dev in usb.core.find(find_all=True, backend=backend):
                 ids = (dev.idVendor, dev.idProduct)
                 try:
-                    kind = "PS3 Eye" if ids == PS3EYE else ("USB3 Vision" if U3V_CLASS in _interface_classes(dev)
-                                                            else None)
+                    classes = _interface_classes(dev)
+                    if ids == PS3EYE:
+                        kind, what = "PS3 Eye", "320x240 up to 187 fps, 640x480 up to 60 fps"
+                    elif U3V_CLASS in classes:
+                        kind, what = "USB3 Vision", "its features are in its GenICam XML, read when opened"
+                    elif any(c == UVC_CLASS for c, _ in classes):
+                        from hal.camera.uvcbulk import bulk_streaming_interface
+
+                        bulk = bulk_streaming_interface(dev) is not None
+                        kind, what = ("UVC (bulk)", "its formats are read when opened") if bulk else (None, "")
+                    else:
+                        kind, what = None, ""
                 except usb.core.USBError:
                     kind = None
                 if kind:
-                    what = ("320x240 up to 187 fps, 640x480 up to 60 fps" if ids == PS3EYE
-                            else "its features are in its GenICam XML, read when opened")
                     out.append((f"usb://{ids[0]:04x}:{ids[1]:04x}",
                                 f"{kind} on bus {dev.bus} address {dev.address}: {what}"))
             return out
