@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import errno
 import logging
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -443,10 +442,7 @@ class PS3EyeCamera(CameraBase):
         self._claimed = False
         self._closed = False
         self._streaming = False
-        self._lock = threading.Condition()
-        self._latest: Completed | None = None
-        self._failure: BaseException | None = None
-        self._thread: threading.Thread | None = None
+        self._reader: Any = None          # hal.camera.usb.NewestReader, with a real camera
         self._last_index = -1
 
     # counters, also in every Frame.meta
@@ -477,23 +473,9 @@ class PS3EyeCamera(CameraBase):
 
     def _fail(self, exc: BaseException, doing: str) -> DeviceError:
         """The DeviceError (or DeviceTimeout) for a pyusb error while `doing`."""
-        import usb.core
+        from hal.camera.usb import usb_failure
 
-        code = _errno(exc)
-        if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
-            return DeviceTimeout(f"camera {self.url}: timed out {doing}; check the cable and that no other "
-                                 f"program streams from it")
-        if code == errno.ENODEV:
-            return DeviceError(f"camera {self.url}: the camera was unplugged ({doing}); plug it back in")
-        if code == errno.EACCES:
-            from hal.camera.usb import UDEV_RULE
-
-            return DeviceError(f"camera {self.url}: permission denied {doing}; install the udev rule {UDEV_RULE} "
-                               f"(see hal.camera.usb) and replug the camera, or run as root")
-        if code == errno.EBUSY:
-            return DeviceError(f"camera {self.url}: busy {doing}: another program has it (close it, or "
-                               f"`sudo modprobe -r {KERNEL_DRIVER}` if its kernel driver would not let go)")
-        return DeviceError(f"camera {self.url}: USB error {doing}: {exc}; replug the camera")
+        return usb_failure(self.url, exc, doing, KERNEL_DRIVER)
 
     def bridge_write(self, reg: int, value: int) -> None:
         import usb.core
@@ -623,8 +605,10 @@ class PS3EyeCamera(CameraBase):
         self.bridge_write(REG_STREAM, STREAM_ON)
         self._streaming = True
         if self.threaded:
-            self._thread = threading.Thread(target=self._reader, name=f"ps3eye {self.url}", daemon=True)
-            self._thread.start()
+            from hal.camera.usb import NewestReader
+
+            self._reader = NewestReader(self._next_completed, f"ps3eye {self.url}", self.url,
+                                        READ_DEADLINE_S).start()
 
     def _configure(self) -> None:
         """Mode, frame rate, then the manual controls (ov534.c sd_start's order), each read back."""
@@ -690,39 +674,10 @@ class PS3EyeCamera(CameraBase):
                                     f"or use a USB port of its own")
         return self._ready.pop(0)
 
-    def _reader(self) -> None:
-        try:
-            while not self._closed:
-                done = self._next_completed()
-                with self._lock:
-                    self._latest = done
-                    self._lock.notify_all()
-        except BaseException as exc:  # noqa: BLE001 - handed to read()
-            with self._lock:
-                if not self._closed:
-                    self._failure = exc
-                self._lock.notify_all()
-
-    def _wait_latest(self) -> Completed:
-        deadline = time.monotonic() + READ_DEADLINE_S
-        with self._lock:
-            while True:
-                if self._latest is not None and self._latest.index > self._last_index:
-                    done, self._latest = self._latest, None
-                    return done
-                if self._failure is not None:
-                    raise self._failure
-                if self._closed:
-                    raise DeviceError(f"camera {self.url}: camera is closed")
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise DeviceTimeout(f"camera {self.url}: no frame in {READ_DEADLINE_S:g} s; check the cable")
-                self._lock.wait(left)
-
     def read(self) -> Frame:
         if self._closed:
             raise DeviceError(f"camera {self.url}: camera is closed")
-        done = self._wait_latest() if self.threaded else self._next_completed()
+        done = self._reader.take() if self._reader is not None else self._next_completed()
         self._last_index = done.index
         s = self.settings
         image = yuyv_to_bgr(done.data, s.mode.width, s.mode.height)
@@ -738,10 +693,8 @@ class PS3EyeCamera(CameraBase):
         if self._closed:
             return
         self._closed = True
-        with self._lock:
-            self._lock.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=2 * READ_TIMEOUT_MS / 1000)
+        if self._reader is not None:
+            self._reader.close(2 * READ_TIMEOUT_MS / 1000)
         steps = []
         if self._streaming:
             steps += [lambda: self.bridge_write(REG_STREAM, STREAM_OFF), lambda: self._led(False)]

@@ -462,15 +462,9 @@ class Transport:
         self.stalls_cleared = 0
 
     def _fail(self, exc: Exception, what: str) -> DeviceError:
-        code = getattr(exc, "errno", None)
-        if code == errno.ENODEV:
-            return DeviceError(f"camera {self.url}: unplugged while {what}; check the cable (blobcap reopens it when "
-                               f"it is back)")
-        if code == errno.EACCES:
-            return DeviceError(f"camera {self.url}: permission denied while {what}; install the udev rule "
-                               f"deploy/udev/60-blobcap-usb.rules and replug")
-        return DeviceError(f"camera {self.url}: USB error while {what}: {exc}; replug the camera or try another "
-                           f"USB 3 port")
+        from hal.camera.usb import usb_failure
+
+        return usb_failure(self.url, exc, f"while {what}")
 
     def _call(self, fn: Any, endpoint: int, what: str) -> Any:
         import usb.core

@@ -35,7 +35,7 @@ from hal.clock import Clock
 from hal.errors import BadURL, DeviceError, NotSupported
 from hal.url import DeviceURL, Opt, Scheme
 
-__all__ = ["UsbCamera", "parse_target", "find_device", "usb_backend", "sim_source", "UDEV_RULE", "PS3EYE", "SIM_U3V"]
+__all__ = ["UsbCamera", "parse_target", "find_device", "usb_backend", "sim_source", "usb_failure", "NewestReader", "UDEV_RULE", "PS3EYE", "SIM_U3V"]
 
 _VID_PID = re.compile(r"^([0-9A-Fa-f]{4}):([0-9A-Fa-f]{4})$")
 PS3EYE = (0x1415, 0x2000)
@@ -124,6 +124,96 @@ def find_device(url: DeviceURL, backend: Any) -> Any:
         raise DeviceError(f"camera {url.text}: no USB device {vid:04x}:{pid:04x}{which} (index {url['index']}: "
                           f"{len(found)} found{hint}); check the cable and `lsusb`, or blobcap-edge devices list")
     return found[url["index"]]
+
+
+def usb_failure(url: str, exc: BaseException, doing: str, kernel_driver: str | None = None,
+                more: dict[int, str] | None = None) -> DeviceError:
+    """The one-line DeviceError (DeviceTimeout for a timeout) for a pyusb error `exc` while
+    `doing` ("reading a frame"), as every usb:// driver reports it: unplugged, permission (the
+    udev rule), busy (another program, or the kernel's `kernel_driver`), or the error itself.
+    more: errno -> the sentence a driver has for a case of its own."""
+    import usb.core
+
+    from hal.errors import DeviceTimeout
+
+    code = getattr(exc, "errno", None) or getattr(exc, "backend_error_code", None)
+    if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
+        return DeviceTimeout(f"camera {url}: timed out {doing}; check the cable and that no other program streams "
+                             f"from it")
+    if code == errno.ENODEV:
+        return DeviceError(f"camera {url}: the camera was unplugged ({doing}); check the cable: the agent opens it "
+                           f"again when it is back")
+    if code == errno.EACCES:
+        return DeviceError(f"camera {url}: permission denied {doing}; install the udev rule {UDEV_RULE} (see "
+                           f"hal.camera.usb) and replug the camera, or run as root")
+    if code == errno.EBUSY:
+        unload = f", or `sudo modprobe -r {kernel_driver}` if its kernel driver would not let go" if kernel_driver else ""
+        return DeviceError(f"camera {url}: busy {doing}: another program has it (close it{unload})")
+    if more and code in more:
+        return DeviceError(f"camera {url}: {more[code]} ({doing})")
+    return DeviceError(f"camera {url}: USB error {doing}: {exc}; replug the camera")
+
+
+class NewestReader:
+    """A thread that keeps reading a USB camera (a bridge's FIFO is small: a consumer busy for a
+    few ms would otherwise lose data) and keeps only the newest frame; older unread ones are
+    skipped (the frames' seq shows it). produce() -> the next item (blocks; raises the driver's
+    DeviceError / DeviceTimeout); `take` hands out each item once and re-raises a failure."""
+
+    def __init__(self, produce: Any, name: str, url: str, deadline_s: float) -> None:
+        import threading
+
+        self._produce, self.url, self.deadline_s = produce, url, deadline_s
+        self._cond = threading.Condition()
+        self._item: Any = None
+        self._failure: BaseException | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> "NewestReader":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            while not self._closed:
+                item = self._produce()
+                with self._cond:
+                    self._item = item
+                    self._cond.notify_all()
+        except BaseException as exc:  # noqa: BLE001 - handed to take()
+            with self._cond:
+                if not self._closed:
+                    self._failure = exc
+                self._cond.notify_all()
+
+    def take(self) -> Any:
+        """The newest item not taken yet; waits up to deadline_s (DeviceTimeout)."""
+        import time
+
+        from hal.errors import DeviceTimeout
+
+        deadline = time.monotonic() + self.deadline_s
+        with self._cond:
+            while True:
+                if self._item is not None:
+                    item, self._item = self._item, None
+                    return item
+                if self._failure is not None:
+                    raise self._failure
+                if self._closed:
+                    raise DeviceError(f"camera {self.url}: camera is closed")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise DeviceTimeout(f"camera {self.url}: no frame in {self.deadline_s:g} s; check the cable")
+                self._cond.wait(left)
+
+    def close(self, join_s: float) -> None:
+        self._closed = True
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout=join_s)
 
 
 def _no_access(url: DeviceURL) -> str:

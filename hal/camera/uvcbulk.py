@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import errno
 import logging
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -495,10 +494,7 @@ class UvcBulkCamera(CameraBase):
         self._closed = False
         self._reassembler: UvcReassembler | None = None
         self._ready: list[Completed] = []
-        self._lock = threading.Condition()
-        self._latest: Completed | None = None
-        self._failure: BaseException | None = None
-        self._thread: threading.Thread | None = None
+        self._reader: Any = None          # hal.camera.usb.NewestReader, with a real camera
         self._last_index = -1
         self.stalls = 0
 
@@ -528,26 +524,11 @@ class UvcBulkCamera(CameraBase):
     # -- USB plumbing ------------------------------------------------------------------------------
 
     def _fail(self, exc: BaseException, doing: str) -> DeviceError:
-        import usb.core
+        from hal.camera.usb import usb_failure
 
-        code = _errno(exc)
-        if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
-            return DeviceTimeout(f"camera {self.url}: timed out {doing}; check the cable and that no other "
-                                 f"program streams from it")
-        if code == errno.ENODEV:
-            return DeviceError(f"camera {self.url}: the camera was unplugged ({doing}); plug it back in")
-        if code == errno.EACCES:
-            from hal.camera.usb import UDEV_RULE
-
-            return DeviceError(f"camera {self.url}: permission denied {doing}; install the udev rule {UDEV_RULE} "
-                               f"(see hal.camera.usb) and replug the camera, or run as root")
-        if code == errno.EBUSY:
-            return DeviceError(f"camera {self.url}: busy {doing}: another program has it (close it, or "
-                               f"`sudo modprobe -r {KERNEL_DRIVER}` if its kernel driver would not let go)")
-        if code == errno.EOVERFLOW:
-            return DeviceError(f"camera {self.url}: the camera sent more than the negotiated "
-                               f"dwMaxPayloadTransferSize ({doing}); it is not usable over pyusb, use v4l2://")
-        return DeviceError(f"camera {self.url}: USB error {doing}: {exc}; replug the camera")
+        return usb_failure(self.url, exc, doing, KERNEL_DRIVER, {
+            errno.EOVERFLOW: "the camera sent more than the negotiated dwMaxPayloadTransferSize; it is not usable "
+                             "over pyusb, use v4l2://"})
 
     def _get(self, request: int, selector: int, index: int, length: int, doing: str) -> bytes:
         import usb.core
@@ -625,8 +606,10 @@ class UvcBulkCamera(CameraBase):
         self._read_timeout_ms = max(READ_TIMEOUT_MS, round(3e3 / s.fps))
         self._streaming = True
         if self.threaded:
-            self._thread = threading.Thread(target=self._reader, name=f"uvcbulk {self.url}", daemon=True)
-            self._thread.start()
+            from hal.camera.usb import NewestReader
+
+            self._reader = NewestReader(self._decoded, f"uvcbulk {self.url}", self.url,
+                                        READ_DEADLINE_S).start()
 
     def _probe_lengths(self) -> list[int]:
         first = probe_length(self.vc.bcd_uvc)
@@ -757,39 +740,10 @@ class UvcBulkCamera(CameraBase):
             if time.monotonic() > deadline:
                 raise DeviceTimeout(f"camera {self.url}: no MJPEG frame decoded in {READ_DEADLINE_S:g} s")
 
-    def _reader(self) -> None:
-        try:
-            while not self._closed:
-                got = self._decoded()
-                with self._lock:
-                    self._latest = got
-                    self._lock.notify_all()
-        except BaseException as exc:  # noqa: BLE001 - handed to read()
-            with self._lock:
-                if not self._closed:
-                    self._failure = exc
-                self._lock.notify_all()
-
-    def _wait_latest(self) -> tuple[Completed, np.ndarray]:
-        deadline = time.monotonic() + READ_DEADLINE_S
-        with self._lock:
-            while True:
-                if self._latest is not None and self._latest[0].index > self._last_index:
-                    got, self._latest = self._latest, None
-                    return got
-                if self._failure is not None:
-                    raise self._failure
-                if self._closed:
-                    raise DeviceError(f"camera {self.url}: camera is closed")
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise DeviceTimeout(f"camera {self.url}: no frame in {READ_DEADLINE_S:g} s; check the cable")
-                self._lock.wait(left)
-
     def read(self) -> Frame:
         if self._closed:
             raise DeviceError(f"camera {self.url}: camera is closed")
-        done, image = self._wait_latest() if self.threaded else self._decoded()
+        done, image = self._reader.take() if self._reader is not None else self._decoded()
         self._last_index = done.index
         s = self.settings
         return Frame(image=image, seq=done.index, t_capture_ns=done.t_first_ns,
@@ -805,10 +759,8 @@ class UvcBulkCamera(CameraBase):
         if self._closed:
             return
         self._closed = True
-        with self._lock:
-            self._lock.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=2 * self._read_timeout_ms / 1000)
+        if self._reader is not None:
+            self._reader.close(2 * self._read_timeout_ms / 1000)
         steps = []
         if self._streaming:
             steps.append(lambda: self.device.clear_halt(self.vs.endpoint))    # CLEAR_FEATURE(HALT) stops it
