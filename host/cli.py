@@ -5,9 +5,10 @@
     blobcap-host demo ... [--isolate] [--phases 0|random|F]
     blobcap-host run --rig RIG.toml --listen udp://0.0.0.0:5005 [--frames N] [--until-end] [--report FILE]
     blobcap-host process TAKE_DIR... --edge-config FILE... [--rig RIG] [--csv ...] [--bvh ...] [--record DIR]
-    blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
-    blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--video ...]
-    blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--video OUT.mp4]
+    blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d]
+                              [--video OUT.mp4]
+    blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--trc ...] [--c3d ...]
+    blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE|NAME [--dry-run]]
     blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot.cli)
     blobcap-host bench [--json] [--render | --process | --isolate | --phases] | swivel [--json] | devices list
@@ -78,6 +79,12 @@ BvhOpt = Annotated[Path | None, typer.Option("--bvh", metavar="OUT.bvh", help="W
                                                                               "(Y-up, metres).")]
 CsvOpt = Annotated[Path | None, typer.Option("--csv", metavar="OUT.csv", help="Write the 3-D blobs and joints per "
                                                                               "pose as CSV.")]
+TrcOpt = Annotated[Path | None, typer.Option(
+    "--trc", metavar="OUT.trc", help="Write the 3-D blobs and joints as markers for OpenSim / Pose2Sim (TRC: Y-up, "
+                                     "metres; gaps where a blob was not fused).")]
+C3dOpt = Annotated[Path | None, typer.Option(
+    "--c3d", metavar="OUT.c3d", help="Write the 3-D blobs and joints as C3D markers (Y-up, millimetres; invalid "
+                                     "points where a blob was not fused).")]
 VideoOpt = Annotated[Path | None, typer.Option("--video", metavar="OUT.mp4", help="Write the rendered view as MP4.")]
 RecordingArg = Annotated[Path, typer.Argument(metavar="DIR", help="A recording: the folder written by --record.")]
 FramesOpt = Annotated[int | None, typer.Option(
@@ -131,13 +138,14 @@ FLAGS = {"pipeline.fusion.method": "--fusion", "pipeline.height_m": "--height", 
 
 
 def _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render, robot,
-            robot_profile, dry_run, adaptive_deadline, report) -> dict[str, object]:
+            robot_profile, dry_run, adaptive_deadline, report, *, trc=None, c3d=None) -> dict[str, object]:
     """The dotted config keys of the options `run` and `demo` share."""
     return {"pipeline.fusion.method": fusion, "pipeline.height_m": height, "pipeline.receiver.fps": fps,
             "pipeline.receiver.adaptive_deadline": adaptive_deadline, "console.address": console,
             "console.token": console_token, "console.serve": None if no_console is None else not no_console,
             "console.table": table, "console.render": render, "output.record": record, "output.bvh": bvh,
-            "output.csv": csv, "output.video": video, "output.report": report, "robot.port": robot,
+            "output.csv": csv, "output.trc": trc, "output.c3d": c3d, "output.video": video, "output.report": report,
+            "robot.port": robot,
             "robot.profile": None if robot_profile is None else str(robot_profile), "robot.dry_run": dry_run}
 
 
@@ -170,6 +178,8 @@ def demo(
     record: RecordOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
+    trc: TrcOpt = None,
+    c3d: C3dOpt = None,
     video: VideoOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
@@ -209,7 +219,7 @@ def demo(
     options = _shared(fusion, height=None, fps=None, console=console, console_token=console_token,
                       no_console=no_console, table=table, record=record, bvh=bvh, csv=csv, video=video,
                       render=render, robot=robot, robot_profile=robot_profile, dry_run=dry_run,
-                      adaptive_deadline=adaptive_deadline, report=report)
+                      adaptive_deadline=adaptive_deadline, report=report, trc=trc, c3d=c3d)
     options.update({"rig": rig, "demo.cameras": cameras, "demo.motion": motion, "demo.seconds": seconds,
                     "demo.workdir": workdir, "demo.compare_cameras": _parse_cameras(compare_cameras),
                     "demo.isolate": isolate, "demo.phases": phases, "demo.impair": impair})
@@ -262,6 +272,8 @@ def run(
     record: RecordOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
+    trc: TrcOpt = None,
+    c3d: C3dOpt = None,
     video: VideoOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
@@ -285,7 +297,7 @@ def run(
     rate, packet counts and clock offsets as JSON. The live console is served
     meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
     is served); on a terminal a status table refreshes below the log. --record DIR logs every
-    datagram for `replay`; --bvh / --csv / --video write the poses as they come. --robot URL
+    datagram for `replay`; --bvh / --csv / --trc / --c3d / --video write the poses as they come. --robot URL
     --robot-profile FILE relays the pose to a servo robot (host.robot.link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     --key FILE lets in only what the rig's edges signed (their --key); without one the host
@@ -298,7 +310,7 @@ def run(
     from host.robot.link import format_relay
 
     options = _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render,
-                      robot, robot_profile, dry_run, adaptive_deadline, report)
+                      robot, robot_profile, dry_run, adaptive_deadline, report, trc=trc, c3d=c3d)
     options.update({"rig": rig, "listen": listen, "frames": frames, "until_end": until_end, "key": key,
                     "insecure": insecure, "robot.torque_off": robot_torque_off,
                     "pipeline.stats_interval_s": stats_interval})
@@ -348,12 +360,14 @@ def replay(
     report: ReportOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
+    trc: TrcOpt = None,
+    c3d: C3dOpt = None,
     video: VideoOpt = None,
 ) -> None:
     """Run a recording through the same host pipeline: the same grouping, fusion and IK, so the
     same poses (bit-identical). Prints the summary `run` prints (its latency is capture → arrival
     or deadline: the replay's clock is the log's, without processing time); --bvh / --csv /
-    --video export the poses."""
+    --trc / --c3d / --video export the poses."""
     from host.compose import replay as replay_recording
     from host.compose import summary, write_report
     from host.recording.export import ExportPaths, require_video
@@ -366,8 +380,9 @@ def replay(
                 rec.duration_ns / 1e9, len(rec.camera_ids), rate.value)
     stop = threading.Event()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
-        result = replay_recording(rec, rate=rate.value, export=ExportPaths(bvh=bvh, csv=csv, video=video), stop=stop,
-                                  frames=frames)
+        result = replay_recording(rec, rate=rate.value, export=ExportPaths(bvh=bvh, csv=csv, video=video, trc=trc,
+                                                                              c3d=c3d),
+                                  stop=stop, frames=frames)
     data = summary(result.loop, result.latencies_ns, result.receiver,
                    {"replay": {"records": result.records, "played": result.records_played,
                                "recorded_s": result.recorded_s, "wall_s": result.wall_s, "rate": rate.value}})
@@ -404,6 +419,8 @@ def process_command(
     record: RecordOpt = None,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
+    trc: TrcOpt = None,
+    c3d: C3dOpt = None,
     video: VideoOpt = None,
     report: ReportOpt = None,
 ) -> None:
@@ -412,7 +429,7 @@ def process_command(
     One blobcap-edge worker per camera (one per core at a time) runs the edge's 2-D perception on
     every frame of its take (replay://TAKE?rate=max); the host groups the views by their recorded
     capture instants and fuses and solves them as live. The same takes give the same poses on any
-    machine and core count. Writes --csv / --bvh / --video and --record (a recording that
+    machine and core count. Writes --csv / --bvh / --trc / --c3d / --video and --record (a recording that
     `blobcap-host replay` turns into the same poses); progress is shown; Ctrl-C stops cleanly.
     """
     from hal.calibration import Rig
@@ -439,7 +456,7 @@ def process_command(
                                "pipeline.receiver.fps": fps})
     rig_model = Rig.load(rig) if rig is not None else rig_from_takes(takes)
     settings = ProcessConfig(host=cfg.pipeline, fps=fps, jobs=jobs, workdir=workdir, record=record,
-                             export=ExportPaths(bvh=bvh, csv=csv, video=video))
+                             export=ExportPaths(bvh=bvh, csv=csv, video=video, trc=trc, c3d=c3d))
     stop = threading.Event()
     progress = Progress(Path(takes[0]).parent, "processing the takes in")
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
@@ -571,21 +588,23 @@ def export_command(
     recording: RecordingArg,
     bvh: BvhOpt = None,
     csv: CsvOpt = None,
+    trc: TrcOpt = None,
+    c3d: C3dOpt = None,
     video: VideoOpt = None,
 ) -> None:
-    """Replay a recording at full speed and write its poses as BVH, CSV and/or MP4."""
+    """Replay a recording at full speed and write its poses as BVH, CSV, TRC, C3D and/or MP4."""
     from host.compose import replay as replay_recording
     from host.recording.export import ExportPaths
     from host.recording.record import Recording
 
-    paths = ExportPaths(bvh=bvh, csv=csv, video=video)
+    paths = ExportPaths(bvh=bvh, csv=csv, video=video, trc=trc, c3d=c3d)
     if not paths:
-        raise typer.BadParameter("give at least one of --bvh, --csv, --video")
+        raise typer.BadParameter("give at least one of --bvh, --csv, --trc, --c3d, --video")
     rec = Recording.load(recording)
     stop = threading.Event()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
         result = replay_recording(rec, rate="max", export=paths, stop=stop)
-    written = ", ".join(str(p) for p in (bvh, csv, video) if p is not None)
+    written = ", ".join(str(p) for p in (bvh, csv, trc, c3d, video) if p is not None)
     typer.echo(f"exported {result.loop.poses} poses from {recording} ({result.recorded_s:.1f} s recorded) to {written}")
     if signal.SIGINT in caught:
         raise typer.Exit(130)

@@ -15,7 +15,7 @@ What is built, in the order it starts (and the reverse it stops in):
 3. the receiver (`host.receiver.Receiver`), bound to `listen` with the rig key, unless one is
    given (the demo's edges need its port before they start);
 4. the recorder (`host.recording.record.recording`) on the receiver, before its first poll;
-5. the exporters (`host.recording.export.exporting`): BVH, CSV, MP4 sinks;
+5. the exporters (`host.recording.export.exporting`): BVH, CSV, TRC, C3D, MP4 sinks;
 6. the pipeline (`host.loop.Pipeline`) and the edge feedback (`host.feedback.EdgeFeedback`).
 
 `run_host` is all of `blobcap-host run`: the console around `assemble`, the loop, the summary.
@@ -83,7 +83,8 @@ class Host:
 
 
 def export_paths(config: HostConfig) -> ExportPaths:
-    return ExportPaths(bvh=config.output.bvh, csv=config.output.csv, video=config.output.video)
+    out = config.output
+    return ExportPaths(bvh=out.bvh, csv=out.csv, video=out.video, trc=out.trc, c3d=out.c3d)
 
 
 @contextlib.contextmanager
@@ -142,7 +143,7 @@ def check(config: HostConfig, *, need_rig: bool = True) -> None:
 
         require_video()
     for what, path in (("report file", out.report), ("BVH file", out.bvh), ("CSV file", out.csv),
-                       ("video", out.video)):
+                       ("video", out.video), ("TRC file", out.trc), ("C3D file", out.c3d)):
         if path is not None and not Path(path).absolute().parent.is_dir():
             raise ConfigError(f"{what} {path}: its folder does not exist; create it or choose another path")
 

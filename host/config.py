@@ -81,12 +81,15 @@ class ConsoleOptions:
 @dataclass(frozen=True)
 class OutputPaths:
     """What a run writes. record: a folder for every datagram (`blobcap-host replay`). bvh, csv,
-    video: the poses as BVH, CSV, MP4. report: the run's figures as JSON."""
+    video: the poses as BVH, CSV, MP4. trc, c3d: the blobs and joints as markers for OpenSim /
+    Pose2Sim (`host.recording.trc`, `host.recording.c3d`). report: the run's figures as JSON."""
 
     record: Path | None = None
     bvh: Path | None = None
     csv: Path | None = None
     video: Path | None = None
+    trc: Path | None = None
+    c3d: Path | None = None
     report: Path | None = None
 
 

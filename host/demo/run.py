@@ -121,7 +121,7 @@ def demo_config(config: HostConfig) -> DemoConfig:
     """The demo's settings from a host configuration: its ``[demo]`` table, its pipeline (with
     every estimator compared side by side afterwards: that costs the live run nothing), its
     console's render choice, outputs and robot. Raises ConfigError for a bad combination."""
-    from host.compose import check
+    from host.compose import check, export_paths
 
     check(config, need_rig=False)
     d = config.demo
@@ -131,7 +131,7 @@ def demo_config(config: HostConfig) -> DemoConfig:
                           host=replace(config.pipeline, compare=True,
                                        subsets=(d.compare_cameras,) if d.compare_cameras else ()),
                           record=config.output.record,
-                          export=ExportPaths(bvh=config.output.bvh, csv=config.output.csv, video=config.output.video),
+                          export=export_paths(config),
                           render=config.render if config.console.render else None, robot=config.robot.relay(),
                           isolate=d.isolate, phases=d.phases,
                           impair=parse_spec(d.impair) if d.impair is not None else None)

@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: MIT
-"""Exporting the pose stream: BVH (the skeleton's motion), CSV (blobs and joints), MP4 (the view).
+"""Exporting the pose stream: BVH (the skeleton's motion), CSV, TRC and C3D (blobs and joints), MP4 (the view).
 
-Each exporter is a plain writer (`BvhWriter`, `CsvWriter`, `VideoWriter`: ``write(pose)``,
+Each exporter is a plain writer (`BvhWriter`, `CsvWriter`, `host.recording.trc.TrcWriter`,
+`host.recording.c3d.C3dWriter`, `VideoWriter`: ``write(pose)``,
 ``flush()``, ``close()``). As pose sinks of `host.loop.run` they are wrapped in a `BackgroundSink`,
 which hands poses to a thread through a queue so the real-time loop never waits on the disk
 (live: a full queue drops the pose and counts it; offline export: it waits). `exporting` opens the
@@ -48,6 +49,10 @@ World frame (z up), metres; times host CLOCK_MONOTONIC ns; ``complete`` and ``*_
 (fused: the blob was fused this frame, else held from an earlier one). Floats are written with
 ``repr``, so they read back bit-identical; a blob never fused yet, or a pose without a body
 (joints), has empty cells.
+
+TRC and C3D: the six blobs and the 19 joints as markers, for OpenSim and Pose2Sim, in OpenSim's
+Y-up frame ((X, Y, Z) = (y, z, x) of the world); gaps where a blob was not fused or the body not
+solved. Their conventions are in `host.recording.trc` and `host.recording.c3d`.
 
 MP4: each pose drawn by the renderer (`host.space.render`: the avatar, the pitch, the rig's cameras, the
 ball that `host.space.scene` moves with the feet at the capture times), written with OpenCV's ``mp4v``
@@ -434,9 +439,11 @@ class ExportPaths:
     bvh: Path | None = None
     csv: Path | None = None
     video: Path | None = None
+    trc: Path | None = None
+    c3d: Path | None = None
 
     def __bool__(self) -> bool:
-        return any(p is not None for p in (self.bvh, self.csv, self.video))
+        return any(p is not None for p in (self.bvh, self.csv, self.video, self.trc, self.c3d))
 
 
 def _render_modules() -> tuple[Any, Any]:
@@ -511,6 +518,15 @@ def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, bl
         if paths.csv is not None:
             add(BackgroundSink(CsvWriter(_open(paths.csv, "w", "CSV file", newline="", encoding="utf-8")), "CSV",
                                block=block))
+        if paths.trc is not None:
+            from host.recording.trc import TrcWriter
+
+            writer = TrcWriter(_open(paths.trc, "w+b", "TRC file"), fps, name=Path(paths.trc).name)
+            add(BackgroundSink(writer, "TRC", block=block))
+        if paths.c3d is not None:
+            from host.recording.c3d import C3dWriter
+
+            add(BackgroundSink(C3dWriter(_open(paths.c3d, "w+b", "C3D file"), fps), "C3D", block=block))
         if draw is not None:
             _open(paths.video, "wb", "video").close()  # fail now on an unwritable path
             add(BackgroundSink(VideoWriter(paths.video, fps, draw), "video", block=block, depth=64))

@@ -516,6 +516,7 @@ def _check_outputs(config: ProcessConfig) -> None:
         raise ConfigError(f"recording folder {config.record}: it already holds a recording ({LOG_NAME}); "
                           f"choose a new folder")
     for what, path in (("BVH file", config.export.bvh), ("CSV file", config.export.csv),
+                       ("TRC file", config.export.trc), ("C3D file", config.export.c3d),
                        ("video", config.export.video)):
         if path is not None and not Path(path).resolve().parent.is_dir():
             raise ConfigError(f"{what} {path}: its folder does not exist; create it or choose another path")
