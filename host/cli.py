@@ -7,6 +7,7 @@
     blobcap-host process TAKE_DIR... --edge-config FILE... [--rig RIG] [--csv ...] [--bvh ...] [--record DIR]
     blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d]
                               [--video OUT.mp4]
+    blobcap-host run|demo ... [--vmc HOST:PORT[,HOST:PORT...]] [--osc HOST:PORT[,...]]   (host.stream.vmc)
     blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--trc ...] [--c3d ...]
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE|NAME [--dry-run]]
@@ -85,6 +86,15 @@ TrcOpt = Annotated[Path | None, typer.Option(
 C3dOpt = Annotated[Path | None, typer.Option(
     "--c3d", metavar="OUT.c3d", help="Write the 3-D blobs and joints as C3D markers (Y-up, millimetres; invalid "
                                      "points where a blob was not fused).")]
+VmcOpt = Annotated[str | None, typer.Option(
+    "--vmc", metavar="HOST:PORT[,HOST:PORT...]", help="Stream the body live as VMC protocol OSC (bones, root, the "
+                                                      "blobs as trackers) to these receivers: VSeeFace, Warudo, "
+                                                      "Virtual Motion Capture, Unity's EVMC4U (their VMC receiver's "
+                                                      "port, usually 39539).")]
+OscOpt = Annotated[str | None, typer.Option(
+    "--osc", metavar="HOST:PORT[,HOST:PORT...]", help="Stream the blobs and joints live as plain OSC messages "
+                                                      "(/blobcap/blob/head x y z, /blobcap/joint/NAME x y z; z up, "
+                                                      "metres) to these, e.g. TouchDesigner's OSC In.")]
 VideoOpt = Annotated[Path | None, typer.Option("--video", metavar="OUT.mp4", help="Write the rendered view as MP4.")]
 RecordingArg = Annotated[Path, typer.Argument(metavar="DIR", help="A recording: the folder written by --record.")]
 FramesOpt = Annotated[int | None, typer.Option(
@@ -137,15 +147,23 @@ FLAGS = {"pipeline.fusion.method": "--fusion", "pipeline.height_m": "--height", 
          "pipeline.stats_interval_s": "--stats-interval"}
 
 
+def _destinations(text: str | None) -> tuple[str, ...] | None:
+    """--vmc / --osc: "HOST:PORT[,HOST:PORT...]" → the config's list (None: not given)."""
+    if text is None:
+        return None
+    return tuple(d.strip() for d in text.split(",") if d.strip())
+
+
 def _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render, robot,
-            robot_profile, dry_run, adaptive_deadline, report, *, trc=None, c3d=None) -> dict[str, object]:
+            robot_profile, dry_run, adaptive_deadline, report, *, trc=None, c3d=None, vmc=None,
+            osc=None) -> dict[str, object]:
     """The dotted config keys of the options `run` and `demo` share."""
     return {"pipeline.fusion.method": fusion, "pipeline.height_m": height, "pipeline.receiver.fps": fps,
             "pipeline.receiver.adaptive_deadline": adaptive_deadline, "console.address": console,
             "console.token": console_token, "console.serve": None if no_console is None else not no_console,
             "console.table": table, "console.render": render, "output.record": record, "output.bvh": bvh,
             "output.csv": csv, "output.trc": trc, "output.c3d": c3d, "output.video": video, "output.report": report,
-            "robot.port": robot,
+            "stream.vmc": _destinations(vmc), "stream.osc": _destinations(osc), "robot.port": robot,
             "robot.profile": None if robot_profile is None else str(robot_profile), "robot.dry_run": dry_run}
 
 
@@ -181,6 +199,8 @@ def demo(
     trc: TrcOpt = None,
     c3d: C3dOpt = None,
     video: VideoOpt = None,
+    vmc: VmcOpt = None,
+    osc: OscOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
@@ -219,7 +239,7 @@ def demo(
     options = _shared(fusion, height=None, fps=None, console=console, console_token=console_token,
                       no_console=no_console, table=table, record=record, bvh=bvh, csv=csv, video=video,
                       render=render, robot=robot, robot_profile=robot_profile, dry_run=dry_run,
-                      adaptive_deadline=adaptive_deadline, report=report, trc=trc, c3d=c3d)
+                      adaptive_deadline=adaptive_deadline, report=report, trc=trc, c3d=c3d, vmc=vmc, osc=osc)
     options.update({"rig": rig, "demo.cameras": cameras, "demo.motion": motion, "demo.seconds": seconds,
                     "demo.workdir": workdir, "demo.compare_cameras": _parse_cameras(compare_cameras),
                     "demo.isolate": isolate, "demo.phases": phases, "demo.impair": impair})
@@ -275,6 +295,8 @@ def run(
     trc: TrcOpt = None,
     c3d: C3dOpt = None,
     video: VideoOpt = None,
+    vmc: VmcOpt = None,
+    osc: OscOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
@@ -297,7 +319,8 @@ def run(
     rate, packet counts and clock offsets as JSON. The live console is served
     meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
     is served); on a terminal a status table refreshes below the log. --record DIR logs every
-    datagram for `replay`; --bvh / --csv / --trc / --c3d / --video write the poses as they come. --robot URL
+    datagram for `replay`; --bvh / --csv / --trc / --c3d / --video write the poses as they come; --vmc
+    / --osc stream them live (VMC protocol for VSeeFace-like apps, plain OSC). --robot URL
     --robot-profile FILE relays the pose to a servo robot (host.robot.link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     --key FILE lets in only what the rig's edges signed (their --key); without one the host
@@ -310,7 +333,7 @@ def run(
     from host.robot.link import format_relay
 
     options = _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render,
-                      robot, robot_profile, dry_run, adaptive_deadline, report, trc=trc, c3d=c3d)
+                      robot, robot_profile, dry_run, adaptive_deadline, report, trc=trc, c3d=c3d, vmc=vmc, osc=osc)
     options.update({"rig": rig, "listen": listen, "frames": frames, "until_end": until_end, "key": key,
                     "insecure": insecure, "robot.torque_off": robot_torque_off,
                     "pipeline.stats_interval_s": stats_interval})

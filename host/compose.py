@@ -16,6 +16,7 @@ What is built, in the order it starts (and the reverse it stops in):
    given (the demo's edges need its port before they start);
 4. the recorder (`host.recording.record.recording`) on the receiver, before its first poll;
 5. the exporters (`host.recording.export.exporting`): BVH, CSV, TRC, C3D, MP4 sinks;
+   the live streams (`host.stream.vmc.streaming`): VMC and plain OSC over UDP;
 6. the pipeline (`host.loop.Pipeline`) and the edge feedback (`host.feedback.EdgeFeedback`).
 
 `run_host` is all of `blobcap-host run`: the console around `assemble`, the loop, the summary.
@@ -35,7 +36,7 @@ from typing import Any
 from hal.calibration import Rig
 from hal.clock import Clock, SystemClock
 from hal.errors import ConfigError
-from host.config import HostConfig
+from host.config import HostConfig, StreamOptions
 from host.feedback import EdgeFeedback
 from host.loop import LoopStats, Pipeline, PipelineConfig, PoseFrame
 from host.loop import run as run_loop
@@ -44,6 +45,7 @@ from host.recording.record import recording
 from host.receiver import Receiver, ReceiverStats, camera_ids_of, listen_key
 from host.robot.link import RelayConfig, relaying
 from host.space.worker import WorkerConfig, rendering
+from host.stream.vmc import streaming
 
 __all__ = ["Host", "assemble", "run_host", "RunResult", "replay", "summary", "write_report", "export_paths",
            "check"]
@@ -65,10 +67,12 @@ class Host:
     recorder: Any = None
     export_sinks: list = field(default_factory=list)
     board: Any = None
+    stream_sinks: list = field(default_factory=list)
 
     def sinks(self, *first: Callable[[PoseFrame], None]) -> list[Callable[[PoseFrame], None]]:
         """The pose sinks in the order a pose goes to them: `first` (the caller's), the console,
-        the edges' feedback, the view, the exporters, the robot (the one that moves last)."""
+        the edges' feedback, the view, the live streams, the exporters, the robot (the one that
+        moves last)."""
         out = list(first)
         if self.board is not None:
             out.append(self.board.on_pose)
@@ -76,6 +80,7 @@ class Host:
             out.append(self.feedback)
         if self.view is not None:
             out.append(self.view.submit)
+        out.extend(self.stream_sinks)
         out.extend(self.export_sinks)
         if self.relay is not None:
             out.append(self.relay.submit)
@@ -92,13 +97,15 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
              receiver: Any = None, relay: RelayConfig | None = None, render: WorkerConfig | None = None,
              record: Path | None = None, export: ExportPaths = ExportPaths(), board: Any = None,
              say: Callable[[str], None] | None = None, pipeline_class: type[Pipeline] = Pipeline,
-             feedback: bool = True, offline: bool = False) -> Iterator[Host]:
+             feedback: bool = True, offline: bool = False,
+             stream: StreamOptions = StreamOptions()) -> Iterator[Host]:
     """Start the host's parts (module docstring) for the block and stop them after it.
     `receiver`: one already open, or fed by the caller (a replayed log, offline takes; then
     `listen` and `key` are not used); else a Receiver bound to `listen`, verifying with `key` (a
     `hal.auth.RigKey` or None). `pipeline_class`: the demo's keeps every group it processed.
     `feedback`: tell the edges their corrections (live only). `offline`: the exporters wait for
-    their files instead of dropping poses (nothing is live to be kept waiting)."""
+    their files instead of dropping poses (nothing is live to be kept waiting). `stream`: the
+    VMC / plain OSC destinations to stream each pose to (`host.stream.vmc`)."""
     say = say or (lambda text: logger.info("%s", text))
     pipe = pipeline_class(rig, pipeline)      # its body dimensions are the view's too
     with contextlib.ExitStack() as stack:
@@ -110,6 +117,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
             receiver = stack.enter_context(Receiver.open(listen, camera_ids_of(rig), pipeline.receiver, clock, key=key))
         recorder = stack.enter_context(recording(record, receiver, rig, pipeline, clock=clock))
         export_sinks = stack.enter_context(exporting(export, pipeline, rig, block=offline, dims=pipe.model_dims))
+        stream_sinks = stack.enter_context(streaming(vmc=stream.vmc, osc=stream.osc))
         edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
             board.attach(stats=receiver.stats)
@@ -122,7 +130,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
                 board.attach(setup=hub)
         yield Host(rig=rig, config=pipeline, receiver=receiver, pipeline=pipe,
                    feedback=edge_feedback, relay=robot, view=view, recorder=recorder, export_sinks=list(export_sinks),
-                   board=board)
+                   board=board, stream_sinks=list(stream_sinks))
 
 
 def check(config: HostConfig, *, need_rig: bool = True) -> None:
@@ -176,7 +184,7 @@ def run_host(config: HostConfig, *, stop: threading.Event, clock: Clock | None =
             assemble(rig, config.pipeline, clock=clock, listen=config.listen, key=rig_key, relay=relay_cfg,
                      render=config.render if console.render and session.server is not None else None,
                      record=config.output.record, export=export_paths(config), board=board,
-                     say=session.say) as host:
+                     say=session.say, stream=config.stream) as host:
         line = (f"listening on {config.listen} for {len(rig)} cameras ({', '.join(rig.names)}); "
                 + (f"rig key {config.key} (id {rig_key.key_id})" if rig_key else "no rig key: unauthenticated"))
         logger.info("%s", line)

@@ -22,6 +22,9 @@ names any wrong key with the file); every key is optional except where a command
     address = "127.0.0.1:8080"
     [render]                          # the live view's worker (host.space.worker.WorkerConfig)
     [output]                          # recordings, exports, the report (OutputPaths)
+    [stream]                          # live streams out over UDP (StreamOptions)
+    vmc = ["127.0.0.1:39539"]         # VMC protocol receivers (VSeeFace, Warudo, EVMC4U)
+    osc = []                          # plain OSC of blobs and joints (TouchDesigner, Max)
     [robot]                           # the robot relay (RobotOptions)
     port = "/dev/ttyUSB0"
     profile = "op3-xm430"
@@ -48,7 +51,7 @@ from host.loop import PipelineConfig
 from host.robot.retarget import DEFAULT_PROFILE
 from host.space.worker import WorkerConfig
 
-__all__ = ["HostConfig", "ConsoleOptions", "OutputPaths", "RobotOptions", "DemoOptions", "FusionMethod", "ReplayRate",
+__all__ = ["HostConfig", "ConsoleOptions", "OutputPaths", "StreamOptions", "RobotOptions", "DemoOptions", "FusionMethod", "ReplayRate",
            "load", "override", "dumps"]
 
 
@@ -91,6 +94,27 @@ class OutputPaths:
     trc: Path | None = None
     c3d: Path | None = None
     report: Path | None = None
+
+
+@dataclass(frozen=True)
+class StreamOptions:
+    """The live streams out (`host.stream.vmc`), each a list of "HOST:PORT" destinations. vmc: the
+    VMC protocol over OSC (bones, root, the blobs as trackers) for VSeeFace, Warudo, Virtual
+    Motion Capture, Unity's EVMC4U (they listen on 39539 by default). osc: plain OSC messages of
+    the blobs and joints (``/blobcap/blob/head x y z``, ...) for TouchDesigner, Max."""
+
+    vmc: tuple[str, ...] = ()
+    osc: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        from host.stream.vmc import parse_destination
+
+        for key, destinations in (("vmc", self.vmc), ("osc", self.osc)):
+            for d in destinations:
+                try:
+                    parse_destination(d)
+                except ValueError as exc:
+                    raise ValueError(f"{key}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -207,6 +231,7 @@ class HostConfig:
     console: ConsoleOptions = field(default_factory=ConsoleOptions)
     render: WorkerConfig = field(default_factory=WorkerConfig)
     output: OutputPaths = field(default_factory=OutputPaths)
+    stream: StreamOptions = field(default_factory=StreamOptions)
     robot: RobotOptions = field(default_factory=RobotOptions)
     demo: DemoOptions = field(default_factory=DemoOptions)
 

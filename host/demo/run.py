@@ -55,7 +55,7 @@ from hal.netns import Namespaces, check_available
 from host.demo.edges import EdgeProcesses, EdgeStep, run_steps
 from host.recording.export import ExportPaths
 from host.compose import assemble
-from host.config import HostConfig
+from host.config import HostConfig, StreamOptions
 from host.loop import PipelineConfig, Pipeline, PoseFrame, run
 from host.receiver import Group, Receiver
 from host.space.worker import WorkerConfig
@@ -77,7 +77,8 @@ class DemoConfig:
     how far ahead the shared start instant is set, so every edge is running before frame 0
     (None: 2 s plus 0.75 s per camera, what starting N Python processes on two cores takes).
     record: a folder to record the live run's datagrams in (None: no recording). export: pose
-    files to write while live. render: the live view (`host.space.worker`: the avatar kicking
+    files to write while live. stream: VMC / plain OSC destinations to stream the poses to live
+    (`host.stream.vmc`). render: the live view (`host.space.worker`: the avatar kicking
     the ball, drawn in its own process, on the board's video); None: no view. robot: relay the
     poses to a robot (`host.robot.link.relaying`; port "sim" starts the profile's simulated robot).
     isolate: run each edge in its own network and time namespace (`hal.netns`; needs root).
@@ -100,6 +101,7 @@ class DemoConfig:
     host: PipelineConfig = field(default_factory=PipelineConfig)
     record: Path | None = None
     export: ExportPaths = field(default_factory=ExportPaths)
+    stream: StreamOptions = field(default_factory=StreamOptions)
     render: WorkerConfig | None = field(default_factory=WorkerConfig)
     robot: RelayConfig | None = None
     isolate: bool = False
@@ -131,7 +133,7 @@ def demo_config(config: HostConfig) -> DemoConfig:
                           host=replace(config.pipeline, compare=True,
                                        subsets=(d.compare_cameras,) if d.compare_cameras else ()),
                           record=config.output.record,
-                          export=export_paths(config),
+                          export=export_paths(config), stream=config.stream,
                           render=config.render if config.console.render else None, robot=config.robot.relay(),
                           isolate=d.isolate, phases=d.phases,
                           impair=parse_spec(d.impair) if d.impair is not None else None)
@@ -417,7 +419,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         with assemble(rig, replace(host_config, compare=False, subsets=()), clock=clock,
                       listen="udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", key=rig_key,
                       relay=config.robot, render=config.render, record=config.record, export=config.export,
-                      board=board, say=say, pipeline_class=_KeepingPipeline) as host, \
+                      board=board, say=say, pipeline_class=_KeepingPipeline, stream=config.stream) as host, \
                 (Namespaces(n) if config.isolate else contextlib.nullcontext(None)) as pcs, \
                 (RelayProcess(f"udp://127.0.0.1:{host.receiver.address[1]}", config.impair) if config.impair
                  else contextlib.nullcontext(None)) as relay_net, \
