@@ -401,7 +401,9 @@ def yuyv_to_bgr(data: bytes | bytearray, width: int, height: int) -> np.ndarray:
 
 
 def _errno(exc: BaseException) -> int | None:
-    return getattr(exc, "errno", None) or getattr(exc, "backend_error_code", None)
+    from hal.camera.usb import usb_errno
+
+    return usb_errno(exc)
 
 
 @dataclass
@@ -443,7 +445,6 @@ class PS3EyeCamera(CameraBase):
         self._closed = False
         self._streaming = False
         self._reader: Any = None          # hal.camera.usb.NewestReader, with a real camera
-        self._last_index = -1
 
     # counters, also in every Frame.meta
     @property
@@ -678,7 +679,6 @@ class PS3EyeCamera(CameraBase):
         if self._closed:
             raise DeviceError(f"camera {self.url}: camera is closed")
         done = self._reader.take() if self._reader is not None else self._next_completed()
-        self._last_index = done.index
         s = self.settings
         image = yuyv_to_bgr(done.data, s.mode.width, s.mode.height)
         return Frame(image=image, seq=done.index, t_capture_ns=done.t_first_ns,

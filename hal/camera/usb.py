@@ -35,7 +35,7 @@ from hal.clock import Clock
 from hal.errors import BadURL, DeviceError, NotSupported
 from hal.url import DeviceURL, Opt, Scheme
 
-__all__ = ["UsbCamera", "parse_target", "find_device", "usb_backend", "sim_source", "usb_failure", "NewestReader", "UDEV_RULE", "PS3EYE", "SIM_U3V"]
+__all__ = ["UsbCamera", "parse_target", "find_device", "usb_backend", "sim_source", "usb_failure", "usb_errno", "NewestReader", "UDEV_RULE", "PS3EYE", "SIM_U3V"]
 
 _VID_PID = re.compile(r"^([0-9A-Fa-f]{4}):([0-9A-Fa-f]{4})$")
 PS3EYE = (0x1415, 0x2000)
@@ -126,6 +126,11 @@ def find_device(url: DeviceURL, backend: Any) -> Any:
     return found[url["index"]]
 
 
+def usb_errno(exc: BaseException) -> int | None:
+    """The errno of a pyusb error (libusb's code where pyusb gives no errno)."""
+    return getattr(exc, "errno", None) or getattr(exc, "backend_error_code", None)
+
+
 def usb_failure(url: str, exc: BaseException, doing: str, kernel_driver: str | None = None,
                 more: dict[int, str] | None = None) -> DeviceError:
     """The one-line DeviceError (DeviceTimeout for a timeout) for a pyusb error `exc` while
@@ -136,7 +141,7 @@ def usb_failure(url: str, exc: BaseException, doing: str, kernel_driver: str | N
 
     from hal.errors import DeviceTimeout
 
-    code = getattr(exc, "errno", None) or getattr(exc, "backend_error_code", None)
+    code = usb_errno(exc)
     if isinstance(exc, usb.core.USBTimeoutError) or code == errno.ETIMEDOUT:
         return DeviceTimeout(f"camera {url}: timed out {doing}; check the cable and that no other program streams "
                              f"from it")

@@ -452,7 +452,9 @@ def decode_mjpeg(data: bytes) -> np.ndarray | None:
 
 
 def _errno(exc: BaseException) -> int | None:
-    return getattr(exc, "errno", None) or getattr(exc, "backend_error_code", None)
+    from hal.camera.usb import usb_errno
+
+    return usb_errno(exc)
 
 
 @dataclass
@@ -495,7 +497,6 @@ class UvcBulkCamera(CameraBase):
         self._reassembler: UvcReassembler | None = None
         self._ready: list[Completed] = []
         self._reader: Any = None          # hal.camera.usb.NewestReader, with a real camera
-        self._last_index = -1
         self.stalls = 0
 
     @property
@@ -744,7 +745,6 @@ class UvcBulkCamera(CameraBase):
         if self._closed:
             raise DeviceError(f"camera {self.url}: camera is closed")
         done, image = self._reader.take() if self._reader is not None else self._decoded()
-        self._last_index = done.index
         s = self.settings
         return Frame(image=image, seq=done.index, t_capture_ns=done.t_first_ns,
                      meta={"pts": done.pts, "frames": self.frames, "dropped": self.dropped,

@@ -345,7 +345,7 @@ class _Handler(BaseHTTPRequestHandler):
     def _text(self, status: HTTPStatus, text: str) -> None:
         self._send(status, "text/plain; charset=utf-8", (text.rstrip("\n") + "\n").encode())
 
-    def _hub(self, console: "ConsoleServer", path: str = "") -> Any:
+    def _hub(self, console: "ConsoleServer") -> Any:
         hub = getattr(console.board, "setup", None)
         if hub is None:
             self._text(HTTPStatus.NOT_FOUND, "console: no camera set-up in this run (it needs live edges: "
