@@ -591,6 +591,55 @@ def test_format_table_shows_a_robot_section_and_big_reliabilities(fed):
     assert "robot  link up  sent 10" in text and " 31kT" in text and "3.1kT" in text
 
 
+def test_the_sinks_counts_reach_the_snapshot_and_the_table(fed):
+    """Every stream and file out, with what it wrote, dropped and costs, in the console: the real
+    BackgroundSink counts of a sink that stalls (dropping) and one that works."""
+    import json
+    import threading
+
+    from host.sinks import LATEST, BackgroundSink
+
+    board, poses, _ = fed
+    release = threading.Event()
+
+    class Writer:
+        def __init__(self, stall):
+            self.stall, self.n = stall, 0
+
+        def write(self, pose):
+            if self.stall:
+                assert release.wait(60)
+            self.n += 1
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+        def stats(self):
+            return {"destinations": {"127.0.0.1:39539": {"sent": self.n}}}
+
+    vmc = BackgroundSink(Writer(True), "VMC", policy=LATEST, depth=1)
+    csv = BackgroundSink(Writer(False), "CSV")
+    for p in poses[:6]:
+        vmc(p), csv(p)
+    csv.close()
+    board.attach(sinks=lambda: [vmc.stats(), csv.stats()])
+    board._sinks.max_age_s = 0.0
+    snap = board.snapshot()
+    json.dumps(snap, allow_nan=False)
+    by_name = {k["name"]: k for k in snap["sinks"]}
+    assert by_name["CSV"]["written"] == 6 and by_name["CSV"]["dropped"] == 0 and by_name["CSV"]["cost_ms"] >= 0
+    assert by_name["VMC"]["poses"] == 6 and by_name["VMC"]["dropped"] >= 4      # stalled: latest wins
+    assert by_name["VMC"]["detail"] == {"destinations": {"127.0.0.1:39539": {"sent": 0}}}
+    text = format_table(snap)
+    line = next(x for x in text.split("\n") if x.startswith("out    "))
+    assert f"VMC 0 -{by_name['VMC']['dropped']}" in line and "CSV 6" in line and "FAILED" not in line
+    release.set()
+    vmc.close()
+
+
 def test_terminal_status_redraws_in_place_and_prints_log_lines_above():
     board = StatusBoard(["a"])
     out = io.StringIO()

@@ -26,6 +26,7 @@ import pytest
 from console_helpers import AvatarFrames, LiveRun, draw_avatar
 from helpers import wait_until
 
+from host.sinks import BackgroundSink
 from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -38,6 +39,22 @@ pytestmark = pytest.mark.skipif(
 FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--window-size=1280,1100")
+
+
+class _Counting:
+    """A pose writer that only counts (the console shows what a sink wrote)."""
+
+    def __init__(self):
+        self.n = 0
+
+    def write(self, pose):
+        self.n += 1
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
 
 
 @contextlib.contextmanager
@@ -96,10 +113,11 @@ def _shot(driver) -> np.ndarray:
 def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
     board = StatusBoard()
     live = LiveRun([], cameras=3, seconds=25, name="console-browser")
+    counted = BackgroundSink(_Counting(), "CSV")          # a file out, as --csv runs it
     with avatar_view(board, live.rig) as view_sink:
-        live.sinks[:] = [board.on_pose, view_sink]
+        live.sinks[:] = [board.on_pose, view_sink, counted]
         with live, ConsoleServer(board, ConsoleConfig(port=0)).start() as server:
-            board.attach(stats=live.receiver.stats, camera_names=live.rig.names)
+            board.attach(stats=live.receiver.stats, camera_names=live.rig.names, sinks=lambda: [counted.stats()])
             browser.get(server.url)
             assert browser.title == "blobcap console"
 
@@ -131,6 +149,9 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
             wait_until(lambda: text("blobs") != head_1, "the blob positions to move", 15, POLL_S)
             assert text("kicks").isdigit() and text("p50") not in ("", "–")
             assert [r.split()[0] for r in rows("#stages tr")] == ["edge", "send", "network", "fuse", "ik"]
+            # The streams and files out, with their counts.
+            wait_until(lambda: any(r.split()[0] == "CSV" and int(r.split()[2]) > 0 for r in rows("#sinkrows tr")),
+                       "the sinks table to count the CSV's poses", 15, POLL_S)
 
             # The image: decoded, shown, not blank, and moving.
             wait_until(lambda: browser.execute_script(
@@ -155,6 +176,7 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
     assert snap["video"]["frame"] is not None and snap["video"]["frame"] > 10
     assert isinstance(snap["scene"]["kicks"], int) and snap["kicks"] == snap["scene"]["kicks"]
     assert not live.errors
+    counted.close()
     severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
     assert not severe, severe                                             # no script error, nothing blocked
 

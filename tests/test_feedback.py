@@ -4,7 +4,6 @@ them (the agent renames its tracker's blobs and updates its view of the subject)
 
 from __future__ import annotations
 
-import dataclasses
 from types import MappingProxyType
 
 import numpy as np

@@ -386,18 +386,48 @@ def test_an_absent_receiver_never_blocks_and_is_counted(poses):
     port = _closed_port()
     with streaming(vmc=[f"127.0.0.1:{port}", f"localhost:{port}"], osc=[f"127.0.0.1:{port}"]) as sinks:
         vmc, plain = sinks
-        t0 = time.monotonic()
         for pose in poses * 3:
             for s in sinks:
                 s(pose)                                     # no exception
-        elapsed = time.monotonic() - t0
-        stats = vmc.stats()
-    assert elapsed < 5.0
-    assert stats["poses"] == 3 * len(poses)
-    for d in stats["destinations"].values():
+    stats = vmc.stats()                                     # after close: every pose accounted for
+    assert stats.poses == 3 * len(poses) and stats.written + stats.dropped == stats.poses
+    assert stats.errors == 0 and stats.written >= 1 and stats.cost_ms is not None
+    for d in stats.detail["destinations"].values():
         assert d["errors"] > 0                              # refused (ICMP), counted
-        assert d["sent"] + d["dropped"] + d["errors"] == 3 * len(poses)
-    assert plain.stats()["destinations"][f"127.0.0.1:{port}"]["errors"] > 0
+        assert d["sent"] + d["dropped"] + d["errors"] == stats.written
+    assert plain.stats().detail["destinations"][f"127.0.0.1:{port}"]["errors"] > 0
+
+
+def test_a_stalled_stream_keeps_the_newest_pose_and_never_holds_the_loop(poses):
+    """LATEST policy: while the sender is stuck, each new pose replaces the oldest waiting one
+    (counted as dropped), and the loop's call returns at once (a causal check: the sender is
+    still stalled when the last pose is handed over)."""
+    from host.sinks import LATEST, BackgroundSink
+
+    release, started, sent = threading.Event(), threading.Event(), []
+
+    class Stuck:
+        def write(self, pose):
+            started.set()
+            assert release.wait(60), "the test never released the stalled sender"
+            sent.append(pose.index)
+
+        def flush(self):
+            pass
+
+        def close(self):
+            pass
+
+    sink = BackgroundSink(Stuck(), "VMC", policy=LATEST, depth=2)
+    sink(poses[0])
+    assert started.wait(60)
+    for pose in poses[1:]:
+        sink(pose)
+    assert not release.is_set() and sent == []
+    release.set()
+    sink.close()
+    assert sent == [poses[0].index, poses[-2].index, poses[-1].index]
+    assert sink.stats().dropped == len(poses) - 3
 
 
 def test_a_full_socket_buffer_drops_and_counts(poses):
@@ -517,4 +547,4 @@ def test_assemble_puts_the_streams_among_the_sinks(receiver, poses):
         for s in sinks:
             s(poses[0])
         assert receiver.until("/VMC/Ext/T")[0][0] == "/VMC/Ext/Root/Pos"
-    assert host.stream_sinks[0]._closed
+    assert host.stream_sinks[0].writer._closed

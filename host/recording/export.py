@@ -65,9 +65,6 @@ import contextlib
 import csv
 import logging
 import math
-import queue
-import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +73,7 @@ from typing import Any, BinaryIO, Protocol, TextIO
 import numpy as np
 
 from hal.errors import ConfigError, NotSupported
+from host.sinks import BackgroundSink
 from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, PART_NAMES, BodyDims, Pose, forward_kinematics, torso_rotation
 from host.loop import PipelineConfig, PoseFrame
@@ -362,74 +360,6 @@ class VideoWriter:
         if self._writer is not None:
             self._writer.release()
             self._writer = None
-
-
-class BackgroundSink:
-    """A pose sink that hands each pose to `writer` on its own thread.
-
-    block: False (live) drops a pose when `depth` are already waiting, and counts it, so the
-    real-time loop never waits; True (offline export) waits instead, so nothing is lost. The
-    writer is flushed about every `flush_interval_s` and closed by `close`.
-    """
-
-    _END = object()
-
-    def __init__(self, writer: PoseWriter, name: str, *, block: bool = False, depth: int = 1024,
-                 flush_interval_s: float = 1.0) -> None:
-        self.writer = writer
-        self.name = name
-        self.block = block
-        self.dropped = 0
-        self.errors = 0
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._flush_s = flush_interval_s
-        self._thread = threading.Thread(target=self._run, name=f"blobcap-export-{name}", daemon=True)
-        self._thread.start()
-
-    def __call__(self, pose: PoseFrame) -> None:
-        if self.block:
-            self._queue.put(pose)
-            return
-        try:
-            self._queue.put_nowait(pose)
-        except queue.Full:
-            if self.dropped == 0:
-                logger.warning("%s export is not keeping up: poses are dropped", self.name)
-            self.dropped += 1
-
-    def _run(self) -> None:
-        next_flush = time.monotonic() + self._flush_s
-        while True:
-            try:
-                item = self._queue.get(timeout=self._flush_s)
-            except queue.Empty:
-                item = None
-            if item is self._END:
-                return
-            if item is not None and self.errors == 0:
-                try:
-                    self.writer.write(item)
-                except Exception:  # noqa: BLE001 - a failing export must not stop the capture
-                    self.errors += 1
-                    logger.exception("%s export failed; it stops here", self.name)
-            if time.monotonic() >= next_flush and self.errors == 0:
-                next_flush = time.monotonic() + self._flush_s
-                try:
-                    self.writer.flush()
-                except Exception:  # noqa: BLE001
-                    self.errors += 1
-                    logger.exception("%s export failed; it stops here", self.name)
-
-    def close(self) -> None:
-        self._queue.put(self._END)
-        self._thread.join()
-        try:
-            self.writer.close()
-        except OSError as exc:
-            raise ConfigError(f"{self.name} export: cannot finish the file ({exc.strerror or exc})") from exc
-        if self.dropped:
-            logger.warning("%s export: %d poses dropped (the disk or the renderer did not keep up)", self.name,
-                           self.dropped)
 
 
 @dataclass(frozen=True)

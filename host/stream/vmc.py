@@ -68,7 +68,8 @@ in blobcap's world frame (z up, metres), float32.
 Sending (`UdpStreamSink`): one non-blocking UDP socket per destination, connected (so a closed
 port's ICMP "unreachable" is seen and counted); the pose path never waits: a full socket
 buffer drops the datagram (counted as dropped), any other failure is counted as an error;
-nothing raises into the loop. A bundle larger than `max_datagram` is split into several with
+nothing raises into the loop; `streaming` runs each sink on its own thread (latest pose wins), so
+the pose loop only hands the pose over. A bundle larger than `max_datagram` is split into several with
 the same time tag (VMC's ~2 kB never is with the default).
 """
 
@@ -89,6 +90,7 @@ from hal.errors import ConfigError
 from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, PART_NAMES, rot_y
 from host.loop import PoseFrame
+from host.sinks import LATEST, BackgroundSink
 from host.stream.osc import IMMEDIATELY, Message, encode_bundle, encode_message, osc_string
 
 __all__ = ["UNITY_FROM_WORLD", "VMC_BONES", "VMC_PORT", "TRACKER_SERIALS", "to_unity", "to_world",
@@ -479,7 +481,8 @@ class UdpStreamSink:
         t_s = (pose.t_capture_ns - self._t0_ns) / 1e9
         return pack_bundles(self.build(pose, t_s), self.max_datagram)
 
-    def __call__(self, pose: PoseFrame) -> None:
+    def write(self, pose: PoseFrame) -> None:
+        """Send one pose (on the sink's thread, `streaming`); never raises, never waits."""
         if self._closed:
             return
         try:
@@ -499,6 +502,11 @@ class UdpStreamSink:
                     self.dropped[i] += 1
                 except OSError:
                     self.errors[i] += 1
+
+    __call__ = write
+
+    def flush(self) -> None:
+        """Nothing waits here (a BackgroundSink's writer)."""
 
     def stats(self) -> dict[str, object]:
         """Per destination: datagrams sent, dropped, errors; and the poses streamed."""
@@ -536,15 +544,17 @@ class OscSink(UdpStreamSink):
 
 
 @contextlib.contextmanager
-def streaming(vmc: Sequence[str] = (), osc: Sequence[str] = ()) -> Iterator[list[UdpStreamSink]]:
+def streaming(vmc: Sequence[str] = (), osc: Sequence[str] = ()) -> Iterator[list[BackgroundSink]]:
     """The stream sinks asked for (none, VMC, plain OSC) while the block runs; closed after it.
-    ConfigError for a destination that cannot be resolved or opened."""
-    sinks: list[UdpStreamSink] = []
+    Each runs on its own thread (`host.sinks.BackgroundSink`, latest pose wins: a receiver that
+    falls behind gets the newest pose, never a backlog), so encoding and sending cost the pose
+    loop nothing but a hand-over. ConfigError for a destination that cannot be resolved or opened."""
+    sinks: list[BackgroundSink] = []
     try:
         if vmc:
-            sinks.append(VmcSink(vmc))
+            sinks.append(BackgroundSink(VmcSink(vmc), "VMC", policy=LATEST, depth=2))
         if osc:
-            sinks.append(OscSink(osc))
+            sinks.append(BackgroundSink(OscSink(osc), "OSC", policy=LATEST, depth=2))
         yield sinks
     finally:
         for s in reversed(sinks):

@@ -24,7 +24,8 @@ Providers, each optional and replaceable at any time with `attach`:
 * ``frames() -> tuple[int, bytes] | None``: the latest rendered view (frame counter, JPEG bytes);
 * ``scene() -> Mapping``: the virtual space's state (the renderer's ``state()``, with ``kicks``);
 * ``robot() -> Mapping | None``: the robot link's state; the ``robot`` section appears only when
-  this is attached and returns a mapping.
+  this is attached and returns a mapping;
+* ``sinks() -> [host.sinks.SinkStats]``: the exporters' and live streams' counts.
 
 `snapshot()` schema (version 1; every float finite or null, so it is valid JSON for browsers)::
 
@@ -55,6 +56,9 @@ Providers, each optional and replaceable at any time with `attach`:
      "scene": null | {...},                 # the scene provider's mapping, as JSON
      "kicks": int | null,                   # scene["kicks"]
      "video": {"available": bool, "frame": int | null},
+     "sinks": [{"name": str, "poses": int, "written": int, "dropped": int, "errors": int,
+                "waiting": int, "cost_ms": float | null,   # CPU per pose on the sink's thread
+                "detail": null | {...}}],   # the sink's own counts (a stream's per destination)
      "robot": {...}}                        # only when a robot provider returned a mapping
 
 The HTTP server adds its own counters to "video" (`host.space.console.server`).
@@ -171,6 +175,7 @@ class StatusBoard:
         self._stats = _Cached("receiver statistics", None, self._max_age_s)
         self._scene = _Cached("scene", None, self._max_age_s)
         self._robot = _Cached("robot", None, self._max_age_s)
+        self._sinks = _Cached("sinks", None, self._max_age_s)
         self._frames: Callable[[], tuple[int, bytes] | None] | None = None
         self._frames_warned = False
         self.setup: Any = None      # host.setup.SetupHub: the cameras' set-up (None: not offered)
@@ -181,11 +186,15 @@ class StatusBoard:
                frames: Callable[[], tuple[int, bytes] | None] | None = None,
                scene: Callable[[], Mapping[str, Any]] | None = None,
                robot: Callable[[], Mapping[str, Any] | None] | None = None,
-               camera_names: Sequence[str] | None = None, setup: Any = None) -> "StatusBoard":
+               camera_names: Sequence[str] | None = None, setup: Any = None,
+               sinks: Callable[[], Sequence[Any]] | None = None) -> "StatusBoard":
         """Set the providers given (the others stay as they are). Safe while readers run.
-        setup: the `host.setup.SetupHub` the console's set-up panel talks to."""
+        setup: the `host.setup.SetupHub` the console's set-up panel talks to. sinks: the pose
+        sinks' `host.sinks.SinkStats`, for their counts."""
         if setup is not None:
             self.setup = setup
+        if sinks is not None:
+            self._sinks.fn = sinks
         if stats is not None:
             self._stats.fn = stats
         if scene is not None:
@@ -270,6 +279,8 @@ class StatusBoard:
         out["video"] = {"available": frame is not None, "frame": None if frame is None else frame[0]}
         if robot is not None:
             out["robot"] = jsonable(dict(robot))
+        sinks = self._sinks.get()
+        out["sinks"] = [] if not sinks else [_sink(s) for s in sinks]
         # Everything else was built from plain, finite values already (a walk over the whole dict
         # would be most of the snapshot's cost, and it runs beside the fusion loop under the GIL).
         return out
@@ -339,6 +350,13 @@ class StatusBoard:
                 "clock": None if c is None else _clock(c),
                 "blobs": _camera_blobs(packet)})
         return out
+
+
+def _sink(s: Any) -> dict[str, Any]:
+    """A `host.sinks.SinkStats` as the console shows it."""
+    return {"name": str(s.name), "poses": int(s.poses), "written": int(s.written), "dropped": int(s.dropped),
+            "errors": int(s.errors), "waiting": int(s.waiting), "cost_ms": _num(s.cost_ms),
+            "detail": None if s.detail is None else jsonable(s.detail)}
 
 
 def _clock(c: Any) -> dict[str, Any]:

@@ -56,6 +56,16 @@ def _age(ms: float | None) -> str:
     return f"{ms / 1000:.1f} s" if ms < 60_000 else f"{ms / 60_000:.0f} min"
 
 
+def _sink_cell(k: Mapping[str, Any]) -> str:
+    """One sink: name, poses written, and only what went wrong (dropped, errors)."""
+    cell = f"{k['name']} {k['written']}"
+    if k.get("dropped"):
+        cell += f" -{k['dropped']}"
+    if k.get("errors"):
+        cell += " FAILED"
+    return cell
+
+
 def format_table(snapshot: Mapping[str, Any]) -> str:
     """A `StatusBoard.snapshot()` as a compact text table (no trailing newline), at most 80 columns."""
     s = snapshot
@@ -71,6 +81,9 @@ def format_table(snapshot: Mapping[str, Any]) -> str:
     robot = s.get("robot")
     if isinstance(robot, Mapping):
         lines.append("robot  " + "  ".join(f"{k} {v}" for k, v in robot.items()))
+    sinks = s.get("sinks") or []
+    if sinks:
+        lines.append("out    " + "  ".join(_sink_cell(k) for k in sinks))
     lines.append("")
     cams = s.get("cameras") or []
     names = [_SHORT.get(b["name"], b["name"][:_CELL]) for b in (cams[0]["blobs"] if cams else [])]
