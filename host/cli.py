@@ -8,11 +8,12 @@
     blobcap-host run|demo ... [--record DIR] [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d]
                               [--video OUT.mp4]
     blobcap-host run|demo ... [--vmc HOST:PORT[,HOST:PORT...]] [--osc HOST:PORT[,...]]   (host.stream.vmc)
+    blobcap-host run|demo ... [--lsl NAME]                                           (host.stream.lsl)
     blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--trc ...] [--c3d ...]
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE|NAME [--dry-run]]
     blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot.cli)
-    blobcap-host bench [--json] [--render | --process | --isolate | --phases] | swivel [--json] | devices list
+    blobcap-host bench [--json] [--render | --process | --isolate | --phases | --sinks] | swivel [--json] | devices list
 
     blobcap-host run|demo|process --config HOST.toml [options] [--print-config]
 
@@ -95,6 +96,10 @@ OscOpt = Annotated[str | None, typer.Option(
     "--osc", metavar="HOST:PORT[,HOST:PORT...]", help="Stream the blobs and joints live as plain OSC messages "
                                                       "(/blobcap/blob/head x y z, /blobcap/joint/NAME x y z; z up, "
                                                       "metres) to these, e.g. TouchDesigner's OSC In.")]
+LslOpt = Annotated[str | None, typer.Option(
+    "--lsl", metavar="NAME", help="Publish the blobs and joints as a Lab Streaming Layer stream of this name "
+                                  "(type MoCap, 75 channels, metres, NaN gaps, timestamps at the capture instants) "
+                                  "for LabRecorder and other LSL tools; needs pylsl (pip install 'blobcap[lsl]').")]
 VideoOpt = Annotated[Path | None, typer.Option("--video", metavar="OUT.mp4", help="Write the rendered view as MP4.")]
 RecordingArg = Annotated[Path, typer.Argument(metavar="DIR", help="A recording: the folder written by --record.")]
 FramesOpt = Annotated[int | None, typer.Option(
@@ -156,14 +161,15 @@ def _destinations(text: str | None) -> tuple[str, ...] | None:
 
 def _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render, robot,
             robot_profile, dry_run, adaptive_deadline, report, *, trc=None, c3d=None, vmc=None,
-            osc=None) -> dict[str, object]:
+            osc=None, lsl=None) -> dict[str, object]:
     """The dotted config keys of the options `run` and `demo` share."""
     return {"pipeline.fusion.method": fusion, "pipeline.height_m": height, "pipeline.receiver.fps": fps,
             "pipeline.receiver.adaptive_deadline": adaptive_deadline, "console.address": console,
             "console.token": console_token, "console.serve": None if no_console is None else not no_console,
             "console.table": table, "console.render": render, "output.record": record, "output.bvh": bvh,
             "output.csv": csv, "output.trc": trc, "output.c3d": c3d, "output.video": video, "output.report": report,
-            "stream.vmc": _destinations(vmc), "stream.osc": _destinations(osc), "robot.port": robot,
+            "stream.vmc": _destinations(vmc), "stream.osc": _destinations(osc), "stream.lsl": lsl,
+            "robot.port": robot,
             "robot.profile": None if robot_profile is None else str(robot_profile), "robot.dry_run": dry_run}
 
 
@@ -201,6 +207,7 @@ def demo(
     video: VideoOpt = None,
     vmc: VmcOpt = None,
     osc: OscOpt = None,
+    lsl: LslOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
@@ -239,7 +246,8 @@ def demo(
     options = _shared(fusion, height=None, fps=None, console=console, console_token=console_token,
                       no_console=no_console, table=table, record=record, bvh=bvh, csv=csv, video=video,
                       render=render, robot=robot, robot_profile=robot_profile, dry_run=dry_run,
-                      adaptive_deadline=adaptive_deadline, report=report, trc=trc, c3d=c3d, vmc=vmc, osc=osc)
+                      adaptive_deadline=adaptive_deadline, report=report, trc=trc, c3d=c3d, vmc=vmc, osc=osc,
+                      lsl=lsl)
     options.update({"rig": rig, "demo.cameras": cameras, "demo.motion": motion, "demo.seconds": seconds,
                     "demo.workdir": workdir, "demo.compare_cameras": _parse_cameras(compare_cameras),
                     "demo.isolate": isolate, "demo.phases": phases, "demo.impair": impair})
@@ -297,6 +305,7 @@ def run(
     video: VideoOpt = None,
     vmc: VmcOpt = None,
     osc: OscOpt = None,
+    lsl: LslOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
@@ -320,7 +329,8 @@ def run(
     meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
     is served); on a terminal a status table refreshes below the log. --record DIR logs every
     datagram for `replay`; --bvh / --csv / --trc / --c3d / --video write the poses as they come; --vmc
-    / --osc stream them live (VMC protocol for VSeeFace-like apps, plain OSC). --robot URL
+    / --osc / --lsl stream them live (VMC protocol for VSeeFace-like apps, plain OSC, Lab
+    Streaming Layer). --robot URL
     --robot-profile FILE relays the pose to a servo robot (host.robot.link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     --key FILE lets in only what the rig's edges signed (their --key); without one the host
@@ -333,7 +343,8 @@ def run(
     from host.robot.link import format_relay
 
     options = _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render,
-                      robot, robot_profile, dry_run, adaptive_deadline, report, trc=trc, c3d=c3d, vmc=vmc, osc=osc)
+                      robot, robot_profile, dry_run, adaptive_deadline, report, trc=trc, c3d=c3d, vmc=vmc, osc=osc,
+                      lsl=lsl)
     options.update({"rig": rig, "listen": listen, "frames": frames, "until_end": until_end, "key": key,
                     "insecure": insecure, "robot.torque_off": robot_torque_off,
                     "pipeline.stats_interval_s": stats_interval})
@@ -675,6 +686,10 @@ def bench(
                          "(--seconds each).")] = False,
     auth: Annotated[bool, typer.Option("--auth", help="Instead: µs per packet to sign and to verify with the rig "
                                                       "key.")] = False,
+    sinks: Annotated[bool, typer.Option(
+        "--sinks", help="Instead: each stream and file out (VMC, OSC, LSL, BVH, CSV, TRC, C3D) alone, CPU ms a pose "
+                        "on its thread and what the pose loop pays to hand it over; then the loop free-running with "
+                        "none and with every sink (--frames poses, default 900).")] = False,
     oracle: Annotated[bool, typer.Option(
         "--oracle", help="Instead: the elbows' and knees' error on every suite clip from perfect blobs and the true "
                          "heading, with the model's proportions and with the performer's own (a few seconds).")] = False,
@@ -701,6 +716,12 @@ def bench(
 
         rows = oracle_study.study(clips=[c.strip() for c in clips.split(",")] if clips else None, say=say)
         typer.echo(json.dumps(rows, sort_keys=True) if as_json else oracle_study.format_table(rows))
+        return
+    if sinks:
+        from host.bench import sinks as sinks_bench
+
+        r = sinks_bench.bench(frames=frames or 900, cameras=cameras or 4, say=say)
+        typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else sinks_bench.format_table(r))
         return
     if auth:
         from host.bench import flood as flood_bench

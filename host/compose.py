@@ -16,7 +16,8 @@ What is built, in the order it starts (and the reverse it stops in):
    given (the demo's edges need its port before they start);
 4. the recorder (`host.recording.record.recording`) on the receiver, before its first poll;
 5. the exporters (`host.recording.export.exporting`): BVH, CSV, TRC, C3D, MP4 sinks;
-   the live streams (`host.stream.vmc.streaming`): VMC and plain OSC over UDP;
+   the live streams (`host.stream.vmc.streaming`, `host.stream.lsl.lsl_streaming`): VMC and
+   plain OSC over UDP, a Lab Streaming Layer outlet; each sink on its own thread (`host.sinks`);
 6. the pipeline (`host.loop.Pipeline`) and the edge feedback (`host.feedback.EdgeFeedback`).
 
 `run_host` is all of `blobcap-host run`: the console around `assemble`, the loop, the summary.
@@ -45,6 +46,7 @@ from host.recording.record import recording
 from host.receiver import Receiver, ReceiverStats, camera_ids_of, listen_key
 from host.robot.link import RelayConfig, relaying
 from host.space.worker import WorkerConfig, rendering
+from host.stream.lsl import lsl_streaming
 from host.stream.vmc import streaming
 
 __all__ = ["Host", "assemble", "run_host", "RunResult", "replay", "summary", "write_report", "export_paths",
@@ -105,7 +107,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
     `hal.auth.RigKey` or None). `pipeline_class`: the demo's keeps every group it processed.
     `feedback`: tell the edges their corrections (live only). `offline`: the exporters wait for
     their files instead of dropping poses (nothing is live to be kept waiting). `stream`: the
-    VMC / plain OSC destinations to stream each pose to (`host.stream.vmc`)."""
+    VMC / plain OSC destinations and the LSL stream (`host.stream`)."""
     say = say or (lambda text: logger.info("%s", text))
     pipe = pipeline_class(rig, pipeline)      # its body dimensions are the view's too
     with contextlib.ExitStack() as stack:
@@ -118,9 +120,11 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
         recorder = stack.enter_context(recording(record, receiver, rig, pipeline, clock=clock))
         export_sinks = stack.enter_context(exporting(export, pipeline, rig, block=offline, dims=pipe.model_dims))
         stream_sinks = stack.enter_context(streaming(vmc=stream.vmc, osc=stream.osc))
+        stream_sinks += stack.enter_context(lsl_streaming(stream.lsl, fps=pipeline.receiver.fps, rig=rig, say=say))
         edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
-            board.attach(stats=receiver.stats)
+            every_sink = [*stream_sinks, *export_sinks]
+            board.attach(stats=receiver.stats, sinks=lambda: [s.stats() for s in every_sink])
             if feedback and hasattr(receiver, "send_to_camera"):
                 # The console's set-up of the edges (host.setup): live only, like the feedback.
                 from host.setup import SetupHub

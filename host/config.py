@@ -22,9 +22,10 @@ names any wrong key with the file); every key is optional except where a command
     address = "127.0.0.1:8080"
     [render]                          # the live view's worker (host.space.worker.WorkerConfig)
     [output]                          # recordings, exports, the report (OutputPaths)
-    [stream]                          # live streams out over UDP (StreamOptions)
+    [stream]                          # live streams out (StreamOptions)
     vmc = ["127.0.0.1:39539"]         # VMC protocol receivers (VSeeFace, Warudo, EVMC4U)
     osc = []                          # plain OSC of blobs and joints (TouchDesigner, Max)
+    lsl = "blobcap"                   # a Lab Streaming Layer outlet (LabRecorder)
     [robot]                           # the robot relay (RobotOptions)
     port = "/dev/ttyUSB0"
     profile = "op3-xm430"
@@ -98,15 +99,21 @@ class OutputPaths:
 
 @dataclass(frozen=True)
 class StreamOptions:
-    """The live streams out (`host.stream.vmc`), each a list of "HOST:PORT" destinations. vmc: the
+    """The live streams out (`host.stream.vmc`, `host.stream.lsl`). vmc, osc: lists of "HOST:PORT"
+    destinations. vmc: the
     VMC protocol over OSC (bones, root, the blobs as trackers) for VSeeFace, Warudo, Virtual
     Motion Capture, Unity's EVMC4U (they listen on 39539 by default). osc: plain OSC messages of
-    the blobs and joints (``/blobcap/blob/head x y z``, ...) for TouchDesigner, Max."""
+    the blobs and joints (``/blobcap/blob/head x y z``, ...) for TouchDesigner, Max. lsl: the
+    name of a Lab Streaming Layer outlet of blobs and joints on the capture clock
+    (`host.stream.lsl`; LabRecorder records it), None for none."""
 
     vmc: tuple[str, ...] = ()
     osc: tuple[str, ...] = ()
+    lsl: str | None = None
 
     def __post_init__(self) -> None:
+        if self.lsl is not None and not self.lsl.strip():
+            raise ValueError("lsl: give the stream's name (e.g. \"blobcap\"), or leave the key out for no LSL stream")
         from host.stream.vmc import parse_destination
 
         for key, destinations in (("vmc", self.vmc), ("osc", self.osc)):
