@@ -124,7 +124,8 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
         edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
             every_sink = [*stream_sinks, *export_sinks]
-            board.attach(stats=receiver.stats, sinks=lambda: [s.stats() for s in every_sink])
+            board.attach(stats=receiver.stats, sinks=lambda: [s.stats() for s in every_sink],
+                         scene_info=_scene_info(rig, pipe, render))
             if feedback and hasattr(receiver, "send_to_camera"):
                 # The console's set-up of the edges (host.setup): live only, like the feedback.
                 from host.setup import SetupHub
@@ -135,6 +136,14 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
         yield Host(rig=rig, config=pipeline, receiver=receiver, pipeline=pipe,
                    feedback=edge_feedback, relay=robot, view=view, recorder=recorder, export_sinks=list(export_sinks),
                    board=board, stream_sinks=list(stream_sinks))
+
+
+def _scene_info(rig: Rig, pipe: Pipeline, render: WorkerConfig | None) -> dict[str, Any]:
+    """What the console's 3-D view draws once: the rig, the pitch, the avatar's parts."""
+    from host.space.console.view import scene_description
+    from host.space.scene import SceneConfig
+
+    return scene_description(rig, pipe.dims, render.scene if render is not None else SceneConfig())
 
 
 def check(config: HostConfig, *, need_rig: bool = True) -> None:

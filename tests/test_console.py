@@ -511,8 +511,10 @@ def test_page_needs_nothing_from_the_network():
     assert not re.search(r"""(?i)(?:src|href|action)\s*=\s*["']?//""", page)
     # CSS url(...) (not a script's URL.createObjectURL / revokeObjectURL of a fetched preview)
     assert not re.search(r"(?i)@import|(?<![.\w])url\(", page)
-    assert page.count("<script") == 1 and "<script src" not in page and "<link" not in page
-    assert "fetch(\"status.json\"" in page and '"stream.mjpg"' in page
+    # Two scripts: three.js, served by the host itself (a relative URL), and the page's own.
+    assert page.count("<script") == 2 and re.findall(r"<script src=\"([^\"]*)\"", page) == ["three.min.js"]
+    assert "<link" not in page
+    assert "fetch(\"status.json\"" in page and '"stream.mjpg' in page and 'new EventSource("pose.events")' in page
 
 
 # -- the CLI ----------------------------------------------------------------------------------------------

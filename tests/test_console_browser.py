@@ -26,7 +26,10 @@ import pytest
 from console_helpers import AvatarFrames, LiveRun, draw_avatar
 from helpers import wait_until
 
+from host.body import BodyDims
 from host.sinks import BackgroundSink
+from host.space.console.view import scene_description
+from host.space.scene import SceneConfig
 from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -36,7 +39,9 @@ pytestmark = pytest.mark.skipif(
     not (CHROMIUM.exists() or shutil.which("chromium")) or not (CHROMEDRIVER.exists() or shutil.which("chromedriver")),
     reason="needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)")
 
-FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+# No GPU here: WebGL runs on SwiftShader, which Chromium now wants asked for by name.
+FLAGS = ("--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+         "--disable-dev-shm-usage", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--window-size=1280,1100")
 
@@ -105,8 +110,8 @@ def browser(tmp_path, monkeypatch):
 POLL_S = 0.1
 
 
-def _shot(driver) -> np.ndarray:
-    png = driver.find_element("id", "view").screenshot_as_png
+def _shot(driver, element: str = "view") -> np.ndarray:
+    png = driver.find_element("id", element).screenshot_as_png
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
 
 
@@ -116,6 +121,7 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
     counted = BackgroundSink(_Counting(), "CSV")          # a file out, as --csv runs it
     with avatar_view(board, live.rig) as view_sink:
         live.sinks[:] = [board.on_pose, view_sink, counted]
+        board.attach(scene_info=scene_description(live.rig, BodyDims.from_height(1.75), SceneConfig()))
         with live, ConsoleServer(board, ConsoleConfig(port=0)).start() as server:
             board.attach(stats=live.receiver.stats, camera_names=live.rig.names, sinks=lambda: [counted.stats()])
             browser.get(server.url)
@@ -153,6 +159,24 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
             wait_until(lambda: any(r.split()[0] == "CSV" and int(r.split()[2]) > 0 for r in rows("#sinkrows tr")),
                        "the sinks table to count the CSV's poses", 15, POLL_S)
 
+            # The 3-D view, drawn by the browser's WebGL from the pose events: a picture, and moving.
+            wait_until(lambda: browser.execute_script("return V.ready && V.poses > 5 && viewMode === '3d';"),
+                       "the 3-D view to draw poses", 20, POLL_S)
+            assert server.fanout.counters().streams == 0           # no rendered stream was asked for
+            first3d = _shot(browser, "view3d")
+            shots3d = []
+
+            def moved3d() -> bool:
+                shots3d.append(_shot(browser, "view3d"))
+                changed = np.abs(first3d.astype(np.int16) - shots3d[-1].astype(np.int16)).max(axis=2) > 40
+                return changed.mean() > 0.002
+
+            wait_until(moved3d, "the 3-D view to change", 15, POLL_S)
+            events = server.events.counters()
+            assert events.streams == 1 and events.bytes_sent / max(1, events.frames_sent) < 1024
+
+            # The host's own rendering, on demand: the MJPEG stream opens only now.
+            browser.execute_script("setViewMode('rendered');")
             # The image: decoded, shown, not blank, and moving.
             wait_until(lambda: browser.execute_script(
                 "const i = document.getElementById('view'); return i.complete && i.naturalWidth > 0;"),
@@ -170,7 +194,7 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
             second = shots[-1]
             snap = board.snapshot()
     assert first.shape[0] > 100 and first.shape[1] > 100
-    for img in (first, second):
+    for img in (first, second, first3d, shots3d[-1]):
         assert img.std() > 10, "the view is blank"                       # a picture, not a flat colour
         assert len(np.unique(img.reshape(-1, 3) // 32, axis=0)) >= 4
     assert snap["video"]["frame"] is not None and snap["video"]["frame"] > 10

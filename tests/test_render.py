@@ -283,3 +283,30 @@ def test_unwatched_the_worker_steps_the_scene_but_draws_once_a_second_and_a_view
     assert after["watched"] is True
     # Watched, every step of the worker draws, and a step takes at most one new pose.
     assert after["frames"] - before["frames"] >= after["poses_received"] - before["poses_received"], (before, after)
+
+
+def test_the_consoles_status_polls_do_not_make_the_worker_draw_at_the_full_rate():
+    """The page polls status.json ten times a second whichever view it shows; the status says
+    whether a rendered frame exists (its counter) without asking for frames, so a browser that
+    draws the 3-D view itself leaves the host's renderer at a frame a second."""
+    from host.space.console import StatusBoard
+
+    ik, _ = posed_body()
+    config = WorkerConfig(mode="thread", idle_after_s=2.0, render=RenderConfig(view=ViewCamera(size=(320, 180))))
+    board = StatusBoard()
+    with rendering(config, DIMS, board=board) as worker:
+        k = 0
+
+        def poll() -> dict:
+            nonlocal k
+            worker.submit(fake_pose(k, ik.pose))
+            k += 1
+            snap = board.snapshot()                       # what a status.json poll does
+            time.sleep(1 / 30)
+            return snap
+
+        snap = wait_until(lambda: (s := poll())["video"]["frame"] is not None and s, "a frame to be drawn",
+                          interval_s=0)
+        wait_until(lambda: poll() and worker.state()["poses_received"] >= 30, "30 poses taken", interval_s=0)
+        assert snap["video"]["available"] is True
+        assert worker.state()["watched"] is False

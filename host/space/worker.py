@@ -566,6 +566,14 @@ class RenderWorker:
                     self._frame = got
             return self._frame
 
+    def frame_counter(self) -> int | None:
+        """The newest frame's counter (None before the first) without asking for frames: what
+        the console's status shows whether or not anyone watches the rendered view."""
+        shared = self._shared
+        if shared is None:
+            return self._frame[0] if self._frame else None
+        return shared.frame.version or None
+
     def state(self) -> dict[str, Any]:
         """The worker's figures (JSON-ready): kicks, last_kick_speed_mps, ball_m, ball_velocity_mps,
         ball_speed_mps, render_fps, frames (drawn), poses_submitted, poses_received, poses_dropped
@@ -596,7 +604,7 @@ def rendering(config: WorkerConfig | None, dims: BodyDims, rig: Rig | None = Non
     worker = RenderWorker(dims, rig=rig, config=config, on_frame=on_frame).start()
     try:
         if board is not None:
-            board.attach(frames=worker.latest_jpeg, scene=worker.state)
+            board.attach(frames=worker.latest_jpeg, scene=worker.state, frame_counter=worker.frame_counter)
         yield worker
     finally:
         worker.stop()

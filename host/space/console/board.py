@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import json
 import logging
 import math
 import threading
@@ -78,6 +79,7 @@ from typing import Any
 import numpy as np
 
 from hal.wire import BLOB_NAMES
+from host.space.console.view import pose_event as view_event
 
 __all__ = ["STAGES", "SCHEMA_VERSION", "StatusBoard", "jsonable"]
 
@@ -176,8 +178,12 @@ class StatusBoard:
         self._scene = _Cached("scene", None, self._max_age_s)
         self._robot = _Cached("robot", None, self._max_age_s)
         self._sinks = _Cached("sinks", None, self._max_age_s)
+        self._scene_json: bytes | None = None
+        self._event: tuple[int, bytes] | None = None
+        self._event_warned = False
         self._frames: Callable[[], tuple[int, bytes] | None] | None = None
         self._frames_warned = False
+        self._frame_counter: Callable[[], int | None] | None = None
         self.setup: Any = None      # host.setup.SetupHub: the cameras' set-up (None: not offered)
 
     # -- wiring ------------------------------------------------------------------------------------
@@ -187,14 +193,23 @@ class StatusBoard:
                scene: Callable[[], Mapping[str, Any]] | None = None,
                robot: Callable[[], Mapping[str, Any] | None] | None = None,
                camera_names: Sequence[str] | None = None, setup: Any = None,
-               sinks: Callable[[], Sequence[Any]] | None = None) -> "StatusBoard":
+               sinks: Callable[[], Sequence[Any]] | None = None,
+               scene_info: Mapping[str, Any] | None = None,
+               frame_counter: Callable[[], int | None] | None = None) -> "StatusBoard":
         """Set the providers given (the others stay as they are). Safe while readers run.
         setup: the `host.setup.SetupHub` the console's set-up panel talks to. sinks: the pose
-        sinks' `host.sinks.SinkStats`, for their counts."""
+        sinks' `host.sinks.SinkStats`, for their counts. scene_info: the static scene the page
+        draws (`host.space.console.view.scene_description`). frame_counter: the newest frame's
+        counter without asking for frames (the render worker's), for the status: the status polls
+        must not make the host render when nobody watches the rendered view."""
         if setup is not None:
             self.setup = setup
         if sinks is not None:
             self._sinks.fn = sinks
+        if frame_counter is not None:
+            self._frame_counter = frame_counter
+        if scene_info is not None:
+            self._scene_json = json.dumps(jsonable(dict(scene_info)), separators=(",", ":"), allow_nan=False).encode()
         if stats is not None:
             self._stats.fn = stats
         if scene is not None:
@@ -245,6 +260,47 @@ class StatusBoard:
         counter, jpeg = got
         return int(counter), (jpeg if isinstance(jpeg, bytes) else bytes(jpeg))
 
+    def _peek_frame(self) -> int | None:
+        """The newest frame's counter: from `frame_counter` when attached (asks for nothing),
+        else from the frame provider."""
+        fn = self._frame_counter
+        if fn is None:
+            got = self.latest_frame()
+            return None if got is None else got[0]
+        try:
+            n = fn()
+        except Exception:  # noqa: BLE001 - a broken renderer must not break the console
+            return None
+        return None if n is None else int(n)
+
+    def scene_json(self) -> bytes | None:
+        """The static scene as JSON (``/scene.json``), None until attached."""
+        return self._scene_json
+
+    def pose_event(self) -> tuple[int, bytes] | None:
+        """(pose counter, the latest pose as the page's event JSON) or None before the first
+        (`host.space.console.view.pose_event`): built once per pose, whoever asks; from the
+        event stream's thread."""
+        with self._lock:
+            pose, n = self._pose, self._poses
+        if pose is None:
+            return None
+        cached = self._event
+        if cached is not None and cached[0] == n:
+            return cached
+        fn = self._scene.fn
+        state = None
+        try:
+            state = fn() if fn is not None else None
+            data = view_event(pose, state, n)
+        except Exception:  # noqa: BLE001 - a bad pose or scene must not end the stream
+            if not self._event_warned:
+                self._event_warned = True
+                logger.exception("console: a pose could not be encoded for the 3-D view")
+            return cached
+        self._event = (n, data)
+        return self._event
+
     def snapshot(self) -> dict[str, Any]:
         """The board as JSON-ready data (schema in the module docstring). Any thread."""
         with self._lock:
@@ -253,7 +309,7 @@ class StatusBoard:
         stats = self._stats.get()
         scene = self._scene.get()
         robot = self._robot.get()
-        frame = self.latest_frame()
+        frame = self._peek_frame()
         out: dict[str, Any] = {
             "schema": SCHEMA_VERSION, "t_ns": now_ns, "uptime_s": time.monotonic() - self._t0, "note": self._note,
             "poses": poses,
@@ -276,7 +332,7 @@ class StatusBoard:
         out["scene"] = scene_json
         kicks = None if scene_json is None else scene_json.get("kicks")
         out["kicks"] = kicks if isinstance(kicks, int) and not isinstance(kicks, bool) else None
-        out["video"] = {"available": frame is not None, "frame": None if frame is None else frame[0]}
+        out["video"] = {"available": frame is not None, "frame": frame}
         if robot is not None:
             out["robot"] = jsonable(dict(robot))
         sinks = self._sinks.get()

@@ -6,13 +6,23 @@
 
 Endpoints (GET, and the one POST below; anything else is 404, other methods 501):
 
-* ``/`` (and ``/index.html``): the page, one self-contained HTML file (no external URL: it works
-  on a closed network). It polls ``status.json`` about 10 times a second and shows the view.
+* ``/`` (and ``/index.html``): the page, one HTML file and ``/three.min.js`` (no external URL: it
+  works on a closed network). It polls ``status.json`` about 10 times a second and draws the 3-D
+  view itself from ``scene.json`` and ``pose.events`` (or shows ``stream.mjpg`` on request).
 * ``/status.json``: `StatusBoard.snapshot()` (schema in `host.space.console.board`) with the server's
   counters added to ``video``: ``streams`` (MJPEG clients now), ``max_streams``, ``frames_sent``,
   ``frames_skipped`` (frames a client never got because it was slower than the renderer),
-  ``streams_refused`` (503s: full) and ``streams_dropped`` (stalled clients ended).
+  ``streams_refused`` (503s: full), ``streams_dropped`` (stalled clients ended), ``bytes_sent``;
+  ``view3d``: the pose event streams' ``streams``, ``events_sent``, ``events_skipped``,
+  ``bytes_sent``, ``refused``, ``dropped``; ``http``: the other responses' count and body bytes.
   At most 50 ms old (one snapshot serves every page polling meanwhile). ``Cache-Control: no-store``.
+  Gzipped (``Content-Encoding: gzip``) when the request accepts it, as browsers do.
+* ``/scene.json``: the static scene the page draws (`host.space.console.view.scene_description`:
+  the rig's cameras, the pitch, the avatar's parts), or ``{"available": false, "reason": ...}``.
+* ``/pose.events``: ``text/event-stream``, one server-sent event per new pose
+  (`host.space.console.view.pose_event`, ~0.5 KB), served like the MJPEG stream by one fan-out
+  thread for every viewer (at most 120 a second each; a slow viewer skips to the newest pose).
+* ``/three.min.js``: three.js r111 (MIT; package data with its licence, host/space/console/vendor/).
 * ``/stream.mjpg``: the live rendered view, ``multipart/x-mixed-replace; boundary=blobcapframe``,
   one ``image/jpeg`` part (with Content-Length) per new frame, at most `max_fps` a second per
   client. Each part is followed at once by the next boundary, because browsers show a part only
@@ -51,6 +61,7 @@ Plain HTTP: the token keeps out whoever can reach the port, not whoever can read
 from __future__ import annotations
 
 import contextlib
+import gzip
 import hmac
 import ipaddress
 import json
@@ -60,7 +71,7 @@ import secrets
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from http import HTTPStatus
 from http.cookies import CookieError, SimpleCookie
@@ -70,7 +81,7 @@ from typing import Any
 from urllib.parse import parse_qs
 
 from hal.errors import ConfigError, DeviceError
-from host.space.console.stream import BOUNDARY, Fanout, FanoutConfig, opening_boundary
+from host.space.console.stream import SSE_OPENING, BOUNDARY, Fanout, FanoutConfig, opening_boundary, sse_event
 
 __all__ = ["DEFAULT_ADDRESS", "BOUNDARY", "ConsoleConfig", "ConsoleServer", "Access", "check_token", "page_html",
            "is_loopback"]
@@ -156,6 +167,11 @@ class ConsoleConfig:
 def page_html() -> bytes:
     """The page (package data: host/space/console/page.html)."""
     return resources.files("host.space.console").joinpath("page.html").read_bytes()
+
+
+def three_js() -> bytes:
+    """three.js, minified (package data: host/space/console/vendor/, with its licence)."""
+    return resources.files("host.space.console").joinpath("vendor/three.min.js").read_bytes()
 
 
 def is_loopback(host: str) -> bool:
@@ -282,9 +298,23 @@ class _Handler(BaseHTTPRequestHandler):
             if path in ("/", "/index.html"):
                 self._send(HTTPStatus.OK, "text/html; charset=utf-8", console.page)
             elif path == "/status.json":
-                self._send(HTTPStatus.OK, "application/json", console.status_json())
+                if "gzip" in (self.headers.get("Accept-Encoding") or ""):
+                    # A page polls it ten times a second: gzip takes its ~5 KB to ~1 KB a poll.
+                    self._send(HTTPStatus.OK, "application/json", console.status_json(gzipped=True),
+                               (("Content-Encoding", "gzip"), ("Vary", "Accept-Encoding")))
+                else:
+                    self._send(HTTPStatus.OK, "application/json", console.status_json())
             elif path == "/stream.mjpg":
                 self._stream(console)
+            elif path == "/pose.events":
+                self._stream(console, events=True)
+            elif path == "/scene.json":
+                scene = console.board.scene_json() if hasattr(console.board, "scene_json") else None
+                self._send(HTTPStatus.OK, "application/json",
+                           scene or b'{"available":false,"reason":"this run has no scene to draw"}')
+            elif path == "/three.min.js":
+                self._send(HTTPStatus.OK, "text/javascript; charset=utf-8", console.three_js(),
+                           cache="public, max-age=86400")
             elif path == "/frame.jpg":
                 frame = console.board.latest_frame()
                 if frame is None:
@@ -408,36 +438,41 @@ class _Handler(BaseHTTPRequestHandler):
                        b"console: wrong token: open the URL the host printed at start (...?token=...)\n")
 
     def _send(self, status: HTTPStatus, content_type: str, body: bytes,
-              extra: tuple[tuple[str, str], ...] = ()) -> None:
+              extra: tuple[tuple[str, str], ...] = (), cache: str = "no-store") -> None:
         self.send_response(status)
-        for key, value in self._headers(content_type) + extra:
+        for key, value in self._headers(content_type, cache) + extra:
             self.send_header(key, value)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         if body:
             self.wfile.write(body)
+        self.server.console.count_sent(len(body))
 
-    def _headers(self, content_type: str) -> tuple[tuple[str, str], ...]:
-        out = [("Content-Type", content_type), ("Cache-Control", "no-store")]
+    def _headers(self, content_type: str, cache: str = "no-store") -> tuple[tuple[str, str], ...]:
+        out = [("Content-Type", content_type), ("Cache-Control", cache)]
         if content_type.startswith("text/html"):
-            # The page needs nothing from elsewhere; the policy makes sure it never tries.
+            # The page needs nothing from elsewhere (three.js is served from here); the policy
+            # makes sure it never tries.
             out.append(("Content-Security-Policy", "default-src 'self'; img-src 'self' data: blob:; "
-                                                   "style-src 'unsafe-inline'; script-src 'unsafe-inline'"))
+                                                   "style-src 'unsafe-inline'; script-src 'self' 'unsafe-inline'"))
         if self._set_cookie is not None:
             out += [("Set-Cookie", self._set_cookie), ("Referrer-Policy", "no-referrer")]
         return tuple(out)
 
-    def _stream(self, console: "ConsoleServer") -> None:
-        """Hand the socket to the fan-out with the response head; this thread is then done."""
+    def _stream(self, console: "ConsoleServer", events: bool = False) -> None:
+        """Hand the socket to the fan-out (the MJPEG one, or with `events` the pose events') with
+        the response head; this thread is then done."""
         self.close_connection = True
         lines = [f"{self.protocol_version} 200 OK", f"Server: {self.version_string()}",
                  f"Date: {self.date_time_string()}", "Connection: close"]
-        lines += [f"{k}: {v}" for k, v in self._headers(f"multipart/x-mixed-replace; boundary={BOUNDARY}")]
-        head = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + opening_boundary()
+        kind = "text/event-stream" if events else f"multipart/x-mixed-replace; boundary={BOUNDARY}"
+        lines += [f"{k}: {v}" for k, v in self._headers(kind)]
+        head = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + (SSE_OPENING if events else opening_boundary())
         handed = self.server.handed_off
         with self.server.handed_off_lock:
             handed.add(self.connection)
-        if console.fanout.adopt(self.connection, head, self.address_string()):
+        fanout = console.events if events else console.fanout
+        if fanout.adopt(self.connection, head, self.address_string()):
             self.log_request(200)
             return
         with self.server.handed_off_lock:
@@ -460,10 +495,18 @@ class ConsoleServer:
         if self.token is None and not is_loopback(self.config.host):
             self.token = secrets.token_urlsafe(24)
         self.fanout = Fanout(board.latest_frame, self.config.fanout())
+        # The 3-D view's pose events: every pose (up to 120 a second), looked for every 5 ms.
+        events = getattr(board, "pose_event", None) or (lambda: None)
+        self.events = Fanout(events, replace(self.config.fanout(), max_fps=120.0, poll_s=0.005),
+                             part=sse_event, name="blobcap-console-events")
+        self._three: bytes | None = None
         self._httpd: _Server | None = None
         self._thread: threading.Thread | None = None
         self._status_lock = threading.Lock()
         self._status: tuple[float, bytes] | None = None
+        self._status_gz: bytes | None = None
+        self._responses = self._bytes_sent = 0
+        self._count_lock = threading.Lock()
 
     def start(self) -> "ConsoleServer":
         """Bind and serve. Raises DeviceError when the address cannot be bound (in use, not ours)."""
@@ -479,6 +522,7 @@ class ConsoleServer:
         httpd.console = self
         self._httpd = httpd
         self.fanout.start()
+        self.events.start()
         self._thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
                                         name="blobcap-console", daemon=True)
         self._thread.start()
@@ -520,18 +564,42 @@ class ConsoleServer:
         c = self.fanout.counters()
         snap.setdefault("video", {}).update(streams=c.streams, max_streams=self.config.max_streams,
                                             frames_sent=c.frames_sent, frames_skipped=c.frames_skipped,
-                                            streams_refused=c.refused, streams_dropped=c.dropped)
+                                            streams_refused=c.refused, streams_dropped=c.dropped,
+                                            bytes_sent=c.bytes_sent)
+        e = self.events.counters()
+        with self._count_lock:
+            snap["http"] = {"responses": self._responses, "bytes_sent": self._bytes_sent}   # streams not included
+        snap["view3d"] = {"streams": e.streams, "events_sent": e.frames_sent, "events_skipped": e.frames_skipped,
+                          "bytes_sent": e.bytes_sent, "refused": e.refused, "dropped": e.dropped}
         return snap
 
-    def status_json(self) -> bytes:
-        """`status()` encoded, shared by the requests of one `_STATUS_MAX_AGE_S`: however many
-        pages poll, the snapshot (Python work beside the fusion loop) is made ~20 times a second at most."""
+    def count_sent(self, n: int) -> None:
+        """A response's body of `n` bytes went out (the pages' polls, the page, three.js)."""
+        with self._count_lock:
+            self._responses += 1
+            self._bytes_sent += n
+
+    def three_js(self) -> bytes:
+        """three.js (package data, read once)."""
+        if self._three is None:
+            self._three = three_js()
+        return self._three
+
+    def status_json(self, gzipped: bool = False) -> bytes:
+        """`status()` encoded (and gzipped, for the browsers that take it), shared by the requests
+        of one `_STATUS_MAX_AGE_S`: however many pages poll, the snapshot (Python work beside the
+        fusion loop) is made ~20 times a second at most, and compressed once."""
         with self._status_lock:
             now = time.monotonic()
             if self._status is None or now - self._status[0] >= _STATUS_MAX_AGE_S:
                 body = json.dumps(self.status(), allow_nan=False, separators=(",", ":")).encode()
                 self._status = (now, body)
-            return self._status[1]
+                self._status_gz = None
+            if not gzipped:
+                return self._status[1]
+            if self._status_gz is None:
+                self._status_gz = gzip.compress(self._status[1], compresslevel=5, mtime=0)
+            return self._status_gz
 
     def close(self) -> None:
         """Stop serving and end the streams (their sockets closed, a stalled one's too)."""
@@ -540,6 +608,7 @@ class ConsoleServer:
             httpd.shutdown()
             httpd.server_close()
         self.fanout.close()
+        self.events.close()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None

@@ -1,7 +1,9 @@
 # SPDX-License-Identifier: MIT
-"""The MJPEG fan-out: one thread serves every ``/stream.mjpg`` client from one shared frame.
+"""The stream fan-out: one thread serves every ``/stream.mjpg`` client from one shared frame (and,
+with `sse_event` as its part, every ``/pose.events`` client from one shared pose event).
 
     fanout = Fanout(board.latest_frame, FanoutConfig(max_streams=64)).start()
+    events = Fanout(board.pose_event, FanoutConfig(max_fps=120, poll_s=0.005), part=sse_event).start()
     fanout.adopt(sock, head)      # an HTTP handler hands over a socket after parsing its request
     fanout.counters()             # streams, frames_sent, frames_skipped, refused, dropped
     fanout.close()
@@ -35,7 +37,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["BOUNDARY", "FanoutConfig", "Fanout", "mjpeg_part", "opening_boundary", "StreamCounters"]
+__all__ = ["BOUNDARY", "FanoutConfig", "Fanout", "mjpeg_part", "opening_boundary", "StreamCounters", "sse_event",
+           "SSE_OPENING"]
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +55,17 @@ def mjpeg_part(jpeg: bytes) -> bytes:
     browsers show a part only when its closing boundary has arrived."""
     return (b"Content-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg +
             f"\r\n--{BOUNDARY}\r\n".encode())
+
+
+# Server-sent events: a browser's EventSource reconnects this many ms after the stream ends.
+SSE_OPENING = b"retry: 1000\n\n"
+
+
+def sse_event(data: bytes) -> bytes:
+    """One server-sent event carrying `data` (one line: JSON has no raw newline)."""
+    if b"\n" in data or b"\r" in data:
+        raise ValueError("an event's data must be one line")
+    return b"data: " + data + b"\n\n"
 
 
 @dataclass(frozen=True)
@@ -73,13 +87,15 @@ class FanoutConfig:
 class StreamCounters:
     """streams: connected now. frames_sent: parts written whole. frames_skipped: newer frames a
     client never got because it was slower than the renderer. refused: clients turned away (full).
-    dropped: clients ended for taking no bytes for send_timeout_s."""
+    dropped: clients ended for taking no bytes for send_timeout_s. bytes_sent: everything written,
+    heads included."""
 
     streams: int = 0
     frames_sent: int = 0
     frames_skipped: int = 0
     refused: int = 0
     dropped: int = 0
+    bytes_sent: int = 0
 
 
 class _Client:
@@ -96,18 +112,22 @@ class _Client:
 
 
 class Fanout:
-    """The stream thread (module docstring). frames: () -> (counter, JPEG bytes) | None, called
-    from this thread only. clock: monotonic seconds (passed in for tests)."""
+    """The stream thread (module docstring). frames: () -> (counter, payload bytes) | None, called
+    from this thread only. part: payload -> the bytes of one part (`mjpeg_part`, `sse_event`).
+    clock: monotonic seconds (passed in for tests)."""
 
     def __init__(self, frames: Callable[[], tuple[int, bytes] | None], config: FanoutConfig | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, *, part: Callable[[bytes], bytes] = mjpeg_part,
+                 name: str = "blobcap-console-stream") -> None:
         self.frames = frames
+        self.part = part
+        self.name = name
         self.config = config or FanoutConfig()
         self._clock = clock
         self._lock = threading.Lock()         # guards _incoming, _count and the counters, never I/O
         self._incoming: list[_Client] = []
         self._count = 0                       # clients adopted and not yet ended (the bound's count)
-        self._sent = self._skipped = self._refused = self._dropped = 0
+        self._sent = self._skipped = self._refused = self._dropped = self._bytes = 0
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
@@ -116,7 +136,7 @@ class Fanout:
 
     def start(self) -> "Fanout":
         self._stopping.clear()
-        self._thread = threading.Thread(target=self._run, name="blobcap-console-stream", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
         self._thread.start()
         return self
 
@@ -147,7 +167,7 @@ class Fanout:
 
     def counters(self) -> StreamCounters:
         with self._lock:
-            return StreamCounters(self._count, self._sent, self._skipped, self._refused, self._dropped)
+            return StreamCounters(self._count, self._sent, self._skipped, self._refused, self._dropped, self._bytes)
 
     def close(self) -> None:
         """End every stream (their sockets closed) and the thread."""
@@ -184,7 +204,7 @@ class Fanout:
                     next_poll = now + cfg.poll_s
                     frame = self.frames()
                     if frame is not None and frame[0] != counter:
-                        counter, part = frame[0], mjpeg_part(frame[1])   # built once, shared by all
+                        counter, part = frame[0], self.part(frame[1])   # built once, shared by all
                 if counter is not None:
                     for c in clients.values():
                         if c.pending is None and c.last != counter and now >= c.due:
@@ -247,8 +267,9 @@ class Fanout:
         if n:
             c.progress = now
             c.pending = c.pending[n:] if n < len(c.pending) else None
-            if c.pending is None and c.is_frame:
-                with self._lock:
+            with self._lock:
+                self._bytes += n
+                if c.pending is None and c.is_frame:
                     self._sent += 1
         return True
 

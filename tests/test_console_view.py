@@ -1,0 +1,154 @@
+# SPDX-License-Identifier: MIT
+"""The console's 3-D view, drawn by the browser: the scene it is given once (scene.json), each pose
+as a server-sent event (pose.events, a few hundred bytes), three.js served from the package, and
+status.json gzipped. The page itself in a real browser: test_console_browser.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import hashlib
+import json
+import socket
+import urllib.request
+
+import numpy as np
+import pytest
+from helpers import wait_until
+
+from hal.calibration import arc_rig
+from hal.wire import BLOB_NAMES
+from host.body import JOINT_NAMES, BodyDims
+from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
+from host.space.console.stream import sse_event
+from host.space.console.view import STATUS_CODES, pose_event, scene_description
+from host.space.scene import SceneConfig
+from test_console import fed  # noqa: F401 - the fixture
+
+# tests pin the vendored file (host/space/console/vendor/README.md says how to refresh it).
+THREE_SHA256 = "58adf53c787d8d845399ebf57a977fe6bc7d8b3c6b05cc09a02d373999be1e38"
+
+
+def test_the_scene_holds_the_rig_the_pitch_and_the_avatar():
+    rig = arc_rig(4)
+    dims = BodyDims.from_height(1.75)
+    desc = scene_description(rig, dims, SceneConfig())
+    json.dumps(desc, allow_nan=False)
+    assert [c["name"] for c in desc["cameras"]] == rig.names
+    for c, cam in zip(desc["cameras"], rig.cameras):
+        assert np.allclose(c["centre"], cam.centre, atol=1e-5) and np.allclose(c["R"], cam.R, atol=1e-6)
+        fx, fy, cx, cy = c["K"]
+        # A pixel the camera sees a world point at is back on that point's ray: the page's
+        # pixelPoint (C + d·Rᵀ·K⁻¹·[u, v, 1]) inverts the projection.
+        p = np.array([0.3, -0.2, 1.1])
+        u, v = cam.project(p[None])[0]
+        d = float((cam.R @ (p - cam.centre))[2])
+        back = np.asarray(c["centre"]) + d * np.asarray(c["R"]).T @ [(u - cx) / fx, (v - cy) / fy, 1.0]
+        assert np.allclose(back, p, atol=1e-3)
+    assert desc["pitch"] == {"size_m": [4.0, 6.0], "wall_height_m": 0.25, "ball_radius_m": 0.11}
+    parts = desc["avatar"]["parts"]
+    assert len(parts) == 16 and desc["joint_names"] == list(JOINT_NAMES) and desc["blob_names"] == list(BLOB_NAMES)
+    for p in parts:
+        assert all(0 <= i < len(JOINT_NAMES) for i in p["a"] + p["b"]) and 0.01 < p["r"] < 0.2
+        assert len(p["colour"]) == 7 and p["colour"].startswith("#")
+    left = next(p for p in parts if p["a"] == [JOINT_NAMES.index("left_hip")] and p["b"] == [JOINT_NAMES.index("left_knee")])
+    right = next(p for p in parts if p["a"] == [JOINT_NAMES.index("right_hip")])
+    assert left["colour"] != right["colour"]               # left tinted blue, right red
+
+
+def test_a_pose_event_is_the_pose_in_millimetres_in_well_under_a_kilobyte(fed):  # noqa: F811
+    board, poses, _ = fed
+    pose = next(p for p in poses if p.ik is not None)
+    data = pose_event(pose, {"kicks": 2, "ball_m": [0.12, 0.35, 0.11]}, 7)
+    assert b"\n" not in data and len(data) < 1024
+    e = json.loads(data)
+    assert (e["n"], e["i"], e["k"], e["ball"]) == (7, pose.index, 2, [120, 350, 110])
+    assert np.abs(np.array(e["j"]) / 1000 - pose.ik.joints_m).max() <= 0.0005
+    for i, b in enumerate(e["b"]):
+        if np.isfinite(pose.blobs_m[i]).all():
+            assert np.abs(np.array(b) / 1000 - pose.blobs_m[i]).max() <= 0.0005
+    names = pose.track.names if pose.track is not None else None
+    assert len(e["s"]) == 6 and set(e["s"]) <= set(STATUS_CODES.values())
+    if names is not None:
+        assert e["s"] == "".join(STATUS_CODES[n] for n in names)
+    bare = json.loads(pose_event(dataclasses.replace(poses[0], ik=None), None, 1))
+    assert bare["j"] is None and bare["ball"] is None and bare["k"] is None
+
+
+def test_an_event_is_one_data_line():
+    assert sse_event(b'{"a":1}') == b'data: {"a":1}\n\n'
+    with pytest.raises(ValueError):
+        sse_event(b"two\nlines")
+
+
+def _read_events(sock: socket.socket, n: int) -> tuple[bytes, list[dict]]:
+    buf = b""
+    while buf.count(b"\n\n") < n + 1:          # the retry line, then n events
+        chunk = sock.recv(65536)
+        assert chunk, "the event stream ended"
+        buf += chunk
+    head, _, body = buf.partition(b"\r\n\r\n")
+    events = [json.loads(block[len(b"data: "):]) for block in body.split(b"\n\n") if block.startswith(b"data: ")]
+    return head, events
+
+
+def test_the_server_streams_each_new_pose_once_and_serves_the_scene_and_three_js(fed):  # noqa: F811
+    board_fed, poses, _ = fed
+    rig = arc_rig(3)
+    board = StatusBoard(rig.names)
+    board.attach(scene_info=scene_description(rig, BodyDims.from_height(1.75), SceneConfig()),
+                 scene=lambda: {"kicks": 1, "ball_m": [0.0, 0.5, 0.11]})
+    with ConsoleServer(board, ConsoleConfig(port=0)).start() as server:
+        host, port = server.address
+        with urllib.request.urlopen(server.url + "scene.json", timeout=5) as r:
+            assert json.loads(r.read())["cameras"][0]["name"] == rig.names[0]
+        with urllib.request.urlopen(server.url + "three.min.js", timeout=5) as r:
+            body = r.read()
+            assert r.headers["Content-Type"].startswith("text/javascript") and "max-age" in r.headers["Cache-Control"]
+        assert hashlib.sha256(body).hexdigest() == THREE_SHA256 and b'REVISION="111"' in body
+        with urllib.request.urlopen(server.url, timeout=5) as r:
+            csp = r.headers["Content-Security-Policy"]
+            page = r.read()
+        assert "script-src 'self'" in csp and b'<script src="three.min.js">' in page
+
+        sock = socket.create_connection((host, port), timeout=10)
+        try:
+            sock.sendall(b"GET /pose.events HTTP/1.1\r\nHost: x\r\nAccept: text/event-stream\r\n\r\n")
+            wait_until(lambda: server.events.counters().streams == 1, "the event stream to be adopted", 10, 0.01)
+            for p in poses[:5]:
+                board.on_pose(p)
+                wait_until(lambda: server.events.counters().frames_sent >= board._poses, "the event to go out", 10,
+                           0.005)
+            head, events = _read_events(sock, 5)
+        finally:
+            sock.close()
+        assert b"200 OK" in head and b"Content-Type: text/event-stream" in head
+        assert [e["n"] for e in events] == [1, 2, 3, 4, 5]             # each pose once, in order
+        assert [e["i"] for e in events] == [p.index for p in poses[:5]]
+        assert all(e["k"] == 1 and e["ball"] == [0, 500, 110] for e in events)
+        c = server.events.counters()
+        assert c.bytes_sent / c.frames_sent < 1024
+        status = server.status()
+        assert status["view3d"]["events_sent"] == 5
+
+
+def test_status_json_is_gzipped_for_browsers_that_take_it(fed):  # noqa: F811
+    board, _, _ = fed
+    with ConsoleServer(board, ConsoleConfig(port=0)).start() as server:
+        req = urllib.request.Request(server.url + "status.json", headers={"Accept-Encoding": "gzip, deflate"})
+        with urllib.request.urlopen(req, timeout=5) as r:
+            assert r.headers["Content-Encoding"] == "gzip" and r.headers["Vary"] == "Accept-Encoding"
+            zipped = r.read()
+        with urllib.request.urlopen(server.url + "status.json", timeout=5) as r:
+            assert r.headers.get("Content-Encoding") is None
+            plain = r.read()
+    a, b = json.loads(gzip.decompress(zipped)), json.loads(plain)
+    assert a["poses"] == b["poses"] and a["blobs"] == b["blobs"]
+    assert len(zipped) < 0.5 * len(plain)
+
+
+def test_a_run_without_a_scene_says_so():
+    """The page then shows the host's rendering, with this reason."""
+    with ConsoleServer(StatusBoard(["a"]), ConsoleConfig(port=0)).start() as server:
+        with urllib.request.urlopen(server.url + "scene.json", timeout=5) as r:
+            assert json.loads(r.read()) == {"available": False, "reason": "this run has no scene to draw"}
