@@ -13,7 +13,7 @@
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE|NAME [--dry-run]]
     blobcap-host robot ping|pose|sim|estop|bench ...   (host.robot.cli)
-    blobcap-host bench [--json] [--render | --process | --isolate | --phases | --sinks] | swivel [--json] | devices list
+    blobcap-host bench [--json] [--render | --process | --isolate | --phases | --sinks | --watch] | swivel [--json] | devices list
 
     blobcap-host run|demo|process --config HOST.toml [options] [--print-config]
 
@@ -686,6 +686,10 @@ def bench(
                          "(--seconds each).")] = False,
     auth: Annotated[bool, typer.Option("--auth", help="Instead: µs per packet to sign and to verify with the rig "
                                                       "key.")] = False,
+    watch: Annotated[bool, typer.Option(
+        "--watch", help="Instead: the demo unwatched, with headless Chromium drawing the console's 3-D view, and "
+                        "with the host's rendered view: host and browser CPU, bytes per pose, latency (--seconds "
+                        "each, default 30; needs chromium).")] = False,
     sinks: Annotated[bool, typer.Option(
         "--sinks", help="Instead: each stream and file out (VMC, OSC, LSL, BVH, CSV, TRC, C3D) alone, CPU ms a pose "
                         "on its thread and what the pose loop pays to hand it over; then the loop free-running with "
@@ -716,6 +720,12 @@ def bench(
 
         rows = oracle_study.study(clips=[c.strip() for c in clips.split(",")] if clips else None, say=say)
         typer.echo(json.dumps(rows, sort_keys=True) if as_json else oracle_study.format_table(rows))
+        return
+    if watch:
+        from host.bench import watch as watch_bench
+
+        r = watch_bench.watch(seconds=seconds if seconds != 20.0 else 30.0, say=say)
+        typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else watch_bench.format_table(r))
         return
     if sinks:
         from host.bench import sinks as sinks_bench

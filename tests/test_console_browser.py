@@ -176,6 +176,7 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
             assert events.streams == 1 and events.bytes_sent / max(1, events.frames_sent) < 1024
 
             # The host's own rendering, on demand: the MJPEG stream opens only now.
+            frame_0 = board.snapshot()["video"]["frame"] or 0
             browser.execute_script("setViewMode('rendered');")
             # The image: decoded, shown, not blank, and moving.
             wait_until(lambda: browser.execute_script(
@@ -192,16 +193,18 @@ def test_the_page_shows_the_moving_avatar_and_live_numbers(browser):
 
             wait_until(moved, "the view to change", 15, POLL_S)
             second = shots[-1]
-            snap = board.snapshot()
+            # Watched, the host draws at the full rate again (the 3-D view left it at one a second).
+            snap = wait_until(lambda: (x := board.snapshot())["video"]["frame"] >= frame_0 + 10 and x,
+                              "ten more rendered frames", 15, POLL_S)
+            # Read while the host still serves: after it stops, the page's next poll fails.
+            severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
     assert first.shape[0] > 100 and first.shape[1] > 100
     for img in (first, second, first3d, shots3d[-1]):
         assert img.std() > 10, "the view is blank"                       # a picture, not a flat colour
         assert len(np.unique(img.reshape(-1, 3) // 32, axis=0)) >= 4
-    assert snap["video"]["frame"] is not None and snap["video"]["frame"] > 10
     assert isinstance(snap["scene"]["kicks"], int) and snap["kicks"] == snap["scene"]["kicks"]
     assert not live.errors
     counted.close()
-    severe = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
     assert not severe, severe                                             # no script error, nothing blocked
 
 

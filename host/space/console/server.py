@@ -495,9 +495,12 @@ class ConsoleServer:
         if self.token is None and not is_loopback(self.config.host):
             self.token = secrets.token_urlsafe(24)
         self.fanout = Fanout(board.latest_frame, self.config.fanout())
-        # The 3-D view's pose events: every pose (up to 120 a second), looked for every 5 ms.
+        # The 3-D view's pose events: every pose (up to 120 a second), looked for 60 times a second
+        # while someone watches. Measured: waking this thread from the pose loop for each pose
+        # (a self-pipe) cost the host's process more CPU than polling, the two threads then
+        # contending for the GIL at every pose (bench --watch).
         events = getattr(board, "pose_event", None) or (lambda: None)
-        self.events = Fanout(events, replace(self.config.fanout(), max_fps=120.0, poll_s=0.005),
+        self.events = Fanout(events, replace(self.config.fanout(), max_fps=120.0, poll_s=1 / 60),
                              part=sse_event, name="blobcap-console-events")
         self._three: bytes | None = None
         self._httpd: _Server | None = None

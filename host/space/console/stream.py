@@ -3,7 +3,7 @@
 with `sse_event` as its part, every ``/pose.events`` client from one shared pose event).
 
     fanout = Fanout(board.latest_frame, FanoutConfig(max_streams=64)).start()
-    events = Fanout(board.pose_event, FanoutConfig(max_fps=120, poll_s=0.005), part=sse_event).start()
+    events = Fanout(board.pose_event, FanoutConfig(max_fps=120, poll_s=1 / 60), part=sse_event).start()
     fanout.adopt(sock, head)      # an HTTP handler hands over a socket after parsing its request
     fanout.counters()             # streams, frames_sent, frames_skipped, refused, dropped
     fanout.close()
@@ -205,6 +205,7 @@ class Fanout:
                     frame = self.frames()
                     if frame is not None and frame[0] != counter:
                         counter, part = frame[0], self.part(frame[1])   # built once, shared by all
+                gone: list[_Client] = []
                 if counter is not None:
                     for c in clients.values():
                         if c.pending is None and c.last != counter and now >= c.due:
@@ -214,11 +215,16 @@ class Fanout:
                             # unevenly (a 30 fps renderer a few ms early) are sent, not skipped.
                             c.due = max(c.due, now - interval_s) + interval_s
                             c.progress = now       # the send timeout counts from when there is something to take
-                            sel.modify(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
+                            # Most sockets take a part at once: send it now, and wait for the
+                            # socket to be writable only for what it did not take.
+                            if not self._write(c, now):
+                                gone.append(c)
+                            elif c.pending is not None:
+                                sel.modify(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
                             if skipped:
                                 with self._lock:
                                     self._skipped += skipped
-                ended: list[tuple[_Client, bool]] = []
+                ended: list[tuple[_Client, bool]] = [(c, False) for c in gone]
                 for key, mask in sel.select(max(0.0, min(cfg.poll_s, next_poll - self._clock()))):
                     c = key.data
                     if mask & selectors.EVENT_READ and not self._read(c):

@@ -111,28 +111,37 @@ def _mm(p: Any) -> list[int] | None:
     return [int(round(1000.0 * float(x))) for x in v]
 
 
+def _points_mm(points_m: Any) -> tuple[str, np.ndarray]:
+    """N×3 metres -> the JSON text of their [x, y, z] mm rows (null for a non-finite row), and
+    which rows were finite. One numpy pass: this runs for every pose a viewer watches."""
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    ok = np.isfinite(p).all(axis=1)
+    mm = np.rint(np.where(ok[:, None], p, 0.0) * 1000.0).astype(np.int64).tolist()
+    rows = [f"[{r[0]},{r[1]},{r[2]}]" if good else "null" for r, good in zip(mm, ok.tolist())]
+    return "[" + ",".join(rows) + "]", ok
+
+
 def pose_event(pose: Any, scene_state: Mapping[str, Any] | None, counter: int) -> bytes:
     """One pose (a `host.loop.PoseFrame`) and the scene's state (the render worker's `state()`:
     ``ball_m``, ``kicks``), as the event's JSON (module docstring)."""
     track = getattr(pose, "track", None)
     valid = pose.fused.valid
-    blobs, codes = [], []
+    blobs, seen = _points_mm(pose.blobs_m)
+    codes = []
     for b in range(len(BLOB_NAMES)):
-        blobs.append(_mm(pose.blobs_m[b]))
         status = track.names[b] if track is not None else ("fused" if valid[b] else "held")
-        codes.append(STATUS_CODES.get(status, "n") if blobs[-1] is not None else "n")
-    joints = None
+        codes.append(STATUS_CODES.get(status, "n") if seen[b] else "n")
+    joints = "null"
     if pose.ik is not None:
-        joints = [_mm(p) for p in np.asarray(pose.ik.joints_m, dtype=float)]
-        if any(p is None for p in joints):
-            joints = None
+        text, ok = _points_mm(pose.ik.joints_m)
+        joints = text if ok.all() else "null"
     ball, kicks = None, None
     if scene_state:
         ball = _mm(scene_state["ball_m"]) if scene_state.get("ball_m") is not None else None
         k = scene_state.get("kicks")
         kicks = k if isinstance(k, int) and not isinstance(k, bool) else None
     lat = (pose.t_solved_ns - pose.t_capture_ns) / 1e6
-    event = {"n": int(counter), "i": int(pose.index), "t": int(pose.t_capture_ns // 1_000_000),
-             "lat": round(lat, 1) if math.isfinite(lat) else None, "j": joints, "b": blobs, "s": "".join(codes),
-             "ball": ball, "k": kicks}
-    return json.dumps(event, separators=(",", ":"), allow_nan=False).encode()
+    head = {"n": int(counter), "i": int(pose.index), "t": int(pose.t_capture_ns // 1_000_000),
+            "lat": round(lat, 1) if math.isfinite(lat) else None, "s": "".join(codes), "ball": ball, "k": kicks}
+    text = json.dumps(head, separators=(",", ":"), allow_nan=False)
+    return (text[:-1] + f',"j":{joints},"b":{blobs}}}').encode()
