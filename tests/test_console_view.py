@@ -152,3 +152,29 @@ def test_a_run_without_a_scene_says_so():
     with ConsoleServer(StatusBoard(["a"]), ConsoleConfig(port=0)).start() as server:
         with urllib.request.urlopen(server.url + "scene.json", timeout=5) as r:
             assert json.loads(r.read()) == {"available": False, "reason": "this run has no scene to draw"}
+
+
+def test_the_watch_bench_counts_the_hosts_processes_and_not_the_edges():
+    """bench --watch's CPU split, on a real process tree: a parent with a busy child counted as
+    the host's and a busy child named like an edge agent counted apart."""
+    import subprocess
+    import sys
+
+    from host.bench.watch import cpu_split
+
+    spin = "import time, sys\nt = time.process_time()\nwhile time.process_time() - t < 0.3: pass\nprint('ok', flush=True)\nsys.stdin.read()"
+    parent = subprocess.Popen([sys.executable, "-c", f"""
+import subprocess, sys
+a = subprocess.Popen([sys.executable, "-c", {spin!r}], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+b = subprocess.Popen([sys.executable, "-c", {spin!r}, "edge.cli"], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+a.stdout.readline(); b.stdout.readline()
+print("ready", flush=True)
+sys.stdin.read()
+"""], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert parent.stdout.readline().strip() == b"ready"
+        split = cpu_split(parent.pid, None)
+    finally:
+        parent.stdin.close()
+        parent.wait(timeout=30)
+    assert split["host"] >= 0.25 and split["edges"] >= 0.25 and split["browser"] == 0.0

@@ -10,7 +10,8 @@ import zipfile
 
 from helpers import REPO
 
-DATA = {"host/space/console/page.html", "host/models/swivel.toml", "host/robot/profiles/op3-xm430.toml",
+DATA = {"host/space/console/page.html", "host/space/console/vendor/three.min.js",
+        "host/space/console/vendor/three.LICENSE", "host/models/swivel.toml", "host/robot/profiles/op3-xm430.toml",
         "host/robot/profiles/rc17-maestro.toml"}
 
 
