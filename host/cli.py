@@ -9,6 +9,7 @@
                               [--video OUT.mp4]
     blobcap-host run|demo ... [--vmc HOST:PORT[,HOST:PORT...]] [--osc HOST:PORT[,...]]   (host.stream.vmc)
     blobcap-host run|demo ... [--lsl NAME]                                           (host.stream.lsl)
+    blobcap-host run|demo ... [--rerun URL|FILE.rrd]; export REC --rrd FILE.rrd      (host.stream.rerunlog)
     blobcap-host replay DIR [--rate realtime|max] [--report FILE] [--bvh ...] [--csv ...] [--trc ...] [--c3d ...]
     blobcap-host export DIR [--bvh OUT.bvh] [--csv OUT.csv] [--trc OUT.trc] [--c3d OUT.c3d] [--video OUT.mp4]
     blobcap-host run|demo ... [--robot URL|sim --robot-profile FILE|NAME [--dry-run]]
@@ -96,6 +97,11 @@ OscOpt = Annotated[str | None, typer.Option(
     "--osc", metavar="HOST:PORT[,HOST:PORT...]", help="Stream the blobs and joints live as plain OSC messages "
                                                       "(/blobcap/blob/head x y z, /blobcap/joint/NAME x y z; z up, "
                                                       "metres) to these, e.g. TouchDesigner's OSC In.")]
+RerunOpt = Annotated[str | None, typer.Option(
+    "--rerun", metavar="URL|FILE.rrd", help="Log the rig's cameras, each camera's 2-D blobs, the 3-D blobs and the "
+                                            "skeleton on the capture timeline to Rerun: a running viewer (`rerun`; "
+                                            "rerun+http://127.0.0.1:9876/proxy) or an .rrd file; needs rerun-sdk "
+                                            "(pip install 'blobcap[rerun]').")]
 LslOpt = Annotated[str | None, typer.Option(
     "--lsl", metavar="NAME", help="Publish the blobs and joints as a Lab Streaming Layer stream of this name "
                                   "(type MoCap, 75 channels, metres, NaN gaps, timestamps at the capture instants) "
@@ -159,9 +165,18 @@ def _destinations(text: str | None) -> tuple[str, ...] | None:
     return tuple(d.strip() for d in text.split(",") if d.strip())
 
 
+def _rerun_keys(target: str | None) -> dict[str, object]:
+    """--rerun: an .rrd file is an output, anything else a viewer to stream to."""
+    if target is None:
+        return {}
+    from host.stream.rerunlog import is_file_target
+
+    return {"output.rrd": Path(target)} if is_file_target(target) else {"stream.rerun": target}
+
+
 def _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render, robot,
             robot_profile, dry_run, adaptive_deadline, report, *, trc=None, c3d=None, vmc=None,
-            osc=None, lsl=None) -> dict[str, object]:
+            osc=None, lsl=None, rerun=None) -> dict[str, object]:
     """The dotted config keys of the options `run` and `demo` share."""
     return {"pipeline.fusion.method": fusion, "pipeline.height_m": height, "pipeline.receiver.fps": fps,
             "pipeline.receiver.adaptive_deadline": adaptive_deadline, "console.address": console,
@@ -169,6 +184,7 @@ def _shared(fusion, height, fps, console, console_token, no_console, table, reco
             "console.table": table, "console.render": render, "output.record": record, "output.bvh": bvh,
             "output.csv": csv, "output.trc": trc, "output.c3d": c3d, "output.video": video, "output.report": report,
             "stream.vmc": _destinations(vmc), "stream.osc": _destinations(osc), "stream.lsl": lsl,
+            **_rerun_keys(rerun),
             "robot.port": robot,
             "robot.profile": None if robot_profile is None else str(robot_profile), "robot.dry_run": dry_run}
 
@@ -208,6 +224,7 @@ def demo(
     vmc: VmcOpt = None,
     osc: OscOpt = None,
     lsl: LslOpt = None,
+    rerun: RerunOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
@@ -247,7 +264,7 @@ def demo(
                       no_console=no_console, table=table, record=record, bvh=bvh, csv=csv, video=video,
                       render=render, robot=robot, robot_profile=robot_profile, dry_run=dry_run,
                       adaptive_deadline=adaptive_deadline, report=report, trc=trc, c3d=c3d, vmc=vmc, osc=osc,
-                      lsl=lsl)
+                      lsl=lsl, rerun=rerun)
     options.update({"rig": rig, "demo.cameras": cameras, "demo.motion": motion, "demo.seconds": seconds,
                     "demo.workdir": workdir, "demo.compare_cameras": _parse_cameras(compare_cameras),
                     "demo.isolate": isolate, "demo.phases": phases, "demo.impair": impair})
@@ -306,6 +323,7 @@ def run(
     vmc: VmcOpt = None,
     osc: OscOpt = None,
     lsl: LslOpt = None,
+    rerun: RerunOpt = None,
     render: RenderOpt = None,
     robot: RobotOpt = None,
     robot_profile: RobotProfileOpt = None,
@@ -329,8 +347,8 @@ def run(
     meanwhile (--console, --no-console) with the live view (--render, drawn only while the console
     is served); on a terminal a status table refreshes below the log. --record DIR logs every
     datagram for `replay`; --bvh / --csv / --trc / --c3d / --video write the poses as they come; --vmc
-    / --osc / --lsl stream them live (VMC protocol for VSeeFace-like apps, plain OSC, Lab
-    Streaming Layer). --robot URL
+    / --osc / --lsl / --rerun stream them live (VMC protocol for VSeeFace-like apps, plain OSC, Lab
+    Streaming Layer, a Rerun viewer or .rrd file). --robot URL
     --robot-profile FILE relays the pose to a servo robot (host.robot.link: limits, watchdog,
     e-stop by SIGUSR1 or `blobcap-host robot estop`; the robot parks in its safe pose at the end).
     --key FILE lets in only what the rig's edges signed (their --key); without one the host
@@ -344,7 +362,7 @@ def run(
 
     options = _shared(fusion, height, fps, console, console_token, no_console, table, record, bvh, csv, video, render,
                       robot, robot_profile, dry_run, adaptive_deadline, report, trc=trc, c3d=c3d, vmc=vmc, osc=osc,
-                      lsl=lsl)
+                      lsl=lsl, rerun=rerun)
     options.update({"rig": rig, "listen": listen, "frames": frames, "until_end": until_end, "key": key,
                     "insecure": insecure, "robot.torque_off": robot_torque_off,
                     "pipeline.stats_interval_s": stats_interval})
@@ -625,20 +643,23 @@ def export_command(
     trc: TrcOpt = None,
     c3d: C3dOpt = None,
     video: VideoOpt = None,
+    rrd: Annotated[Path | None, typer.Option(
+        "--rrd", metavar="OUT.rrd", help="Write the rig, the 2-D and 3-D blobs and the skeleton as a Rerun "
+                                         "recording (open it with `rerun OUT.rrd`; needs rerun-sdk).")] = None,
 ) -> None:
-    """Replay a recording at full speed and write its poses as BVH, CSV, TRC, C3D and/or MP4."""
+    """Replay a recording at full speed and write its poses as BVH, CSV, TRC, C3D, Rerun and/or MP4."""
     from host.compose import replay as replay_recording
     from host.recording.export import ExportPaths
     from host.recording.record import Recording
 
-    paths = ExportPaths(bvh=bvh, csv=csv, video=video, trc=trc, c3d=c3d)
+    paths = ExportPaths(bvh=bvh, csv=csv, video=video, trc=trc, c3d=c3d, rrd=rrd)
     if not paths:
-        raise typer.BadParameter("give at least one of --bvh, --csv, --trc, --c3d, --video")
+        raise typer.BadParameter("give at least one of --bvh, --csv, --trc, --c3d, --rrd, --video")
     rec = Recording.load(recording)
     stop = threading.Event()
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught:
         result = replay_recording(rec, rate="max", export=paths, stop=stop)
-    written = ", ".join(str(p) for p in (bvh, csv, trc, c3d, video) if p is not None)
+    written = ", ".join(str(p) for p in (bvh, csv, trc, c3d, rrd, video) if p is not None)
     typer.echo(f"exported {result.loop.poses} poses from {recording} ({result.recorded_s:.1f} s recorded) to {written}")
     if signal.SIGINT in caught:
         raise typer.Exit(130)

@@ -47,6 +47,7 @@ from host.receiver import Receiver, ReceiverStats, camera_ids_of, listen_key
 from host.robot.link import RelayConfig, relaying
 from host.space.worker import WorkerConfig, rendering
 from host.stream.lsl import lsl_streaming
+from host.stream.rerunlog import rerun_logging
 from host.stream.vmc import streaming
 
 __all__ = ["Host", "assemble", "run_host", "RunResult", "replay", "summary", "write_report", "export_paths",
@@ -91,7 +92,7 @@ class Host:
 
 def export_paths(config: HostConfig) -> ExportPaths:
     out = config.output
-    return ExportPaths(bvh=out.bvh, csv=out.csv, video=out.video, trc=out.trc, c3d=out.c3d)
+    return ExportPaths(bvh=out.bvh, csv=out.csv, video=out.video, trc=out.trc, c3d=out.c3d, rrd=out.rrd)
 
 
 @contextlib.contextmanager
@@ -121,6 +122,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
         export_sinks = stack.enter_context(exporting(export, pipeline, rig, block=offline, dims=pipe.model_dims))
         stream_sinks = stack.enter_context(streaming(vmc=stream.vmc, osc=stream.osc))
         stream_sinks += stack.enter_context(lsl_streaming(stream.lsl, fps=pipeline.receiver.fps, rig=rig, say=say))
+        stream_sinks += stack.enter_context(rerun_logging(stream.rerun, rig))
         edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
             every_sink = [*stream_sinks, *export_sinks]
@@ -164,7 +166,7 @@ def check(config: HostConfig, *, need_rig: bool = True) -> None:
 
         require_video()
     for what, path in (("report file", out.report), ("BVH file", out.bvh), ("CSV file", out.csv),
-                       ("video", out.video), ("TRC file", out.trc), ("C3D file", out.c3d)):
+                       ("video", out.video), ("TRC file", out.trc), ("C3D file", out.c3d), ("Rerun file", out.rrd)):
         if path is not None and not Path(path).absolute().parent.is_dir():
             raise ConfigError(f"{what} {path}: its folder does not exist; create it or choose another path")
 

@@ -26,6 +26,7 @@ names any wrong key with the file); every key is optional except where a command
     vmc = ["127.0.0.1:39539"]         # VMC protocol receivers (VSeeFace, Warudo, EVMC4U)
     osc = []                          # plain OSC of blobs and joints (TouchDesigner, Max)
     lsl = "blobcap"                   # a Lab Streaming Layer outlet (LabRecorder)
+    rerun = "rerun+http://127.0.0.1:9876/proxy"   # a Rerun viewer (output.rrd: a Rerun file)
     [robot]                           # the robot relay (RobotOptions)
     port = "/dev/ttyUSB0"
     profile = "op3-xm430"
@@ -86,7 +87,8 @@ class ConsoleOptions:
 class OutputPaths:
     """What a run writes. record: a folder for every datagram (`blobcap-host replay`). bvh, csv,
     video: the poses as BVH, CSV, MP4. trc, c3d: the blobs and joints as markers for OpenSim /
-    Pose2Sim (`host.recording.trc`, `host.recording.c3d`). report: the run's figures as JSON."""
+    Pose2Sim (`host.recording.trc`, `host.recording.c3d`). rrd: a Rerun recording of the rig, the
+    2-D and 3-D blobs and the skeleton (`host.stream.rerunlog`). report: the run's figures as JSON."""
 
     record: Path | None = None
     bvh: Path | None = None
@@ -94,6 +96,7 @@ class OutputPaths:
     video: Path | None = None
     trc: Path | None = None
     c3d: Path | None = None
+    rrd: Path | None = None
     report: Path | None = None
 
 
@@ -105,13 +108,17 @@ class StreamOptions:
     Motion Capture, Unity's EVMC4U (they listen on 39539 by default). osc: plain OSC messages of
     the blobs and joints (``/blobcap/blob/head x y z``, ...) for TouchDesigner, Max. lsl: the
     name of a Lab Streaming Layer outlet of blobs and joints on the capture clock
-    (`host.stream.lsl`; LabRecorder records it), None for none."""
+    (`host.stream.lsl`; LabRecorder records it), None for none. rerun: a Rerun viewer's URL to log
+    the rig, the blobs and the skeleton to live (`host.stream.rerunlog`; a file: output.rrd)."""
 
     vmc: tuple[str, ...] = ()
     osc: tuple[str, ...] = ()
     lsl: str | None = None
+    rerun: str | None = None
 
     def __post_init__(self) -> None:
+        if self.rerun is not None and not self.rerun.strip():
+            raise ValueError("rerun: give a viewer's URL (e.g. rerun+http://127.0.0.1:9876/proxy), or leave the key out")
         if self.lsl is not None and not self.lsl.strip():
             raise ValueError("lsl: give the stream's name (e.g. \"blobcap\"), or leave the key out for no LSL stream")
         from host.stream.vmc import parse_destination

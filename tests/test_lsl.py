@@ -136,7 +136,7 @@ def test_the_sinks_bench_runs_every_sink_and_accounts_for_every_pose():
     r = sinks_bench.bench(frames=40, cameras=3)
     for name, s in r["each"].items():
         if s is None:
-            assert name == "LSL"                         # only when pylsl cannot load here
+            assert name in ("LSL", "Rerun")              # only when pylsl / rerun-sdk cannot load here
             continue
         assert s["errors"] == 0 and s["written"] + s["dropped"] == 40 and s["written"] >= 1, name
         assert s["cost_ms"] is not None and s["cost_ms"] >= 0

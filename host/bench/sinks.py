@@ -6,8 +6,8 @@ The poses are the host's own: `Pipeline.process` over the pipeline bench's group
 an arc rig, the simulator's `exercise`, pixel noise, occlusions). Each sink runs as it does live,
 on its own thread behind `host.sinks.BackgroundSink`: VMC and plain OSC to a UDP socket on this
 machine that reads nothing (the kernel drops what overflows, as a receiver that went away), LSL
-with no inlet (liblsl still encodes and buffers every sample), BVH, CSV, TRC and C3D to files
-in a temporary folder. Reported per sink: the median CPU time of a pose on the sink's thread
+with no inlet (liblsl still encodes and buffers every sample), Rerun, BVH, CSV, TRC and C3D to
+files in a temporary folder. Reported per sink: the median CPU time of a pose on the sink's thread
 (`SinkStats.cost_ms`) and the median time the pose loop spent handing a pose over (what the
 capture→pose path pays). Then the loop free-running (no pacing) with no sink and with every
 sink: poses per second and the process's CPU seconds per pose (threads included), so the
@@ -32,7 +32,15 @@ from host.recording.export import ExportPaths, exporting
 from host.stream.lsl import lsl_streaming
 from host.stream.vmc import streaming
 
-SINKS = ("VMC", "OSC", "LSL", "BVH", "CSV", "TRC", "C3D")
+SINKS = ("VMC", "OSC", "LSL", "Rerun", "BVH", "CSV", "TRC", "C3D")
+
+
+def _has_rerun() -> bool:
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 @contextlib.contextmanager
@@ -45,7 +53,8 @@ def _open(names: tuple[str, ...], folder: Path, port: int, config: PipelineConfi
         if "LSL" in names:
             sinks += stack.enter_context(lsl_streaming("blobcap-bench", fps=30.0, rig=rig, say=say))
         paths = ExportPaths(**{k.lower(): folder / f"bench.{k.lower()}" for k in names if k in ("BVH", "CSV", "TRC",
-                                                                                               "C3D")})
+                                                                                               "C3D")},
+                            rrd=folder / "bench.rrd" if "Rerun" in names and _has_rerun() else None)
         sinks += stack.enter_context(exporting(paths, config, rig))
         yield sinks
 
@@ -89,7 +98,7 @@ def bench(frames: int = 900, cameras: int = 4, say: Callable[[str], None] = lamb
                 say(f"{name} ...")
                 r = _run(groups, rig, config, (name,), Path(tmp), port, say)
                 if name not in r["sinks"]:
-                    out["each"][name] = None           # LSL without pylsl: said already
+                    out["each"][name] = None           # LSL without pylsl, Rerun without rerun-sdk
                     continue
                 out["each"][name] = {**r["sinks"][name], "handover_us": r["handover_us"]}
             say("no sink, then every sink, free-running ...")

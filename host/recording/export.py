@@ -371,9 +371,10 @@ class ExportPaths:
     video: Path | None = None
     trc: Path | None = None
     c3d: Path | None = None
+    rrd: Path | None = None
 
     def __bool__(self) -> bool:
-        return any(p is not None for p in (self.bvh, self.csv, self.video, self.trc, self.c3d))
+        return any(p is not None for p in (self.bvh, self.csv, self.video, self.trc, self.c3d, self.rrd))
 
 
 def _render_modules() -> tuple[Any, Any]:
@@ -457,6 +458,11 @@ def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, bl
             from host.recording.c3d import C3dWriter
 
             add(BackgroundSink(C3dWriter(_open(paths.c3d, "w+b", "C3D file"), fps), "C3D", block=block))
+        if paths.rrd is not None:
+            from host.stream.rerunlog import RerunWriter, load_rerun
+
+            _open(paths.rrd, "wb", "Rerun file").close()   # fail now on an unwritable path
+            add(BackgroundSink(RerunWriter(load_rerun(), str(paths.rrd), rig), "Rerun", block=block))
         if draw is not None:
             _open(paths.video, "wb", "video").close()  # fail now on an unwritable path
             add(BackgroundSink(VideoWriter(paths.video, fps, draw), "video", block=block, depth=64))
