@@ -15,9 +15,10 @@ What is built, in the order it starts (and the reverse it stops in):
 3. the receiver (`host.receiver.Receiver`), bound to `listen` with the rig key, unless one is
    given (the demo's edges need its port before they start);
 4. the recorder (`host.recording.record.recording`) on the receiver, before its first poll;
-5. the exporters (`host.recording.export.exporting`): BVH, CSV, TRC, C3D, MP4 sinks;
-   the live streams (`host.stream.vmc.streaming`, `host.stream.lsl.lsl_streaming`): VMC and
-   plain OSC over UDP, a Lab Streaming Layer outlet; each sink on its own thread (`host.sinks`);
+5. the exporters (`host.recording.export.exporting`): BVH, CSV, TRC, C3D, Rerun file, MP4 sinks;
+   the live streams (`host.stream.vmc.streaming`, `host.stream.lsl.lsl_streaming`,
+   `host.stream.rerunlog.rerun_logging`): VMC and plain OSC over UDP, a Lab Streaming Layer
+   outlet, a Rerun viewer; each sink on its own thread (`host.sinks`), its counts on the console;
 6. the pipeline (`host.loop.Pipeline`) and the edge feedback (`host.feedback.EdgeFeedback`).
 
 `run_host` is all of `blobcap-host run`: the console around `assemble`, the loop, the summary.
@@ -108,7 +109,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
     `hal.auth.RigKey` or None). `pipeline_class`: the demo's keeps every group it processed.
     `feedback`: tell the edges their corrections (live only). `offline`: the exporters wait for
     their files instead of dropping poses (nothing is live to be kept waiting). `stream`: the
-    VMC / plain OSC destinations and the LSL stream (`host.stream`)."""
+    VMC / plain OSC destinations, the LSL stream, the Rerun viewer (`host.stream`)."""
     say = say or (lambda text: logger.info("%s", text))
     pipe = pipeline_class(rig, pipeline)      # its body dimensions are the view's too
     with contextlib.ExitStack() as stack:
