@@ -372,7 +372,7 @@ def run(
     with stop_on_signals(stop, signal.SIGINT, signal.SIGTERM) as caught, sdnotify.Notifier() as notify:
         result = run_host(cfg, stop=stop, notify=notify if notify.enabled else None)
     data = summary(result.stats, result.latencies_ns, result.receiver,
-                   None if result.robot is None else {"robot": result.robot})
+                   {"sinks": result.sinks, **({} if result.robot is None else {"robot": result.robot})})
     _log_summary(result.stats, data, result.receiver)
     if cfg.output.report is not None:
         write_report(data, cfg.output.report)

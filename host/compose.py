@@ -178,6 +178,7 @@ class RunResult:
     latencies_ns: list[int]
     receiver: ReceiverStats
     robot: dict[str, Any] | None = None
+    sinks: list[dict[str, Any]] = field(default_factory=list)   # each stream's and file's counts, closed
 
 
 def run_host(config: HostConfig, *, stop: threading.Event, clock: Clock | None = None,
@@ -220,7 +221,8 @@ def run_host(config: HostConfig, *, stop: threading.Event, clock: Clock | None =
         rstats = host.receiver.stats()
         if notify is not None:
             notify.stopping()
-    return RunResult(stats, latencies, rstats, None if host.relay is None else host.relay.summary())
+    return RunResult(stats, latencies, rstats, None if host.relay is None else host.relay.summary(),
+                     [s.stats().as_dict() for s in [*host.stream_sinks, *host.export_sinks]])
 
 
 def replay(rec: Any, *, rate: str, export: ExportPaths = ExportPaths(), stop: threading.Event | None = None,

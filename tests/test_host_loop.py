@@ -128,7 +128,8 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     port = free_udp_port()
     report = tmp_path / "run.json"
     host = Child([sys.executable, "-m", "host.cli", "run", "--rig", str(rig_path), "--listen",
-                  f"udp://127.0.0.1:{port}", "--frames", "30", "--report", str(report)])
+                  f"udp://127.0.0.1:{port}", "--frames", "30", "--report", str(report),
+                  "--csv", str(tmp_path / "run.csv")])
     proc = host.proc
     clock = SystemClock()
     with host, open_sender(f"udp://127.0.0.1:{port}") as tx:
@@ -148,6 +149,10 @@ def test_run_command_receives_real_udp_and_writes_a_report(tmp_path, scene):
     # sleeps leaves some periods without a frame, never two poses in one).
     assert 0 < data["poses"] <= 30
     assert data["packets"]["malformed"] >= 1 and data["packets"]["received"] >= 4 * data["poses"]
+    # What each file out took: every pose, none dropped (the report's sinks, after they closed).
+    (csv_sink,) = data["sinks"]
+    assert csv_sink["name"] == "CSV" and csv_sink["written"] == data["poses"] and csv_sink["dropped"] == 0
+    assert len((tmp_path / "run.csv").read_text().splitlines()) == data["poses"] + 1
     # The latency is reported (how fast is host/bench's business: `blobcap-host bench demo` prints p50/p99).
     assert 0 < data["latency_ms"]["p50"] <= data["latency_ms"]["p99"]
     assert "listening on" in err and "Traceback" not in err

@@ -486,6 +486,8 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             "views_per_pose": {str(k): v for k, v in sorted(collections.Counter(len(p.cameras) for p in poses).items())},
             "stopped": stop.is_set(), "render": render_state, "robot": robot_live,
             "feedback": feedback.summary(),
+            # After the host closed them: every pose each stream and file took, dropped and cost.
+            "sinks": [s.stats().as_dict() for s in [*host.stream_sinks, *host.export_sinks]],
         })
         return DemoResult(report, poses)
     finally:
