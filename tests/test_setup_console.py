@@ -12,7 +12,7 @@ import json
 import cv2
 import numpy as np
 from helpers import wait_until
-from setup_helpers import live_edge
+from setup_helpers import TORSO, live_edge
 
 from edge.colour import load_colours
 
@@ -55,8 +55,11 @@ def test_a_running_edge_is_previewed_and_taught_a_class_from_the_console_without
         assert reply["state"] == "done", reply["lines"]
         assert any("threshold" in line for line in reply["lines"])
 
+        # The reply comes as the edge queues the new model; the frame or two already on their
+        # way were made with the old one. From the first packet that has the torso on:
+        wait_until(lambda: edge.newest_packet().blobs[TORSO].status != 0, "the new model's first packet")
         after, tracked_after = edge.torso_error_px()
-        # Measured: 1–2 px median, tracked in every packet, from the next frames on.
+        # Measured: 1–2 px median, tracked in every packet from then on.
         assert tracked_after == 1.0 and after < 5.0
         assert edge.hub.cameras()[0]["status"]["unsaved"] == ["colours"]
 
