@@ -99,6 +99,7 @@ class Notifier:
         self._last_ping_ns: int | None = None
         self._sock: socket.socket | None = None
         self._warned = False
+        self.dropped = 0                # notifications the socket's queue had no room for
 
     @property
     def enabled(self) -> bool:
@@ -111,8 +112,16 @@ class Notifier:
             return False
         try:
             if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # Non-blocking: a unix datagram queue holds only net.unix.max_dgram_qlen (often 10)
+                # messages, and a blocking send to a reader that has stalled would stop the
+                # capture loop with it. A message that does not fit is dropped and counted.
+                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
             self._sock.sendto(encode(**fields), self.address)
+        except BlockingIOError:
+            self.dropped += 1
+            if self.dropped == 1:
+                logger.warning("systemd is not reading its notify socket; notifications are dropped until it does")
+            return False
         except OSError as exc:
             if not self._warned:
                 self._warned = True

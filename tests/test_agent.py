@@ -29,6 +29,7 @@ from hal.camera import CameraBase, Frame, open_camera
 from hal.clock import FakeClock, SystemClock
 from hal.errors import ConfigError, DeviceError, DeviceNotFound
 from hal.link import open_receiver, open_sender
+from helpers import wait_until
 
 CAMERA = "sim://?camera=0&motion=exercise"
 T0_NS = 10_000_000_000
@@ -460,6 +461,19 @@ class NotifySocket:
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(self.path)
         self.sock.settimeout(0.2)
+        # Read as systemd does, all along: the socket's queue holds only ~10 datagrams.
+        self._got: list[bytes] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                self._got.append(self.sock.recv(4096))
+            except TimeoutError:
+                continue
+            except OSError:
+                return
 
     def notifier(self, watchdog_usec: int = 100_000):
         from hal.sdnotify import Notifier
@@ -467,15 +481,18 @@ class NotifySocket:
         return Notifier({"NOTIFY_SOCKET": self.path, "WATCHDOG_USEC": str(watchdog_usec)})
 
     def messages(self) -> list[bytes]:
-        got = []
-        while True:
-            try:
-                got.append(self.sock.recv(4096))
-            except TimeoutError:
-                return got
+        """Everything sent before this call: a marker sent now arrives after all of it (the
+        queue is first in, first out), so once the reader has it, nothing earlier is missing."""
+        marker = b"--marker--"
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.sendto(marker, self.path)
+        wait_until(lambda: marker in self._got, "the notify socket's reader to catch up")
+        got = list(self._got)
+        return got[:got.index(marker)]
 
     def close(self) -> None:
         self.sock.close()
+        self._reader.join(5)
 
 
 def watch_pings(notifier, on_ping=None) -> list[int]:

@@ -131,3 +131,19 @@ def test_a_notify_socket_that_is_not_an_address_is_refused(caplog):
     notifier = Notifier({"NOTIFY_SOCKET": "relative/path"})
     assert not notifier.enabled and not notifier.ready()
     assert "NOTIFY_SOCKET='relative/path' is neither a path nor an @name" in caplog.text
+
+
+def test_a_reader_that_stalls_never_blocks_the_sender(listener, caplog):
+    """A unix datagram queue holds only net.unix.max_dgram_qlen messages (10 here): with nobody
+    reading, the notifier drops what does not fit, counts it and says so once; it never blocks
+    (a blocking send hung the agent's capture loop under a loaded machine)."""
+    address, recv = listener
+    n = Notifier({"NOTIFY_SOCKET": address})
+    with caplog.at_level(logging.WARNING):
+        results = [n.status(f"line {k}") for k in range(200)]   # returns: it did not block
+    assert results[0] is True and results.count(False) == n.dropped > 0
+    assert sum("not reading its notify socket" in r.getMessage() for r in caplog.records) == 1
+    got = pending(recv)
+    assert len(got) == results.count(True) and got[0] == b"STATUS=line 0"
+    assert n.status("after") is True                              # read again: sent again
+    n.close()
