@@ -428,27 +428,29 @@ def test_the_agent_applies_the_hosts_correction_before_its_next_frame(models):
     stats, corrected = run_12(Sync(), "corrected")
     assert plain_stats.renamed == 0 and stats.renamed == 1 and stats.view_deg == 20.0
     assert "1 renamed by the host" in stats.summary() and "view +20°" in stats.summary()
-    hands = lambda p: ((p.blobs[1].x_px, p.blobs[1].y_px), (p.blobs[2].x_px, p.blobs[2].y_px))  # noqa: E731
-    # Frames are matched by their sequence number: on a busy machine either run may drop one
-    # (the newest frame wins), which must not read as a change of names.
-    # A run that dropped other frames tracks a little differently, so a frame's names are
-    # judged by which pairing of the two runs' hands is the nearer.
-    by_seq = {p.seq: p for p in plain}
-    same, swapped = [], []
-    for b in corrected:
-        a = by_seq.get(b.seq)
-        if a is None:
-            continue
-        (l_b, r_b), (l_a, r_a) = hands(b), hands(a)
-        straight = math.dist(l_b, l_a) + math.dist(r_b, r_a)
-        crossed = math.dist(l_b, r_a) + math.dist(r_b, l_a)
-        (same if straight < crossed else swapped).append(b.seq)
-    # The same names up to the correction, the other names on the frame after it. (Later frames
-    # are not compared: each run drops its own frames on a busy machine and the two trackers
-    # part ways, so the hands may cross in one run and not in the other.)
-    assert swapped, "the correction never took"
-    first = min(swapped)
-    assert len([q for q in same if q < first]) >= 3, (same, swapped)     # renamed only when told
+    # Which hand each packet calls "left", judged against the simulator's truth for its frame
+    # (by sequence number: on a busy machine each run drops its own frames, the newest frame
+    # winning, so the two runs are not compared with each other).
+    from hal.camera.simulated import SimCamera
+
+    truth_cam = SimCamera.from_url(CAMERA + "&rate=max")
+    try:
+        def named_right(p) -> bool:
+            t = truth_cam.render(p.seq).meta["truth"].centroid_px
+            left, right = (p.blobs[1].x_px, p.blobs[1].y_px), (p.blobs[2].x_px, p.blobs[2].y_px)
+            return math.dist(left, t[1]) + math.dist(right, t[2]) < math.dist(left, t[2]) + math.dist(right, t[1])
+
+        plain_names = [named_right(p) for p in plain]
+        names = [named_right(p) for p in corrected]
+    finally:
+        truth_cam.close()
+    # The correction came with the 7th frame the agent took: that frame's names are the other
+    # way round from the 6th's; without one, the same two frames keep theirs. (Only these two
+    # are judged: a loaded machine drops frames, and across a gap of several the tracker may
+    # swap the hands by itself, which is the host's identity stage's to mend, not this test's.)
+    assert len(corrected) == len(plain) == 12
+    assert names[6] != names[5], names
+    assert plain_names[6] == plain_names[5], plain_names
 
 
 # -- systemd: readiness, status, watchdog ------------------------------------------------------
