@@ -164,9 +164,20 @@ def test_sim_record_replays_bit_exact(tmp_path):
     assert [f.seq for f in got] == [f.seq for f in sent]
 
 
-def test_record_synced_to_a_host_stamps_every_frame_on_the_hosts_clock(tmp_path):
+def test_record_synced_to_a_host_stamps_every_frame_on_the_hosts_clock(tmp_path, monkeypatch):
+    from hal import clocksync
     from host.receiver import Receiver
 
+    # The bound the recorder's clock estimate stated when it stamped each frame (its ± is half
+    # the best round trip: a loaded machine's is milliseconds, an idle one's tens of µs).
+    stated: dict[int, int] = {}
+
+    def to_host(self, t_local_ns):
+        model = self.model()
+        stated[int(t_local_ns)] = model.uncertainty_ns
+        return model.to_host(t_local_ns)
+
+    monkeypatch.setattr(clocksync.SyncClient, "to_host", to_host)
     with Receiver.open("udp://127.0.0.1:0", (0,)) as host:
         host.start()
         out = tmp_path / "take"
@@ -176,8 +187,10 @@ def test_record_synced_to_a_host_stamps_every_frame_on_the_hosts_clock(tmp_path)
         assert host.stats().camera(0).sync_requests >= 2
     take = takes.Take(out)
     assert take.timeline == f"host:{host.host_clock_id:016x}"
-    # One machine: the host's clock is this one, to the estimate's bound.
-    assert take.t_host_ns is not None and np.abs(take.t_host_ns - take.t_capture_ns).max() < 1_000_000
+    # One machine: the host's clock is this one, to the bound the estimate stated for each frame.
+    assert take.t_host_ns is not None
+    for t_capture, t_host in zip(take.t_capture_ns.tolist(), take.t_host_ns.tolist()):
+        assert 0 <= stated[t_capture] and abs(t_host - t_capture) <= stated[t_capture], (t_host - t_capture, stated)
 
 
 def test_record_synced_to_no_host_is_one_line_saying_what_to_start(tmp_path):
