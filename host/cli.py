@@ -708,9 +708,12 @@ def bench(
     auth: Annotated[bool, typer.Option("--auth", help="Instead: µs per packet to sign and to verify with the rig "
                                                       "key.")] = False,
     watch: Annotated[bool, typer.Option(
-        "--watch", help="Instead: the demo unwatched, with headless Chromium drawing the console's 3-D view, and "
-                        "with the host's rendered view: host and browser CPU, bytes per pose, latency (--seconds "
-                        "each, default 30; needs chromium).")] = False,
+        "--watch", help="Instead: the demo unwatched, then watched by a viewer without a browser, by headless "
+                        "Chromium drawing the console's 3-D view and by the host's rendered view: host CPU watched "
+                        "against the same run unwatched, browser CPU, bytes per pose, latency (--seconds each half, "
+                        "default 30; --repeat; needs chromium).")] = False,
+    repeat: Annotated[int, typer.Option("--repeat", min=1, max=20, help="With --watch: runs a view, interleaved "
+                                                                       "(medians).")] = 1,
     sinks: Annotated[bool, typer.Option(
         "--sinks", help="Instead: each stream and file out (VMC, OSC, LSL, BVH, CSV, TRC, C3D) alone, CPU ms a pose "
                         "on its thread and what the pose loop pays to hand it over; then the loop free-running with "
@@ -745,7 +748,7 @@ def bench(
     if watch:
         from host.bench import watch as watch_bench
 
-        r = watch_bench.watch(seconds=seconds if seconds != 20.0 else 30.0, say=say)
+        r = watch_bench.watch(seconds=seconds if seconds != 20.0 else 30.0, repeat=repeat, say=say)
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else watch_bench.format_table(r))
         return
     if sinks:

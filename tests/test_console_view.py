@@ -10,6 +10,7 @@ import gzip
 import hashlib
 import json
 import socket
+import threading
 import urllib.request
 
 import numpy as np
@@ -20,7 +21,7 @@ from hal.calibration import arc_rig
 from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, BodyDims
 from host.space.console import ConsoleConfig, ConsoleServer, StatusBoard
-from host.space.console.stream import sse_event
+from host.space.console.stream import SSE_OPENING, Fanout, FanoutConfig, sse_event
 from host.space.console.view import STATUS_CODES, pose_event, scene_description
 from host.space.scene import SceneConfig
 from test_console import fed  # noqa: F401 - the fixture
@@ -178,3 +179,100 @@ sys.stdin.read()
         parent.stdin.close()
         parent.wait(timeout=30)
     assert split["host"] >= 0.25 and split["edges"] >= 0.25 and split["browser"] == 0.0
+
+
+class _Events:
+    """A pose-event provider for the fan-out in push mode: (counter, one line of `size` bytes),
+    counting its calls."""
+
+    def __init__(self, size: int = 300) -> None:
+        self.counter, self.size, self.calls = 0, size, 0
+
+    def __call__(self):
+        self.calls += 1
+        if self.counter == 0:
+            return None
+        return self.counter, (b'{"n":%d,"pad":"' % self.counter) + b"x" * self.size + b'"}'
+
+
+def _reader(sock: socket.socket, got: list[int]) -> threading.Thread:
+    def read() -> None:
+        buf = b""
+        while chunk := sock.recv(65536):
+            buf += chunk
+            *blocks, buf = buf.split(b"\n\n")
+            got.extend(json.loads(b[len(b"data: "):])["n"] for b in blocks if b.startswith(b"data: "))
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    return t
+
+
+def test_pushed_events_never_hold_the_producer_and_a_stalled_viewer_is_dropped():
+    events = _Events(size=20_000)             # big events: a viewer that does not read fills its buffers at once
+    fan = Fanout(events, FanoutConfig(max_fps=1000, poll_s=None, send_timeout_s=0.5, stream_buffer_bytes=4096),
+                 part=sse_event).start()
+    try:
+        for _ in range(3):
+            fan.notify()                      # nobody watching: the provider is not even asked
+        assert events.calls == 0
+        stalled, stalled_peer = socket.socketpair()
+        reading, reading_peer = socket.socketpair()
+        stalled_peer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        assert fan.adopt(stalled, SSE_OPENING, "stalled") and fan.adopt(reading, SSE_OPENING, "reading")
+        got: list[int] = []
+        reader = _reader(reading_peer, got)
+
+        def produce() -> None:
+            for n in range(1, 201):
+                events.counter = n
+                fan.notify()
+        producer = threading.Thread(target=produce, daemon=True)
+        producer.start()
+        producer.join(60)
+        assert not producer.is_alive(), "the producer is stuck behind a viewer that does not read"
+        # The reading viewer ends on the newest event, each one at most once and in order; the
+        # stalled one is ended by the stream thread once it has taken nothing for 0.5 s.
+        wait_until(lambda: got and got[-1] == 200, "the reading viewer to get the newest event", 20, 0.01)
+        assert got == sorted(set(got))
+        wait_until(lambda: fan.counters().dropped == 1, "the stalled viewer to be dropped", 20, 0.01)
+        c = fan.counters()
+        assert c.streams == 1 and c.frames_sent >= len(got) and c.frames_skipped >= 200 - len(got) - 1
+        assert events.calls <= 200 + 2        # once per pose (and once per new viewer), however many watch
+    finally:
+        fan.close()
+    reader.join(10)
+    assert not reader.is_alive()              # closing ended the stream
+    for s in (stalled_peer, reading_peer):
+        s.close()
+
+
+def test_a_new_viewer_gets_the_newest_event_at_once_and_one_not_yet_due_gets_it_later():
+    events = _Events()
+    events.counter = 5
+    fan = Fanout(events, FanoutConfig(max_fps=1, poll_s=None), part=sse_event).start()
+    try:
+        sock, peer = socket.socketpair()
+        got: list[int] = []
+        reader = _reader(peer, got)
+        assert fan.adopt(sock, SSE_OPENING, "viewer")
+        wait_until(lambda: got == [5], "the newest event without a new pose", 10, 0.005)  # no notify needed
+        events.counter = 6
+        fan.notify()                          # not due yet (1 a second): the stream thread sends it when due
+        events.counter = 7
+        fan.notify()
+        wait_until(lambda: got[-1] == 7, "the newest event once the viewer is due", 10, 0.005)
+        # [5, 6, 7] only if this thread was held up for a second between the two (a loaded machine)
+        assert got in ([5, 7], [5, 6, 7]) and fan.counters().frames_skipped == 3 - len(got)
+    finally:
+        fan.close()
+    reader.join(10)
+    peer.close()
+
+
+def test_the_watch_bench_takes_each_windows_latency_from_the_demos_trace():
+    from host.bench.watch import _window
+
+    trace = {"t_capture_ns": [10, 20, 30, 40, 50], "latency_ms": [1.0, 2.0, 9.0, 4.0, 100.0]}
+    w = _window(trace, 20, 50)                 # [20, 50): the 3 poses captured in it, not the 100 ms one after
+    assert w["n"] == 3 and w["p50"] == 4.0 and 4.0 < w["p99"] <= 9.0
+    assert _window(trace, 60, 70)["n"] == 0

@@ -269,6 +269,10 @@ def score(poses: Sequence[PoseFrame], truth_at: Callable[[np.ndarray], tuple[np.
     lat = np.array([p.latency_ns for p in poses]) / 1e6
     report["latency_ms"] = {"p50": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                             "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+    # Every pose's capture instant (host clock, CLOCK_MONOTONIC ns) and latency: what a part of
+    # the run cost (bench --watch compares the same run before and after a viewer came).
+    report["latency_trace"] = {"t_capture_ns": [int(p.t_capture_ns) for p in poses],
+                               "latency_ms": [round(float(v), 3) for v in lat]}
     stages = {k: np.median([p.stages_ms()[k] for p in poses]) for k in poses[0].stages_ms()}
     report["stages_ms_p50"] = {k: float(v) for k, v in stages.items()}
     span_s = (poses[-1].t_capture_ns - poses[0].t_capture_ns) / 1e9

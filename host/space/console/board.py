@@ -11,7 +11,9 @@ Two sides, never waiting on each other (DESIGN.md section 5, latest value wins):
 * the writer, `on_pose`, runs on the fusion loop's thread. It is O(1) per pose (O(cameras) to
   remember each camera's latest packet): it stores references to the pose and its (frozen)
   packets and appends six integers to a bounded window; it never calls a provider, formats or
-  allocates per reader. Its lock is held for a few attribute stores.
+  allocates per reader. Its lock is held for a few attribute stores. Then it calls the functions
+  `subscribe`d (the 3-D view's event stream, `host.space.console.stream.Fanout.notify`: nothing
+  with no viewer; with viewers the pose's event encoded once and sent without blocking, ~40 µs).
 * readers (HTTP threads, the terminal table) call `snapshot()`, which copies those references
   under the same lock and does all the work outside it. The providers (receiver statistics,
   scene / renderer state, robot link state) are called from the reader, at most once per
@@ -181,6 +183,8 @@ class StatusBoard:
         self._scene_json: bytes | None = None
         self._event: tuple[int, bytes] | None = None
         self._event_warned = False
+        self._listeners: tuple[Callable[[], None], ...] = ()
+        self._listener_warned = False
         self._frames: Callable[[], tuple[int, bytes] | None] | None = None
         self._frames_warned = False
         self._frame_counter: Callable[[], int | None] | None = None
@@ -240,6 +244,21 @@ class StatusBoard:
             self._window.append(times)
             for cid, packet in packets.items():
                 self._packets[cid] = packet
+        for fn in self._listeners:
+            try:
+                fn()
+            except Exception:  # noqa: BLE001 - a listener's bug must not stop the fusion loop
+                if not self._listener_warned:
+                    self._listener_warned = True
+                    logger.exception("console: a pose listener failed (it is still called)")
+
+    def subscribe(self, fn: Callable[[], None]) -> None:
+        """Call `fn()` on the fusion loop's thread after each pose (it must never block: read
+        the pose from the board; `unsubscribe` to stop)."""
+        self._listeners = (*self._listeners, fn)
+
+    def unsubscribe(self, fn: Callable[[], None]) -> None:
+        self._listeners = tuple(f for f in self._listeners if f != fn)
 
     # -- readers -------------------------------------------------------------------------------------
 
@@ -279,8 +298,9 @@ class StatusBoard:
 
     def pose_event(self) -> tuple[int, bytes] | None:
         """(pose counter, the latest pose as the page's event JSON) or None before the first
-        (`host.space.console.view.pose_event`): built once per pose, whoever asks; from the
-        event stream's thread."""
+        (`host.space.console.view.pose_event`): built once per pose, whoever asks; called by
+        the event stream (`Fanout.notify` on the fusion loop's thread, the stream thread for a
+        new viewer), one at a time."""
         with self._lock:
             pose, n = self._pose, self._poses
         if pose is None:

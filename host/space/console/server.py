@@ -20,8 +20,9 @@ Endpoints (GET, and the one POST below; anything else is 404, other methods 501)
 * ``/scene.json``: the static scene the page draws (`host.space.console.view.scene_description`:
   the rig's cameras, the pitch, the avatar's parts), or ``{"available": false, "reason": ...}``.
 * ``/pose.events``: ``text/event-stream``, one server-sent event per new pose
-  (`host.space.console.view.pose_event`, ~0.5 KB), served like the MJPEG stream by one fan-out
-  thread for every viewer (at most 120 a second each; a slow viewer skips to the newest pose).
+  (`host.space.console.view.pose_event`, ~0.5 KB), pushed by the fusion loop as each pose is
+  solved (encoded once, a non-blocking send per viewer) with one fan-out thread for the rest,
+  as the MJPEG stream (at most 120 a second each; a slow viewer skips to the newest pose).
 * ``/three.min.js``: three.js r111 (MIT; package data with its licence, host/space/console/vendor/).
 * ``/stream.mjpg``: the live rendered view, ``multipart/x-mixed-replace; boundary=blobcapframe``,
   one ``image/jpeg`` part (with Content-Length) per new frame, at most `max_fps` a second per
@@ -495,12 +496,10 @@ class ConsoleServer:
         if self.token is None and not is_loopback(self.config.host):
             self.token = secrets.token_urlsafe(24)
         self.fanout = Fanout(board.latest_frame, self.config.fanout())
-        # The 3-D view's pose events: every pose (up to 120 a second), looked for 60 times a second
-        # while someone watches. Measured: waking this thread from the pose loop for each pose
-        # (a self-pipe) cost the host's process more CPU than polling, the two threads then
-        # contending for the GIL at every pose (bench --watch).
+        # The 3-D view's pose events, pushed: the fusion loop hands each pose over itself
+        # (`Fanout.notify`, subscribed in `start`; stream.py's docstring says why).
         events = getattr(board, "pose_event", None) or (lambda: None)
-        self.events = Fanout(events, replace(self.config.fanout(), max_fps=120.0, poll_s=1 / 60),
+        self.events = Fanout(events, replace(self.config.fanout(), max_fps=120.0, poll_s=None),
                              part=sse_event, name="blobcap-console-events")
         self._three: bytes | None = None
         self._httpd: _Server | None = None
@@ -526,6 +525,8 @@ class ConsoleServer:
         self._httpd = httpd
         self.fanout.start()
         self.events.start()
+        if hasattr(self.board, "subscribe"):
+            self.board.subscribe(self.events.notify)
         self._thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
                                         name="blobcap-console", daemon=True)
         self._thread.start()
@@ -610,6 +611,8 @@ class ConsoleServer:
         if httpd is not None:
             httpd.shutdown()
             httpd.server_close()
+        if hasattr(self.board, "unsubscribe"):
+            self.board.unsubscribe(self.events.notify)
         self.fanout.close()
         self.events.close()
         if self._thread is not None:

@@ -3,7 +3,8 @@
 with `sse_event` as its part, every ``/pose.events`` client from one shared pose event).
 
     fanout = Fanout(board.latest_frame, FanoutConfig(max_streams=64)).start()
-    events = Fanout(board.pose_event, FanoutConfig(max_fps=120, poll_s=1 / 60), part=sse_event).start()
+    events = Fanout(board.pose_event, FanoutConfig(max_fps=120, poll_s=None), part=sse_event).start()
+    board.subscribe(events.notify)   # push mode: the producer hands each new pose over itself
     fanout.adopt(sock, head)      # an HTTP handler hands over a socket after parsing its request
     fanout.counters()             # streams, frames_sent, frames_skipped, refused, dropped
     fanout.close()
@@ -14,6 +15,14 @@ and waking per frame cost the loop N times what one does, and 50 browsers made t
 rate drop. Here the cost of a new frame is one provider call, one multipart part built (bytes
 shared by every client), then one non-blocking ``send`` per client that can take bytes: the
 producer is never waited for, and a client is never waited for either.
+
+Push mode (``poll_s=None``, the pose events): the producer's thread calls `Fanout.notify` after
+each new frame and does that work itself (the event encoded once, ~30 µs, then a non-blocking
+``send`` per viewer, ~10 µs); the stream thread wakes only for what is left (a new viewer, bytes a
+socket did not take, a client not yet due, a stall). Measured (``blobcap-host bench --watch``):
+handing each pose to the stream thread instead, whether it polled 30, 60 or 120 times a second
+or was woken per pose, cost ~0.35 ms of CPU a pose, ten times the work itself, in the two
+threads' hand-overs of the GIL.
 
 Rules, each client on its own:
 
@@ -71,13 +80,14 @@ def sse_event(data: bytes) -> bytes:
 @dataclass(frozen=True)
 class FanoutConfig:
     """max_fps: the most parts a second per client. poll_s: how often the provider is asked for a
-    new frame (while a client is connected; never otherwise, so an unwatched renderer can idle).
+    new frame (while a client is connected; never otherwise, so an unwatched renderer can idle);
+    None: push mode, the producer calls `Fanout.notify` for each new frame instead.
     send_timeout_s: a client with a part pending that takes no byte this long is dropped.
     stream_buffer_bytes: each stream socket's kernel send buffer (small: frames queued there
     are frames the client sees late). max_streams: clients at once."""
 
     max_fps: float = 30.0
-    poll_s: float = 0.01
+    poll_s: float | None = 0.01
     send_timeout_s: float = 10.0
     stream_buffer_bytes: int = 32 * 1024
     max_streams: int = 64
@@ -99,7 +109,7 @@ class StreamCounters:
 
 
 class _Client:
-    __slots__ = ("sock", "name", "pending", "is_frame", "last", "due", "progress")
+    __slots__ = ("sock", "name", "pending", "is_frame", "last", "due", "progress", "mask", "gone")
 
     def __init__(self, sock: socket.socket, name: str, head: bytes, now: float) -> None:
         self.sock = sock
@@ -109,6 +119,8 @@ class _Client:
         self.last: int | None = None  # the counter of the last frame started
         self.due = now                # when the next part may start (max_fps)
         self.progress = now           # when it last took bytes
+        self.mask = 0                 # the selector events it is registered for
+        self.gone = False             # closed, or a send failed: ended by the stream thread
 
 
 class Fanout:
@@ -128,9 +140,20 @@ class Fanout:
         self._incoming: list[_Client] = []
         self._count = 0                       # clients adopted and not yet ended (the bound's count)
         self._sent = self._skipped = self._refused = self._dropped = self._bytes = 0
-        self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
+        self._thread_id: int | None = None
+        # The clients and the newest part: the stream thread's, and `notify`'s in push mode, under
+        # `_io` (held only for non-blocking work: a send the socket takes or refuses at once).
+        self._io = threading.Lock()
+        self._clients: dict[socket.socket, _Client] = {}
+        self._counter: int | None = None
+        self._part = b""
+        # The stream thread's wake-up: a byte here ends its wait (a new client, bytes a producer's
+        # send left, close).
+        self._poke_r, self._poke_w = socket.socketpair()
+        self._poke_r.setblocking(False)
+        self._poke_w.setblocking(False)
 
     # -- any thread ----------------------------------------------------------------------------------
 
@@ -162,8 +185,20 @@ class Fanout:
                 self._incoming.append(client)
         if not queued:             # closed meanwhile: the thread has drained its list, end this one here
             self._end(None, client, False)
-        self._wake.set()
+        self._poke()
         return True
+
+    def notify(self) -> None:
+        """A new frame is there (`config.poll_s` None: push mode): called on the producer's
+        thread. With nobody streaming, nothing (not even a `frames()` call). Otherwise `frames()`
+        is asked once, its part built once, and each client ready for it is sent what its socket
+        takes now (non-blocking: a slow client never holds the caller up; the stream thread
+        writes the rest, woken only then)."""
+        if not self._clients:      # a plain read: a viewer that has just come is served by the thread
+            return
+        with self._io:
+            if self._take(self.frames()):
+                self._feed(self._clock())
 
     def counters(self) -> StreamCounters:
         with self._lock:
@@ -172,84 +207,134 @@ class Fanout:
     def close(self) -> None:
         """End every stream (their sockets closed) and the thread."""
         self._stopping.set()
-        self._wake.set()
+        self._poke()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
+        self._poke_r.close()
+        self._poke_w.close()
+
+    def _poke(self) -> None:
+        """Wake the stream thread out of its wait (a byte on its self-pipe; one already there will do)."""
+        with contextlib.suppress(OSError):     # BlockingIOError: the pipe is full, the thread is woken anyway
+            self._poke_w.send(b"\0")
+
+    # -- client state: the stream thread's, and with `notify` the producer's, under `_io` -------------
+
+    def _take(self, frame: tuple[int, bytes] | None) -> bool:
+        """Make `frame` (from `frames()`) the newest if it is new: its part built once, shared by all."""
+        if frame is None or frame[0] == self._counter:
+            return False
+        self._counter, self._part = frame[0], self.part(frame[1])
+        return True
+
+    def _feed(self, now: float) -> None:
+        """Start the newest part for every idle client due one, and send what each socket takes now."""
+        counter, part = self._counter, self._part
+        if counter is None:
+            return
+        interval_s = 1.0 / self.config.max_fps
+        for c in self._clients.values():
+            if c.pending is None and c.last != counter and now >= c.due and not c.gone:
+                skipped = 0 if c.last is None else max(0, counter - c.last - 1)
+                c.pending, c.is_frame, c.last = memoryview(part), True, counter
+                # At most max_fps on average, with one frame of slack: frames that come
+                # unevenly (a 30 fps renderer a few ms early) are sent, not skipped.
+                c.due = max(c.due, now - interval_s) + interval_s
+                c.progress = now       # the send timeout counts from when there is something to take
+                # Most sockets take a part at once: send it now; the thread waits for the socket
+                # to be writable only for what it did not take.
+                if not self._write(c, now):
+                    c.gone = True
+                if skipped:
+                    with self._lock:
+                        self._skipped += skipped
+        if threading.get_ident() != self._thread_id and any(
+                c.gone or c.pending is not None or c.last != counter for c in self._clients.values()):
+            self._poke()       # bytes left, a client gone or not yet due: the stream thread's, now
 
     # -- the stream thread -----------------------------------------------------------------------------
 
     def _run(self) -> None:
+        self._thread_id = threading.get_ident()
         cfg = self.config
-        interval_s = 1.0 / cfg.max_fps
         sel = selectors.DefaultSelector()
-        clients: dict[socket.socket, _Client] = {}
-        counter: int | None = None          # the newest frame's counter, and its part
-        part = b""
+        sel.register(self._poke_r, selectors.EVENT_READ, None)
+        clients = self._clients
         next_poll = 0.0
         try:
             while not self._stopping.is_set():
-                with self._lock:
-                    incoming, self._incoming = self._incoming, []
-                for c in incoming:
-                    clients[c.sock] = c
-                    sel.register(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
-                if not clients:
-                    # Nobody watching: no provider calls (the render worker idles when not asked).
-                    self._wake.wait(1.0)
-                    self._wake.clear()
-                    continue
-                now = self._clock()
-                if now >= next_poll:
-                    next_poll = now + cfg.poll_s
-                    frame = self.frames()
-                    if frame is not None and frame[0] != counter:
-                        counter, part = frame[0], self.part(frame[1])   # built once, shared by all
-                gone: list[_Client] = []
-                if counter is not None:
-                    for c in clients.values():
-                        if c.pending is None and c.last != counter and now >= c.due:
-                            skipped = 0 if c.last is None else max(0, counter - c.last - 1)
-                            c.pending, c.is_frame, c.last = memoryview(part), True, counter
-                            # At most max_fps on average, with one frame of slack: frames that come
-                            # unevenly (a 30 fps renderer a few ms early) are sent, not skipped.
-                            c.due = max(c.due, now - interval_s) + interval_s
-                            c.progress = now       # the send timeout counts from when there is something to take
-                            # Most sockets take a part at once: send it now, and wait for the
-                            # socket to be writable only for what it did not take.
-                            if not self._write(c, now):
-                                gone.append(c)
-                            elif c.pending is not None:
-                                sel.modify(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
-                            if skipped:
-                                with self._lock:
-                                    self._skipped += skipped
-                ended: list[tuple[_Client, bool]] = [(c, False) for c in gone]
-                for key, mask in sel.select(max(0.0, min(cfg.poll_s, next_poll - self._clock()))):
-                    c = key.data
-                    if mask & selectors.EVENT_READ and not self._read(c):
-                        ended.append((c, False))
-                    elif mask & selectors.EVENT_WRITE and c.pending is not None:
-                        if not self._write(c, self._clock()):
-                            ended.append((c, False))
-                        elif c.pending is None:
-                            sel.modify(c.sock, selectors.EVENT_READ, c)
-                now = self._clock()
-                for c in clients.values():
-                    if c.pending is not None and now - c.progress > cfg.send_timeout_s:
-                        ended.append((c, True))
-                for c, stalled in ended:
-                    if clients.pop(c.sock, None) is not None:
-                        self._end(sel, c, stalled)
+                with self._io:
+                    with self._lock:
+                        incoming, self._incoming = self._incoming, []
+                    for c in incoming:
+                        clients[c.sock] = c
+                        sel.register(c.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, c)
+                        c.mask = selectors.EVENT_READ | selectors.EVENT_WRITE
+                    now = self._clock()
+                    if clients and (incoming or (cfg.poll_s is not None and now >= next_poll)):
+                        # Polled (the MJPEG frames), or in push mode once for a new client: it sees
+                        # the newest frame at once, even when no new one comes.
+                        if cfg.poll_s is not None:
+                            next_poll = now + cfg.poll_s
+                        self._take(self.frames())
+                    self._feed(now)
+                    self._settle(sel, now)
+                    wait_s = self._wait_s(now, next_poll)
+                events = sel.select(wait_s)
+                with self._io:
+                    for key, mask in events:
+                        c = key.data
+                        if c is None:                 # the self-pipe: drain it
+                            with contextlib.suppress(OSError):
+                                while self._poke_r.recv(4096):
+                                    pass
+                        elif c.sock not in clients:
+                            continue
+                        elif mask & selectors.EVENT_READ and not self._read(c):
+                            c.gone = True
+                        elif mask & selectors.EVENT_WRITE and c.pending is not None and not self._write(c, self._clock()):
+                            c.gone = True
+                    self._settle(sel, self._clock())
         except Exception:  # noqa: BLE001 - a bug here must end the streams, not hang them
             logger.exception("console: the stream thread failed; streams ended, new ones refused")
         finally:
-            with self._lock:
-                self._stopping.set()
-                incoming, self._incoming = self._incoming, []
-            for c in list(clients.values()) + incoming:
-                self._end(sel if c.sock in clients else None, c, False)
+            with self._io:
+                with self._lock:
+                    self._stopping.set()
+                    incoming, self._incoming = self._incoming, []
+                for c in list(clients.values()) + incoming:
+                    self._end(sel if c.sock in clients else None, c, False)
+                clients.clear()
             sel.close()
+
+    def _settle(self, sel: selectors.BaseSelector, now: float) -> None:
+        """End the clients gone or stalled (`send_timeout_s` with a part pending and no byte
+        taken); watch the others for writability exactly while they have bytes pending."""
+        for c in list(self._clients.values()):
+            stalled = c.pending is not None and now - c.progress > self.config.send_timeout_s
+            if c.gone or stalled:
+                del self._clients[c.sock]
+                self._end(sel, c, stalled and not c.gone)
+                continue
+            mask = selectors.EVENT_READ | (selectors.EVENT_WRITE if c.pending is not None else 0)
+            if mask != c.mask:
+                sel.modify(c.sock, mask, c)
+                c.mask = mask
+
+    def _wait_s(self, now: float, next_poll: float) -> float:
+        """How long the thread may wait for its sockets: to the next poll (polled), to the first
+        client due the newest part it has not had (max_fps), and at most 0.25 s (the stall check;
+        1 s with nobody watching: no provider calls then, the render worker idles when not asked)."""
+        if not self._clients:
+            return 1.0
+        wait_s = 0.25
+        if self.config.poll_s is not None:
+            wait_s = min(wait_s, next_poll - now)
+        for c in self._clients.values():
+            if c.pending is None and self._counter is not None and c.last != self._counter:
+                wait_s = min(wait_s, c.due - now)
+        return max(0.0, wait_s)
 
     @staticmethod
     def _read(c: _Client) -> bool:
