@@ -681,8 +681,9 @@ def bench(
     phases: Annotated[bool, typer.Option(
         "--phases", help="Instead: triggered against free-running cameras (a random phase per camera) on exercise "
                          "and kick: the hands' error ratio and the latency it costs.")] = False,
-    seconds: Annotated[float, typer.Option("--seconds", min=2.0, help="Length of each demo run (--isolate, "
-                                                                      "--phases).")] = 20.0,
+    seconds: Annotated[float | None, typer.Option("--seconds", min=2.0, help="Length of each demo run (--isolate, "
+                                                                             "--phases, --impair) [default: 20; "
+                                                                             "--watch: 30 each half].")] = None,
     process: Annotated[bool, typer.Option(
         "--process", help="Instead: make 4 simulated 640×480 takes with blobcap-edge record and time blobcap-host "
                           "process on them: frames/s, real-time factor, per stage, accuracy (a few minutes).")] = False,
@@ -715,7 +716,7 @@ def bench(
     repeat: Annotated[int, typer.Option("--repeat", min=1, max=20, help="With --watch: runs a view, interleaved "
                                                                        "(medians).")] = 1,
     sinks: Annotated[bool, typer.Option(
-        "--sinks", help="Instead: each stream and file out (VMC, OSC, LSL, BVH, CSV, TRC, C3D) alone, CPU ms a pose "
+        "--sinks", help="Instead: each stream and file out (VMC, OSC, LSL, Rerun, BVH, CSV, TRC, C3D) alone, CPU ms a pose "
                         "on its thread and what the pose loop pays to hand it over; then the loop free-running with "
                         "none and with every sink (--frames poses, default 900).")] = False,
     oracle: Annotated[bool, typer.Option(
@@ -736,7 +737,7 @@ def bench(
     if impair:
         from host.bench import impair as impair_bench
 
-        r = impair_bench.impair(seconds=seconds, say=say)
+        r = impair_bench.impair(seconds=seconds or 20.0, say=say)
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else impair_bench.format_table(r))
         return
     if oracle:
@@ -748,7 +749,7 @@ def bench(
     if watch:
         from host.bench import watch as watch_bench
 
-        r = watch_bench.watch(seconds=seconds if seconds != 20.0 else 30.0, repeat=repeat, say=say)
+        r = watch_bench.watch(seconds=seconds or 30.0, repeat=repeat, say=say)
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else watch_bench.format_table(r))
         return
     if sinks:
@@ -782,8 +783,8 @@ def bench(
     if isolate or phases:
         from host.bench import demo as demo_bench
 
-        result = {**(demo_bench.isolate(seconds, say=say) if isolate else {}),
-                  **(demo_bench.phases(seconds, say=say) if phases else {})}
+        result = {**(demo_bench.isolate(seconds or 20.0, say=say) if isolate else {}),
+                  **(demo_bench.phases(seconds or 20.0, say=say) if phases else {})}
         typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else demo_bench.format_table(result))
         return
     if render:

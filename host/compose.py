@@ -16,8 +16,7 @@ What is built, in the order it starts (and the reverse it stops in):
    given (the demo's edges need its port before they start);
 4. the recorder (`host.recording.record.recording`) on the receiver, before its first poll;
 5. the exporters (`host.recording.export.exporting`): BVH, CSV, TRC, C3D, Rerun file, MP4 sinks;
-   the live streams (`host.stream.vmc.streaming`, `host.stream.lsl.lsl_streaming`,
-   `host.stream.rerunlog.rerun_logging`): VMC and plain OSC over UDP, a Lab Streaming Layer
+   the live streams (`host.stream.open_streams`): VMC and plain OSC over UDP, a Lab Streaming Layer
    outlet, a Rerun viewer; each sink on its own thread (`host.sinks`), its counts on the console;
 6. the pipeline (`host.loop.Pipeline`) and the edge feedback (`host.feedback.EdgeFeedback`).
 
@@ -47,9 +46,7 @@ from host.recording.record import recording
 from host.receiver import Receiver, ReceiverStats, camera_ids_of, listen_key
 from host.robot.link import RelayConfig, relaying
 from host.space.worker import WorkerConfig, rendering
-from host.stream.lsl import lsl_streaming
-from host.stream.rerunlog import rerun_logging
-from host.stream.vmc import streaming
+from host.stream import open_streams
 
 __all__ = ["Host", "assemble", "run_host", "RunResult", "replay", "summary", "write_report", "export_paths",
            "check"]
@@ -121,9 +118,7 @@ def assemble(rig: Rig, pipeline: PipelineConfig, *, clock: Clock, listen: str | 
             receiver = stack.enter_context(Receiver.open(listen, camera_ids_of(rig), pipeline.receiver, clock, key=key))
         recorder = stack.enter_context(recording(record, receiver, rig, pipeline, clock=clock))
         export_sinks = stack.enter_context(exporting(export, pipeline, rig, block=offline, dims=pipe.model_dims))
-        stream_sinks = stack.enter_context(streaming(vmc=stream.vmc, osc=stream.osc))
-        stream_sinks += stack.enter_context(lsl_streaming(stream.lsl, fps=pipeline.receiver.fps, rig=rig, say=say))
-        stream_sinks += stack.enter_context(rerun_logging(stream.rerun, rig))
+        stream_sinks = stack.enter_context(open_streams(stream, fps=pipeline.receiver.fps, rig=rig, say=say))
         edge_feedback = EdgeFeedback(rig, receiver.send_to_camera, receiver.sync_epoch) if feedback else None
         if board is not None:
             every_sink = [*stream_sinks, *export_sinks]

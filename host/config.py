@@ -119,6 +119,12 @@ class StreamOptions:
     def __post_init__(self) -> None:
         if self.rerun is not None and not self.rerun.strip():
             raise ValueError("rerun: give a viewer's URL (e.g. rerun+http://127.0.0.1:9876/proxy), or leave the key out")
+        if self.rerun is not None:
+            from host.stream.rerunlog import is_file_target
+
+            if is_file_target(self.rerun):     # [output] places files (its folder checked, relative to the config)
+                raise ValueError(f"rerun: {self.rerun} is a file: set it as rrd in [output] (stream.rerun is a "
+                                 "viewer's URL)")
         if self.lsl is not None and not self.lsl.strip():
             raise ValueError("lsl: give the stream's name (e.g. \"blobcap\"), or leave the key out for no LSL stream")
         from host.stream.vmc import parse_destination

@@ -74,15 +74,14 @@ class SinkStats:
 
 class BackgroundSink:
     """A pose sink that hands each pose to `writer` on its own thread (module docstring).
-    name: shown in the console and the log ("BVH", "VMC"). policy: DROP_NEW, LATEST or BLOCK;
-    `block=True` is BLOCK (the exporters' older spelling). depth: poses that may wait. The writer
+    name: shown in the console and the log ("BVH", "VMC"). policy: DROP_NEW, LATEST or BLOCK.
+    depth: poses that may wait. The writer
     is flushed about every `flush_interval_s` and closed by `close`."""
 
     _END = object()
 
-    def __init__(self, writer: PoseWriter, name: str, *, block: bool = False, depth: int = 1024,
-                 flush_interval_s: float = 1.0, policy: str | None = None) -> None:
-        policy = policy or (BLOCK if block else DROP_NEW)
+    def __init__(self, writer: PoseWriter, name: str, *, policy: str = DROP_NEW, depth: int = 1024,
+                 flush_interval_s: float = 1.0) -> None:
         if policy not in _POLICIES:
             raise ValueError(f"policy must be one of {', '.join(_POLICIES)}, not {policy!r}")
         if depth < 1:
@@ -90,7 +89,6 @@ class BackgroundSink:
         self.writer = writer
         self.name = name
         self.policy = policy
-        self.block = policy == BLOCK
         self.depth = depth
         self.poses = 0
         self.written = 0
@@ -174,8 +172,15 @@ class BackgroundSink:
         self._thread.join()
         try:
             self.writer.close()
+        except ConfigError:
+            raise
         except OSError as exc:
             raise ConfigError(f"{self.name} sink: cannot finish the file ({exc.strerror or exc})") from exc
+        except Exception as exc:  # noqa: BLE001 - one sink's bug must not lose the run's summary and report
+            self.errors += 1
+            logger.error("%s sink: closing it failed (%s: %s); what it wrote may be incomplete", self.name,
+                         type(exc).__name__, exc)
+            return
         if self.dropped:
             logger.warning("%s sink: %d of %d poses dropped (it did not keep up)", self.name, self.dropped, self.poses)
         elif self.poses:

@@ -642,6 +642,18 @@ def test_the_sinks_counts_reach_the_snapshot_and_the_table(fed):
     vmc.close()
 
 
+def test_the_out_line_wraps_at_80_columns_with_what_went_wrong_first(fed):
+    board, _, _ = fed
+    names = ["VMC", "OSC", "LSL", "Rerun", "BVH", "CSV", "TRC", "C3D"]
+    sinks = [{"name": n, "poses": 123456, "written": 123456 - 7 * (n == "TRC"), "dropped": 7 * (n == "TRC"),
+              "errors": int(n == "C3D"), "waiting": 0, "cost_ms": 0.1, "detail": None} for n in names]
+    snap = dict(board.snapshot(), sinks=sinks)
+    rows = [x for x in format_table(snap).split("\n") if x.startswith("out    ") or x.startswith("       ") and "123" in x]
+    assert len(rows) >= 2 and all(len(x) <= 80 for x in rows)
+    assert rows[0].startswith("out    C3D 123456 FAILED  TRC 123449 -7")
+    assert all(any(n + " " in x for x in rows) for n in names)
+
+
 def test_terminal_status_redraws_in_place_and_prints_log_lines_above():
     board = StatusBoard(["a"])
     out = io.StringIO()

@@ -102,10 +102,10 @@ def test_camera_subsets_are_fused_beside_the_rig(scene):
 def test_side_by_side_gives_the_alternatives_the_live_pipeline_would_have():
     """The demo fuses only the driving estimator live; fusing its groups again afterwards with
     the full config gives the very alternatives a compare=True pipeline gives live."""
-    from host.bench.pipeline import _groups
+    from host.bench.pipeline import synthetic_groups
     from host.demo.run import side_by_side
 
-    rig, groups = _groups(4, 40, 0.5, 0)     # noisy views, some lost: rejection paths run too
+    rig, groups = synthetic_groups(4, 40, 0.5, 0)     # noisy views, some lost: rejection paths run too
     full = PipelineConfig(compare=True, subsets=((1, 2),))
     live = Pipeline(rig, dataclasses.replace(full, compare=False, subsets=()))
     poses = [live.process(g, time.monotonic_ns) for g in groups]

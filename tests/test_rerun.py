@@ -120,3 +120,24 @@ def test_targets_and_the_command_line(monkeypatch):
     monkeypatch.setitem(sys.modules, "rerun", None)
     with pytest.raises(ConfigError, match=r"--rerun needs rerun-sdk: pip install 'blobcap\[rerun\]'"):
         load_rerun()
+
+
+def test_a_viewer_that_is_not_running_ends_the_run_with_one_warning_not_a_traceback(take, caplog):
+    import socket
+
+    rig, poses = take
+    with socket.socket() as s:                # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    from host.sinks import BackgroundSink
+
+    with caplog.at_level("WARNING"):
+        sink = BackgroundSink(RerunWriter(rr, f"rerun+http://127.0.0.1:{port}/proxy", rig, flush_timeout_s=0.5),
+                              "Rerun")
+        for p in poses[:3]:
+            sink(p)
+        sink.close()                          # rerun-sdk's flush raises here: the sink says it in a line
+    lines = [r.getMessage() for r in caplog.records if "did not take the recording" in r.getMessage()]
+    assert [r.getMessage() for r in caplog.records if "nothing listens at" in r.getMessage()]   # said at the start too
+    assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "start `rerun` first" in lines[0]
+    assert sink.stats().errors == 0 and sink.stats().written == 3

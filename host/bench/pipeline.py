@@ -26,7 +26,10 @@ from host.loop import PipelineConfig, Pipeline
 from host.receiver import Group
 
 
-def _groups(cameras: int, frames: int, noise_px: float, seed: int) -> tuple[Any, list[Group]]:
+def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> tuple[Any, list[Group]]:
+    """An arc rig of `cameras` and `frames` complete groups of it (30 fps) seeing the simulator's
+    `exercise`: each blob projected with `noise_px` of Gaussian pixel noise (seeded), 15 % of them
+    lost. What the host benches feed the pipeline."""
     from hal.sim.world import SimConfig, World
 
     rig = arc_rig(cameras)
@@ -73,7 +76,7 @@ def run(cameras: int = 8, frames: int = 600, noise_px: float = 0.5, seed: int = 
     """Median and p95 µs per frame of `Pipeline.process` for each estimator, alone and side by
     side, and for `lsq` without the body stages (`_plain`). The variants take turns frame by
     frame, so a busy spell on the machine falls on all of them alike."""
-    rig, groups = _groups(cameras, frames, noise_px, seed)
+    rig, groups = synthetic_groups(cameras, frames, noise_px, seed)
     clock = time.perf_counter_ns
     configs = {"paper": PipelineConfig(fusion=FusionConfig(method="paper"), compare=False),
                "lsq": PipelineConfig(fusion=FusionConfig(method="lsq"), compare=False),

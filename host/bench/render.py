@@ -130,10 +130,10 @@ def loop_bench(seconds: float = 10.0, cameras: int = 4, modes: tuple[str, ...] =
     (what the worker adds to every pose's latency). Median, p95, p99 and max per mode, with the
     worker's frames and render rate, and the 1-minute load average when each mode started.
     """
-    from host.bench.pipeline import _groups
+    from host.bench.pipeline import synthetic_groups
     from host.loop import PipelineConfig, Pipeline
 
-    rig, groups = _groups(cameras, max(30, round(seconds * fps)), 0.5, 0)
+    rig, groups = synthetic_groups(cameras, max(30, round(seconds * fps)), 0.5, 0)
     dims = BodyDims.from_height(1.75)
     clock = SystemClock()
     out: dict[str, Any] = {"seconds": seconds, "cameras": cameras, "fps": fps}

@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from host.bench.pipeline import _groups
+from host.bench.pipeline import synthetic_groups
+from host.config import StreamOptions
 from host.loop import Pipeline, PipelineConfig
 from host.recording.export import ExportPaths, exporting
-from host.stream.lsl import lsl_streaming
-from host.stream.vmc import streaming
+from host.stream import open_streams
 
 SINKS = ("VMC", "OSC", "LSL", "Rerun", "BVH", "CSV", "TRC", "C3D")
 
@@ -48,10 +48,9 @@ def _open(names: tuple[str, ...], folder: Path, port: int, config: PipelineConfi
           say: Callable[[str], None]) -> Iterator[list[Any]]:
     dest = (f"127.0.0.1:{port}",)
     with contextlib.ExitStack() as stack:
-        sinks = list(stack.enter_context(streaming(vmc=dest if "VMC" in names else (),
-                                                   osc=dest if "OSC" in names else ())))
-        if "LSL" in names:
-            sinks += stack.enter_context(lsl_streaming("blobcap-bench", fps=30.0, rig=rig, say=say))
+        sinks = stack.enter_context(open_streams(StreamOptions(
+            vmc=dest if "VMC" in names else (), osc=dest if "OSC" in names else (),
+            lsl="blobcap-bench" if "LSL" in names else None), fps=30.0, rig=rig, say=say))
         paths = ExportPaths(**{k.lower(): folder / f"bench.{k.lower()}" for k in names if k in ("BVH", "CSV", "TRC",
                                                                                                "C3D")},
                             rrd=folder / "bench.rrd" if "Rerun" in names and _has_rerun() else None)
@@ -83,7 +82,7 @@ def _run(groups: list, rig: Any, config: PipelineConfig, names: tuple[str, ...],
 
 def bench(frames: int = 900, cameras: int = 4, say: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
     """Each sink alone, then none and all (module docstring)."""
-    rig, groups = _groups(cameras, frames, 0.5, 0)
+    rig, groups = synthetic_groups(cameras, frames, 0.5, 0)
     config = PipelineConfig(compare=False)
     warm = Pipeline(rig, config)
     for g in groups[:30]:

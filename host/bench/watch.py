@@ -238,6 +238,12 @@ def watch(seconds: float = 30.0, repeat: int = 1, say: Callable[[str], None] = l
         ratios = [r["host_cpu_ratio"] for r in rs if r["host_cpu_ratio"] is not None]
         summary[mode] = {"host_cpu_ratio_median": float(np.median(ratios)) if ratios else None,
                          "host_cpu_ratio_range": [min(ratios), max(ratios)] if ratios else None}
+    # What the viewer alone costs: its runs' second-half ratio over the unwatched runs' (whatever
+    # the demo's second half does differently, and the machine's drift, cancel).
+    control = summary["unwatched"]["host_cpu_ratio_median"]
+    for mode in modes:
+        m = summary[mode]["host_cpu_ratio_median"]
+        summary[mode]["host_cpu_net_ratio"] = m / control if m is not None and control else None
     return {"seconds": seconds, "repeat": repeat, "runs": runs, "summary": summary}
 
 
@@ -245,8 +251,8 @@ def format_table(r: dict[str, Any]) -> str:
     med = lambda rs, key: float(np.median([x[key] for x in rs]))   # noqa: E731
     lines = [f"watching the console: the demo on 4 simulated cameras, each run unwatched for {r['seconds']:g} s then "
              f"watched for {r['seconds']:g} s ({r['repeat']} run(s) a view; medians)",
-             f"{'view':<11}{'host CPU':>9}{'watched':>9}{'×':>6}{'range':>12}{'browser':>9}{'B/pose':>8}"
-             f"{'p50/p99 ms before':>19}{'watched':>13}"]
+             f"{'view':<11}{'host CPU':>9}{'watched':>9}{'×':>6}{'range':>12}{'net ×':>7}{'browser':>9}"
+             f"{'B/pose':>8}{'p50/p99 ms before':>19}{'watched':>13}"]
     for mode, rs in r["runs"].items():
         b, a = [x["before"] for x in rs], [x["after"] for x in rs]
         sm = r["summary"][mode]
@@ -254,10 +260,13 @@ def format_table(r: dict[str, Any]) -> str:
         span = "–" if sm["host_cpu_ratio_range"] is None else "{:.2f}–{:.2f}".format(*sm["host_cpu_ratio_range"])
         lb = np.median([x["latency_ms"]["p50"] for x in b]), np.median([x["latency_ms"]["p99"] for x in b])
         la = np.median([x["latency_ms"]["p50"] for x in a]), np.median([x["latency_ms"]["p99"] for x in a])
+        net = "–" if sm["host_cpu_net_ratio"] is None else f"{sm['host_cpu_net_ratio']:.2f}"
         lines.append(f"{mode:<11}{100 * med(b, 'host_cpu_s_per_s'):>8.1f}%{100 * med(a, 'host_cpu_s_per_s'):>8.1f}%"
-                     f"{ratio:>6}{span:>12}{100 * med(a, 'browser_cpu_s_per_s'):>8.1f}%{med(a, 'bytes_per_pose'):>8.0f}"
+                     f"{ratio:>6}{span:>12}{net:>7}{100 * med(a, 'browser_cpu_s_per_s'):>8.1f}%"
+                     f"{med(a, 'bytes_per_pose'):>8.0f}"
                      f"{lb[0]:>11.1f} / {lb[1]:<5.1f}{la[0]:>7.1f} / {la[1]:<5.1f}")
     lines.append("CPU: % of one core; host = the demo's process and its render worker (the edges apart), in the same "
-                 "run before and while watched; 'unwatched' is nobody in both halves (the noise floor); B/pose: bytes "
-                 "sent to the viewer per pose")
+                 "run before and while watched; 'unwatched' is nobody in both halves (the noise floor); net ×: the "
+                 "view's × over the unwatched runs' (what the viewer alone costs); B/pose: bytes sent to the viewer "
+                 "per pose")
     return "\n".join(lines)

@@ -77,8 +77,8 @@ class DemoConfig:
     how far ahead the shared start instant is set, so every edge is running before frame 0
     (None: 2 s plus 0.75 s per camera, what starting N Python processes on two cores takes).
     record: a folder to record the live run's datagrams in (None: no recording). export: pose
-    files to write while live. stream: VMC / plain OSC destinations to stream the poses to live
-    (`host.stream.vmc`). render: the live view (`host.space.worker`: the avatar kicking
+    files to write while live. stream: the live streams (VMC, plain OSC, LSL, a Rerun viewer:
+    `host.config.StreamOptions`, `host.stream.open_streams`). render: the live view (`host.space.worker`: the avatar kicking
     the ball, drawn in its own process, on the board's video); None: no view. robot: relay the
     poses to a robot (`host.robot.link.relaying`; port "sim" starts the profile's simulated robot).
     isolate: run each edge in its own network and time namespace (`hal.netns`; needs root).

@@ -68,12 +68,12 @@ import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, Protocol, TextIO
+from typing import Any, BinaryIO, TextIO
 
 import numpy as np
 
 from hal.errors import ConfigError, NotSupported
-from host.sinks import BackgroundSink
+from host.sinks import BLOCK, DROP_NEW, BackgroundSink
 from hal.wire import BLOB_NAMES
 from host.body import JOINT_NAMES, PART_NAMES, BodyDims, Pose, forward_kinematics, torso_rotation
 from host.loop import PipelineConfig, PoseFrame
@@ -195,14 +195,6 @@ def bvh_frame(pose: Pose, dims: BodyDims) -> list[float]:
             r = frames[_PART[_BY_NAME[parent][1]]].T @ r
         values.extend(euler_zxy_deg(c @ r @ c.T))
     return values
-
-
-class PoseWriter(Protocol):
-    def write(self, pose: PoseFrame) -> None: ...
-
-    def flush(self) -> None: ...
-
-    def close(self) -> None: ...
 
 
 _FRAMES_WIDTH = 12   # the Frames: value is padded to this, so it can be rewritten in place
@@ -431,10 +423,12 @@ def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, bl
               dims: BodyDims | None = None) -> Iterator[list[BackgroundSink]]:
     """The pose sinks for `paths` while the block runs; closed (files completed) at its end.
     config: the host's (the subject's height, the capture rate). rig: for the video's renderer.
-    block: see `BackgroundSink` (False live, True offline). dims: the skeleton the files are
+    block: offline, a full queue waits for its file (`host.sinks.BLOCK`); live (False) the newest
+    pose is dropped and counted instead (`DROP_NEW`). dims: the skeleton the files are
     written with (the pipeline's model; default: from the config's height)."""
     fps = config.receiver.fps
     dims = dims or BodyDims.from_height(config.height_m)
+    policy = BLOCK if block else DROP_NEW
     sinks: list[BackgroundSink] = []
     with contextlib.ExitStack() as stack:
         draw = video_renderer(rig, config, dims) if paths.video is not None else None  # fail before any file
@@ -445,25 +439,26 @@ def exporting(paths: ExportPaths, config: PipelineConfig, rig: Any = None, *, bl
 
         if paths.bvh is not None:
             writer = BvhWriter(_open(paths.bvh, "w+b", "BVH file"), dims, fps)
-            add(BackgroundSink(writer, "BVH", block=block))
+            add(BackgroundSink(writer, "BVH", policy=policy))
         if paths.csv is not None:
             add(BackgroundSink(CsvWriter(_open(paths.csv, "w", "CSV file", newline="", encoding="utf-8")), "CSV",
-                               block=block))
+                               policy=policy))
         if paths.trc is not None:
             from host.recording.trc import TrcWriter
 
             writer = TrcWriter(_open(paths.trc, "w+b", "TRC file"), fps, name=Path(paths.trc).name)
-            add(BackgroundSink(writer, "TRC", block=block))
+            add(BackgroundSink(writer, "TRC", policy=policy))
         if paths.c3d is not None:
             from host.recording.c3d import C3dWriter
 
-            add(BackgroundSink(C3dWriter(_open(paths.c3d, "w+b", "C3D file"), fps), "C3D", block=block))
+            add(BackgroundSink(C3dWriter(_open(paths.c3d, "w+b", "C3D file"), fps), "C3D", policy=policy))
         if paths.rrd is not None:
             from host.stream.rerunlog import RerunWriter, load_rerun
 
+            rr = load_rerun()                              # without rerun-sdk: say so before making a file
             _open(paths.rrd, "wb", "Rerun file").close()   # fail now on an unwritable path
-            add(BackgroundSink(RerunWriter(load_rerun(), str(paths.rrd), rig), "Rerun", block=block))
+            add(BackgroundSink(RerunWriter(rr, str(paths.rrd), rig), "Rerun", policy=policy))
         if draw is not None:
             _open(paths.video, "wb", "video").close()  # fail now on an unwritable path
-            add(BackgroundSink(VideoWriter(paths.video, fps, draw), "video", block=block, depth=64))
+            add(BackgroundSink(VideoWriter(paths.video, fps, draw), "video", policy=policy, depth=64))
         yield sinks

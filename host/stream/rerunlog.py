@@ -19,9 +19,11 @@ What is logged (entity paths; blobcap's world frame, right-handed, z up, metres)
   it tracked), so the viewer shows every camera's view with the rays into the 3-D scene.
 
 Live (a viewer URL) or to a file, the logging runs on the sink's thread
-(`host.sinks.BackgroundSink`); rerun-sdk batches and sends on its own threads. A target the SDK
-cannot reach is one line (the viewer must be running: ``rerun`` starts it, listening on
-``rerun+http://127.0.0.1:9876/proxy``). Without rerun-sdk installed the option says to install it.
+(`host.sinks.BackgroundSink`); rerun-sdk batches and sends on its own threads. A viewer that is
+not running (``rerun`` starts it, listening on ``rerun+http://127.0.0.1:9876/proxy``) is not
+reported by the SDK until the end: the run then ends with one warning line saying how many poses
+were not shown, its summary and report intact. Without rerun-sdk installed the option says to
+install it.
 """
 
 from __future__ import annotations
@@ -79,15 +81,18 @@ class RerunWriter:
     ``.rrd`` path or a viewer URL. rig: its cameras are logged once. name: the recording's
     application id."""
 
-    def __init__(self, rr: Any, target: str, rig: Any = None, *, name: str = "blobcap") -> None:
+    def __init__(self, rr: Any, target: str, rig: Any = None, *, name: str = "blobcap",
+                 flush_timeout_s: float = 5.0) -> None:
         self.rr = rr
         self.target = target
+        self.flush_timeout_s = flush_timeout_s
         self.rec = rr.RecordingStream(name)
         try:
             if is_file_target(target):
                 Path(target).parent.mkdir(parents=True, exist_ok=True)
                 self.rec.save(str(target))
             else:
+                _say_if_nobody_listens(target)
                 self.rec.connect_grpc(target)
         except Exception as exc:  # noqa: BLE001 - the SDK's errors are its own classes
             raise ConfigError(f"--rerun {target}: cannot open it ({exc}); for a viewer start `rerun` first "
@@ -144,10 +149,42 @@ class RerunWriter:
         return {"target": self.target, "logged": self.logged}
 
     def close(self) -> None:
+        """Finish the file, or send what is left to the viewer. ConfigError when the file cannot
+        be finished; a viewer that never answered is one warning line (the run is not lost for it)."""
         rec, self.rec = self.rec, None
-        if rec is not None:
-            rec.flush()
-            rec.disconnect()
+        if rec is None:
+            return
+        try:
+            # A file: wait for all of it. A viewer: at most flush_timeout_s (rerun-sdk would wait
+            # for ever for one that is slow, and the run's end, Ctrl-C too, with it).
+            rec.flush(**({} if is_file_target(self.target) else {"timeout_sec": self.flush_timeout_s}))
+        except Exception as exc:  # noqa: BLE001 - the SDK's errors are its own classes
+            if is_file_target(self.target):
+                raise ConfigError(f"Rerun file {self.target}: cannot finish it ({exc})") from None
+            logger.warning("rerun: the viewer at %s did not take the recording within %g s (%s); up to %d poses were "
+                           "not shown: start `rerun` first (it listens on %s)", self.target, self.flush_timeout_s,
+                           exc, self.logged, DEFAULT_VIEWER)
+        finally:
+            with contextlib.suppress(Exception):   # noqa: BLE001 - nothing more to tell the user
+                rec.disconnect()
+
+
+def _say_if_nobody_listens(url: str) -> None:
+    """One warning line when nothing accepts connections at the viewer URL's address (rerun-sdk
+    says nothing, waits 5 s in `connect_grpc` and again at the end, then drops what it held)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url.replace("rerun+", "", 1))
+        address = (parts.hostname or "127.0.0.1", parts.port or 9876)
+    except ValueError:
+        return                                 # the SDK's own error will say what is wrong with it
+    try:
+        socket.create_connection(address, timeout=0.5).close()
+    except OSError as exc:
+        logger.warning("rerun: nothing listens at %s:%d (%s): start the viewer (`rerun`) first to see the run",
+                       address[0], address[1], exc.strerror or exc)
 
 
 @contextlib.contextmanager

@@ -80,9 +80,7 @@ import logging
 import math
 import socket
 import struct
-import threading
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -94,7 +92,7 @@ from host.sinks import LATEST, BackgroundSink
 from host.stream.osc import IMMEDIATELY, Message, encode_bundle, encode_message, osc_string
 
 __all__ = ["UNITY_FROM_WORLD", "VMC_BONES", "VMC_PORT", "TRACKER_SERIALS", "to_unity", "to_world",
-           "unity_rotation", "unity_quat", "quat_from_matrix", "matrix_from_quat", "bone_transforms",
+           "unity_rotation", "unity_quat", "quat_from_matrix", "matrix_from_quat",
            "vmc_messages", "osc_messages", "parse_destination", "UdpStreamSink", "VmcSink", "OscSink", "streaming"]
 
 logger = logging.getLogger(__name__)
@@ -143,7 +141,6 @@ _TRACKER_BONE = {"head": "Head", "left_hand": "LeftHand", "right_hand": "RightHa
                  "right_foot": "RightFoot", "torso": "Spine"}
 _J = {n: i for i, n in enumerate(JOINT_NAMES)}
 _P = {n: i for i, n in enumerate(PART_NAMES)}
-_BONE_T = {b[0]: b[4].T.copy() for b in VMC_BONES}
 
 
 # -- frames and rotations -----------------------------------------------------------------------
@@ -208,19 +205,6 @@ def matrix_from_quat(q) -> np.ndarray:
 # -- the mapping ----------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class BoneTransform:
-    """One bone, blobcap's world frame: position (3, m), world rotation W (3×3, from the T-pose),
-    and relative to its parent (the root for the Hips): local_position (3, in the parent's
-    rotated frame) and local_rotation (3×3)."""
-
-    name: str
-    position_m: np.ndarray
-    rotation: np.ndarray
-    local_position_m: np.ndarray
-    local_rotation: np.ndarray
-
-
 def _batch(axis: int, a: np.ndarray) -> np.ndarray:
     """N×3×3 right-handed rotations by the angles `a` (N) about x, y or z (0, 1, 2)."""
     c, s = np.cos(a), np.sin(a)
@@ -275,12 +259,6 @@ def bone_arrays(ik) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     local_p = (wpt @ (pos - pp)[:, :, None])[:, :, 0]
     local_r = wpt @ w
     return pos, w, local_p, local_r
-
-
-def bone_transforms(ik) -> dict[str, BoneTransform]:
-    """Every VMC bone of a solved body (`host.ik.IKResult`) by name (`bone_arrays`)."""
-    pos, w, lp, lr = bone_arrays(ik)
-    return {b[0]: BoneTransform(b[0], pos[i], w[i], lp[i], lr[i]) for i, b in enumerate(VMC_BONES)}
 
 
 def quats_from_matrices(r: np.ndarray) -> np.ndarray:
@@ -416,7 +394,7 @@ def parse_destination(text: str) -> tuple[str, int]:
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     if not sep or not host:
-        raise ValueError(f"destination {text!r}: give HOST:PORT, e.g. 127.0.0.1:{VMC_PORT}")
+        raise ValueError(f"destination {text!r}: give HOST:PORT, e.g. 127.0.0.1:9000 (VMC apps listen on {VMC_PORT})")
     try:
         number = int(port)
     except ValueError:
@@ -465,7 +443,6 @@ class UdpStreamSink:
         self.build_errors = 0
         self._t0_ns: int | None = None
         self._closed = False
-        self._lock = threading.Lock()
         self._sockets: list[socket.socket] = []
         try:
             for d in self.destinations:
@@ -515,10 +492,11 @@ class UdpStreamSink:
                                  for d, s, x, e in zip(self.destinations, self.sent, self.dropped, self.errors)}}
 
     def close(self) -> None:
-        with self._lock:
-            self._closed = True
-            for sock in self._sockets:
-                sock.close()
+        """Close the sockets: after the last `write` (a BackgroundSink closes its writer on its
+        thread's end)."""
+        self._closed = True
+        for sock in self._sockets:
+            sock.close()
         if self.poses:
             for d, s, x, e in zip(self.destinations, self.sent, self.dropped, self.errors):
                 logger.info("%s stream to %s: %d datagrams sent, %d dropped, %d errors", self.kind, d, s, x, e)

@@ -83,7 +83,15 @@ def format_table(snapshot: Mapping[str, Any]) -> str:
         lines.append("robot  " + "  ".join(f"{k} {v}" for k, v in robot.items()))
     sinks = s.get("sinks") or []
     if sinks:
-        lines.append("out    " + "  ".join(_sink_cell(k) for k in sinks))
+        # What went wrong first, and wrapped: the redraw cuts lines at the terminal's width.
+        cells = [_sink_cell(k) for k in sorted(sinks, key=lambda k: (not k.get("errors"), not k.get("dropped")))]
+        row = "out  "
+        for cell in cells:
+            if len(row) + 2 + len(cell) > 80 and row.strip() != "out":
+                lines.append(row)
+                row = "     "
+            row += "  " + cell
+        lines.append(row)
     lines.append("")
     cams = s.get("cameras") or []
     names = [_SHORT.get(b["name"], b["name"][:_CELL]) for b in (cams[0]["blobs"] if cams else [])]
