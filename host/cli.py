@@ -715,6 +715,12 @@ def bench(
                         "default 30; --repeat; needs chromium).")] = False,
     repeat: Annotated[int, typer.Option("--repeat", min=1, max=20, help="With --watch: runs a view, interleaved "
                                                                        "(medians).")] = 1,
+    views: Annotated[str | None, typer.Option(
+        "--views", metavar="A,B", help="With --watch: only these of client, 3d, rendered (and the unwatched "
+                                       "control).")] = None,
+    demo_args: Annotated[str | None, typer.Option(
+        "--demo-args", metavar="ARGS", help="With --watch: more options for each demo run, e.g. \"--motion turn "
+                                            "--isolate\" (one string).")] = None,
     sinks: Annotated[bool, typer.Option(
         "--sinks", help="Instead: each stream and file out (VMC, OSC, LSL, Rerun, BVH, CSV, TRC, C3D) alone, CPU ms a pose "
                         "on its thread and what the pose loop pays to hand it over; then the loop free-running with "
@@ -749,7 +755,14 @@ def bench(
     if watch:
         from host.bench import watch as watch_bench
 
-        r = watch_bench.watch(seconds=seconds or 30.0, repeat=repeat, say=say)
+        import shlex
+
+        try:
+            r = watch_bench.watch(seconds=seconds or 30.0, repeat=repeat, say=say,
+                                  demo_args=shlex.split(demo_args) if demo_args else (),
+                                  views=[v.strip() for v in views.split(",")] if views else watch_bench.MODES)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="'--views'") from None
         typer.echo(json.dumps(r, sort_keys=True, default=float) if as_json else watch_bench.format_table(r))
         return
     if sinks:

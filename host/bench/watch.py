@@ -38,7 +38,7 @@ import sys
 import tempfile
 import time
 import urllib.request
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -116,10 +116,10 @@ def _sent(status: dict[str, Any]) -> int:
 
 
 # A viewer without a browser: what the page asks of the host in its 3-D view (the pose events,
-# status.json gzipped once a second), so the host's side of a viewer is measured apart from
+# status.json gzipped once a second on one kept-alive connection), so the host's side of a viewer is measured apart from
 # the browser's drawing, which on this 2-core machine competes with the host for the cores.
 _CLIENT = """
-import socket, sys, threading, time, urllib.request
+import http.client, socket, sys, threading, time
 port = int(sys.argv[1])
 def events():
     s = socket.create_connection(("127.0.0.1", port))
@@ -127,10 +127,11 @@ def events():
     while s.recv(65536):
         pass
 threading.Thread(target=events, daemon=True).start()
+conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)     # kept alive, as a browser does
 while True:
     t = time.monotonic()
-    req = urllib.request.Request(f"http://127.0.0.1:{port}/status.json", headers={"Accept-Encoding": "gzip"})
-    urllib.request.urlopen(req, timeout=5).read()
+    conn.request("GET", "/status.json", headers={"Accept-Encoding": "gzip"})
+    conn.getresponse().read()
     time.sleep(max(0.0, 1.0 - (time.monotonic() - t)))
 """
 
@@ -148,16 +149,18 @@ def _measure(port: int, demo: int, browser: int | None) -> tuple[dict[str, Any] 
     return _status(port), cpu_split(demo, browser), time.monotonic_ns()
 
 
-def run_once(mode: str, seconds: float, work: Path, say: Callable[[str], None]) -> dict[str, Any]:
+def run_once(mode: str, seconds: float, work: Path, say: Callable[[str], None],
+             demo_args: Sequence[str] = ()) -> dict[str, Any]:
     """One demo run with a live phase of 2 × `seconds`: nobody watches its first half; `mode`
     ("unwatched", "client", "3d", "rendered") watches the second (module docstring). Each half
-    is measured over its middle, from a third to five sixths of it."""
+    is measured over its middle, from a third to five sixths of it. demo_args: more of the
+    demo's options (another motion, rig, --isolate)."""
     port = _free_port()
     report = work / f"report-{mode}.json"
     log = open(work / f"demo-{mode}.log", "wb")
     demo = subprocess.Popen([sys.executable, "-m", "host.cli", "demo", "--seconds", str(2 * seconds), "--console",
                              f"127.0.0.1:{port}", "--no-table", "--report", str(report), "--workdir",
-                             str(work / f"demo-{mode}")], stdout=log, stderr=subprocess.STDOUT)
+                             str(work / f"demo-{mode}"), *demo_args], stdout=log, stderr=subprocess.STDOUT)
     browser = None
     windows: list[tuple[Any, ...]] = []
     try:
@@ -219,12 +222,21 @@ def _watched(status: dict[str, Any]) -> bool:
     return status.get("view3d", {}).get("streams", 0) > 0 or status.get("video", {}).get("streams", 0) > 0
 
 
-def watch(seconds: float = 30.0, repeat: int = 1, say: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
+MODES = ("unwatched", "client", "3d", "rendered")
+
+
+def watch(seconds: float = 30.0, repeat: int = 1, say: Callable[[str], None] = lambda _: None,
+          demo_args: Sequence[str] = (), views: Sequence[str] = MODES) -> dict[str, Any]:
     """The runs (module docstring), `repeat` times each, interleaved; per mode the median ratio
-    of the host's CPU watched to unwatched in the same run (and the spread)."""
-    modes = ["unwatched", "client"] + (["3d", "rendered"] if shutil.which("chromium") else [])
-    if len(modes) == 2:
+    of the host's CPU watched to unwatched in the same run (and the spread). views: the modes
+    to run ("unwatched", the control, always)."""
+    unknown = set(views) - set(MODES)
+    if unknown:
+        raise ValueError(f"--views: {', '.join(sorted(unknown))} unknown; choose from {', '.join(MODES)}")
+    modes = [m for m in MODES if m == "unwatched" or m in views]
+    if shutil.which("chromium") is None and {"3d", "rendered"} & set(modes):
         say("chromium is not installed (apt-get install chromium): no browser runs")
+        modes = [m for m in modes if m not in ("3d", "rendered")]
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory(prefix="blobcap-bench-watch-") as tmp:
         for k in range(repeat):
@@ -232,7 +244,7 @@ def watch(seconds: float = 30.0, repeat: int = 1, say: Callable[[str], None] = l
                 say(f"demo, {mode} ({2 * seconds:g} s, run {k + 1} of {repeat}) ...")
                 work = Path(tmp) / f"{mode}-{k}"
                 work.mkdir()
-                runs[mode].append(run_once(mode, seconds, work, say))
+                runs[mode].append(run_once(mode, seconds, work, say, demo_args))
     summary = {}
     for mode, rs in runs.items():
         ratios = [r["host_cpu_ratio"] for r in rs if r["host_cpu_ratio"] is not None]
@@ -244,16 +256,18 @@ def watch(seconds: float = 30.0, repeat: int = 1, say: Callable[[str], None] = l
     for mode in modes:
         m = summary[mode]["host_cpu_ratio_median"]
         summary[mode]["host_cpu_net_ratio"] = m / control if m is not None and control else None
-    return {"seconds": seconds, "repeat": repeat, "runs": runs, "summary": summary}
+    return {"seconds": seconds, "repeat": repeat, "demo_args": list(demo_args), "runs": runs, "summary": summary}
 
 
 def format_table(r: dict[str, Any]) -> str:
     med = lambda rs, key: float(np.median([x[key] for x in rs]))   # noqa: E731
     lines = [f"watching the console: the demo on 4 simulated cameras, each run unwatched for {r['seconds']:g} s then "
-             f"watched for {r['seconds']:g} s ({r['repeat']} run(s) a view; medians)",
+             f"watched for {r['seconds']:g} s ({r['repeat']} run(s) a view; medians)"
+             + (f"; demo {' '.join(r['demo_args'])}" if r.get("demo_args") else ""),
              f"{'view':<11}{'host CPU':>9}{'watched':>9}{'×':>6}{'range':>12}{'net ×':>7}{'browser':>9}"
              f"{'B/pose':>8}{'p50/p99 ms before':>19}{'watched':>13}"]
-    for mode, rs in r["runs"].items():
+    for mode in sorted(r["runs"], key=MODES.index):     # (a --json round trip sorts the keys)
+        rs = r["runs"][mode]
         b, a = [x["before"] for x in rs], [x["after"] for x in rs]
         sm = r["summary"][mode]
         ratio = "–" if sm["host_cpu_ratio_median"] is None else f"{sm['host_cpu_ratio_median']:.2f}"

@@ -443,6 +443,7 @@ class RenderWorker:
         self._path: str | None = None
         self._mapped: mmap.mmap | None = None
         self._shared: _Shared | None = None
+        self._state_cache: tuple[int, dict[str, Any]] | None = None   # (version, state) of this _shared
         self._runner: Any = None
         self._frame: tuple[int, bytes] | None = None
         self._frame_lock = threading.Lock()
@@ -464,6 +465,7 @@ class RenderWorker:
                 f.truncate(self._layout.total)
                 self._mapped = mmap.mmap(f.fileno(), self._layout.total)
             self._shared = _Shared(memoryview(self._mapped), self._layout)
+            self._state_cache = None
             args = pickle.dumps(_ChildArgs(self._path, self._layout, self.dims, self.rig, self.config, self.on_frame))
             # Its own session: a Ctrl-C at the terminal goes to the host, which stops the worker
             # in order (the stop word, else its stdin closing when the host exits).
@@ -477,6 +479,7 @@ class RenderWorker:
             self._runner.stdin.flush()
         else:
             self._shared = _Shared(memoryview(bytearray(self._layout.total)), self._layout)
+            self._state_cache = None
             self._runner = threading.Thread(target=self._thread_main, name="blobcap-render", daemon=True)
             self._runner.start()
         logger.info("render worker: %s, %g fps, %d×%d", self.config.mode, self.config.fps,
@@ -585,9 +588,16 @@ class RenderWorker:
         return out
 
     def _read_state(self) -> dict[str, Any] | None:
+        """The worker's latest state, decoded once per version it publishes (the console's pose
+        events ask for it at every pose)."""
         shared = self._shared
-        got = shared.state.read() if shared is not None else None
-        return json.loads(got[1]) if got is not None else None
+        if shared is None:
+            return None
+        cached = self._state_cache
+        got = shared.state.read(after=cached[0] if cached else 0)
+        if got is not None:
+            cached = self._state_cache = (got[0], json.loads(got[1]))
+        return cached[1] if cached else None
 
 
 _NO_BODY = (0.0,) * 26

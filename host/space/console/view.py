@@ -127,10 +127,8 @@ def pose_event(pose: Any, scene_state: Mapping[str, Any] | None, counter: int) -
     track = getattr(pose, "track", None)
     valid = pose.fused.valid
     blobs, seen = _points_mm(pose.blobs_m)
-    codes = []
-    for b in range(len(BLOB_NAMES)):
-        status = track.names[b] if track is not None else ("fused" if valid[b] else "held")
-        codes.append(STATUS_CODES.get(status, "n") if seen[b] else "n")
+    names = track.names if track is not None else tuple("fused" if v else "held" for v in valid.tolist())
+    codes = [STATUS_CODES.get(status, "n") if s else "n" for status, s in zip(names, seen.tolist())]
     joints = "null"
     if pose.ik is not None:
         text, ok = _points_mm(pose.ik.joints_m)
