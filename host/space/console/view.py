@@ -104,42 +104,36 @@ def scene_description(rig: Any, dims: BodyDims, scene: Any) -> dict[str, Any]:
             "blob_names": list(BLOB_NAMES), "joint_names": list(JOINT_NAMES)}
 
 
-def _mm(p: Any) -> list[int] | None:
-    v = np.asarray(p, dtype=float)
-    if not np.isfinite(v).all():
-        return None
-    return [int(round(1000.0 * float(x))) for x in v]
-
-
-def _points_mm(points_m: Any) -> tuple[str, np.ndarray]:
-    """N×3 metres -> the JSON text of their [x, y, z] mm rows (null for a non-finite row), and
-    which rows were finite. One numpy pass: this runs for every pose a viewer watches."""
-    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
-    ok = np.isfinite(p).all(axis=1)
-    mm = np.rint(np.where(ok[:, None], p, 0.0) * 1000.0).astype(np.int64).tolist()
-    rows = [f"[{r[0]},{r[1]},{r[2]}]" if good else "null" for r, good in zip(mm, ok.tolist())]
-    return "[" + ",".join(rows) + "]", ok
-
-
 def pose_event(pose: Any, scene_state: Mapping[str, Any] | None, counter: int) -> bytes:
     """One pose (a `host.loop.PoseFrame`) and the scene's state (the render worker's `state()`:
-    ``ball_m``, ``kicks``), as the event's JSON (module docstring)."""
+    ``ball_m``, ``kicks``), as the event's JSON (module docstring). The blobs, the joints and the
+    ball go through one numpy pass: this runs on the fusion loop for every pose a viewer watches."""
     track = getattr(pose, "track", None)
+    ball_m = scene_state.get("ball_m") if scene_state else None
+    parts = [np.asarray(pose.blobs_m, dtype=float).reshape(-1, 3)]
+    if pose.ik is not None:
+        parts.append(np.asarray(pose.ik.joints_m, dtype=float).reshape(-1, 3))
+    if ball_m is not None:
+        parts.append(np.asarray(ball_m, dtype=float).reshape(1, 3))
+    p = np.concatenate(parts) if len(parts) > 1 else parts[0]
+    finite = np.isfinite(p).all(axis=1)
+    mm = np.rint(np.where(finite[:, None], p, 0.0) * 1000.0).astype(np.int64).tolist()
+    ok = finite.tolist()
+    rows = [f"[{r[0]},{r[1]},{r[2]}]" if good else "null" for r, good in zip(mm, ok)]
+    nb = len(parts[0])
     valid = pose.fused.valid
-    blobs, seen = _points_mm(pose.blobs_m)
     names = track.names if track is not None else tuple("fused" if v else "held" for v in valid.tolist())
-    codes = [STATUS_CODES.get(status, "n") if s else "n" for status, s in zip(names, seen.tolist())]
+    codes = "".join(STATUS_CODES.get(status, "n") if s else "n" for status, s in zip(names, ok[:nb]))
     joints = "null"
     if pose.ik is not None:
-        text, ok = _points_mm(pose.ik.joints_m)
-        joints = text if ok.all() else "null"
-    ball, kicks = None, None
-    if scene_state:
-        ball = _mm(scene_state["ball_m"]) if scene_state.get("ball_m") is not None else None
-        k = scene_state.get("kicks")
-        kicks = k if isinstance(k, int) and not isinstance(k, bool) else None
+        nj = len(parts[1])
+        joints = "[" + ",".join(rows[nb:nb + nj]) + "]" if all(ok[nb:nb + nj]) else "null"
+    ball = rows[-1] if ball_m is not None else "null"
+    kicks = scene_state.get("kicks") if scene_state else None
+    kicks = kicks if isinstance(kicks, int) and not isinstance(kicks, bool) else None
     lat = (pose.t_solved_ns - pose.t_capture_ns) / 1e6
     head = {"n": int(counter), "i": int(pose.index), "t": int(pose.t_capture_ns // 1_000_000),
-            "lat": round(lat, 1) if math.isfinite(lat) else None, "s": "".join(codes), "ball": ball, "k": kicks}
+            "lat": round(lat, 1) if math.isfinite(lat) else None, "s": codes}
     text = json.dumps(head, separators=(",", ":"), allow_nan=False)
-    return (text[:-1] + f',"j":{joints},"b":{blobs}}}').encode()
+    return (text[:-1] + f',"ball":{ball},"k":{"null" if kicks is None else kicks},"j":{joints},'
+            f'"b":[{",".join(rows[:nb])}]}}').encode()
