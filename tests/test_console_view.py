@@ -235,8 +235,10 @@ def test_pushed_events_never_hold_the_producer_and_a_stalled_viewer_is_dropped()
         wait_until(lambda: got and got[-1] == 200, "the reading viewer to get the newest event", 20, 0.01)
         assert got == sorted(set(got))
         wait_until(lambda: fan.counters().dropped == 1, "the stalled viewer to be dropped", 20, 0.01)
+        # The counters follow the bytes (a reader may see an event before its send is counted).
+        wait_until(lambda: fan.counters().frames_sent >= len(got), "the events read to be counted", 20, 0.01)
         c = fan.counters()
-        assert c.streams == 1 and c.frames_sent >= len(got) and c.frames_skipped >= 200 - len(got) - 1
+        assert c.streams == 1 and c.frames_skipped >= 200 - len(got) - 1
         assert events.calls <= 200 + 2        # once per pose (and once per new viewer), however many watch
     finally:
         fan.close()
@@ -260,7 +262,8 @@ def test_a_new_viewer_gets_the_newest_event_at_once_and_one_not_yet_due_gets_it_
         fan.notify()                          # not due yet (1 a second): the stream thread sends it when due
         events.counter = 7
         fan.notify()
-        wait_until(lambda: got[-1] == 7, "the newest event once the viewer is due", 10, 0.005)
+        wait_until(lambda: got[-1] == 7 and fan.counters().frames_sent == len(got),
+                   "the newest event once the viewer is due, counted", 10, 0.005)
         # [5, 6, 7] only if this thread was held up for a second between the two (a loaded machine)
         assert got in ([5, 7], [5, 6, 7]) and fan.counters().frames_skipped == 3 - len(got)
     finally:

@@ -242,13 +242,13 @@ class Fanout:
                 # unevenly (a 30 fps renderer a few ms early) are sent, not skipped.
                 c.due = max(c.due, now - interval_s) + interval_s
                 c.progress = now       # the send timeout counts from when there is something to take
+                if skipped:            # counted before the part goes out: the counters never lag what a client read
+                    with self._lock:
+                        self._skipped += skipped
                 # Most sockets take a part at once: send it now; the thread waits for the socket
                 # to be writable only for what it did not take.
                 if not self._write(c, now):
                     c.gone = True
-                if skipped:
-                    with self._lock:
-                        self._skipped += skipped
         if threading.get_ident() != self._thread_id and any(
                 c.gone or c.pending is not None or c.last != counter for c in self._clients.values()):
             self._poke()       # bytes left, a client gone or not yet due: the stream thread's, now
