@@ -420,7 +420,10 @@ def test_the_agent_applies_the_hosts_correction_before_its_next_frame(models):
         clock = FakeClock(T0_NS)
         cfg = config(host=f"mem://agent-correct-{name}")
         with open_sender(cfg.host) as sender, open_receiver(cfg.host) as receiver:
-            stats = agent.run(lambda: open_camera(f"{CAMERA}&rate=realtime", clock=clock), sender,
+            # rate=max: every frame in turn, however loaded the machine (at the camera's own
+            # rate a busy machine drops frames, and across a gap the tracker may swap the hands
+            # by itself: that is the host's identity stage's to mend, not this test's).
+            stats = agent.run(lambda: open_camera(f"{CAMERA}&rate=max", clock=clock), sender,
                               perception(models, cfg), cfg, clock=clock, frames=12, sync=sync)
             return stats, drain(receiver)
 
@@ -445,10 +448,9 @@ def test_the_agent_applies_the_hosts_correction_before_its_next_frame(models):
     finally:
         truth_cam.close()
     # The correction came with the 7th frame the agent took: that frame's names are the other
-    # way round from the 6th's; without one, the same two frames keep theirs. (Only these two
-    # are judged: a loaded machine drops frames, and across a gap of several the tracker may
-    # swap the hands by itself, which is the host's identity stage's to mend, not this test's.)
+    # way round from the 6th's; without one, the same two frames keep theirs.
     assert len(corrected) == len(plain) == 12
+    assert [p.seq for p in corrected] == [p.seq for p in plain] == list(range(corrected[0].seq, corrected[0].seq + 12))
     assert names[6] != names[5], names
     assert plain_names[6] == plain_names[5], plain_names
 

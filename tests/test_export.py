@@ -23,6 +23,7 @@ from host.recording.export import (BVH_POINTS, CSV_COLUMNS, Z_UP_TO_BVH, Backgro
                          VideoWriter, euler_zxy_deg, exporting, video_renderer)
 from host.loop import PipelineConfig, Pipeline
 from host.receiver import Group
+from host.sinks import BLOCK
 from test_host_loop import synthetic_packets
 
 PERIOD_NS = 33_333_333
@@ -301,7 +302,7 @@ def test_a_live_sink_never_blocks_the_loop_and_counts_what_it_drops():
 def test_an_offline_sink_waits_and_loses_nothing():
     writer = _SlowWriter()
     writer.release.set()
-    sink = BackgroundSink(writer, "offline", block=True, depth=2)
+    sink = BackgroundSink(writer, "offline", policy=BLOCK, depth=2)
     for k in range(200):
         sink(k)
     sink.close()
