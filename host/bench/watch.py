@@ -260,7 +260,9 @@ def watch(seconds: float = 30.0, repeat: int = 1, say: Callable[[str], None] = l
 
 
 def format_table(r: dict[str, Any]) -> str:
-    med = lambda rs, key: float(np.median([x[key] for x in rs]))   # noqa: E731
+    def med(halves: list[dict[str, Any]], key: str) -> float:
+        return float(np.median([x[key] for x in halves]))
+
     lines = [f"watching the console: the demo on 4 simulated cameras, each run unwatched for {r['seconds']:g} s then "
              f"watched for {r['seconds']:g} s ({r['repeat']} run(s) a view; medians)"
              + (f"; demo {' '.join(r['demo_args'])}" if r.get("demo_args") else ""),

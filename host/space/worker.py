@@ -455,6 +455,7 @@ class RenderWorker:
     def start(self) -> "RenderWorker":
         if self._runner is not None:
             return self
+        self._state_cache = None               # a new buffer: its versions count from 0 again
         if self.config.mode == "process":
             # A file in /dev/shm (RAM) mapped by both processes. A plain interpreter runs the
             # worker (python -m host.space.worker), not multiprocessing: no fork of a host that
@@ -465,7 +466,6 @@ class RenderWorker:
                 f.truncate(self._layout.total)
                 self._mapped = mmap.mmap(f.fileno(), self._layout.total)
             self._shared = _Shared(memoryview(self._mapped), self._layout)
-            self._state_cache = None
             args = pickle.dumps(_ChildArgs(self._path, self._layout, self.dims, self.rig, self.config, self.on_frame))
             # Its own session: a Ctrl-C at the terminal goes to the host, which stops the worker
             # in order (the stop word, else its stdin closing when the host exits).
@@ -479,7 +479,6 @@ class RenderWorker:
             self._runner.stdin.flush()
         else:
             self._shared = _Shared(memoryview(bytearray(self._layout.total)), self._layout)
-            self._state_cache = None
             self._runner = threading.Thread(target=self._thread_main, name="blobcap-render", daemon=True)
             self._runner.start()
         logger.info("render worker: %s, %g fps, %d×%d", self.config.mode, self.config.fps,
