@@ -55,7 +55,10 @@ passes it and is fused.
      150 frames: with 1 px noise, 4-8 cameras, exercise/kick/walk, 0.88-0.99 cm mean error
      against the paper's 1.05-1.18 cm; 8 cameras and 2 px, 1.28 against 1.80 cm; depth weights
      alone 0.94-1.15 cm). Without any pixel noise the occlusion bias is all there is, and the
-     paper's ray 1, the least occluded view, wins: 0.55 cm against 0.63 (5 cameras, exercise);
+     paper's ray 1, the least occluded view, wins: 0.55 cm against 0.63 (5 cameras, exercise).
+     Where a view's two hands or two feet touch in the image (`touching`, from the blobs'
+     second moments) their pixel counts are the k-means' split of one region, not what is seen
+     of each: both take the smaller (`visible_counts`, ``shared_pixels``);
    * "reliability": w_j = R_j (= v_j · (f_j / z_j)² up to a constant: γ = 1); "uniform": 1.
 
    z_j comes from the previous point for the first solve (1 m for every ray when there is
@@ -106,7 +109,7 @@ import cv2
 import numpy as np
 
 from hal.calibration import Rig
-from hal.wire import BLOB_NAMES, BlobPacket
+from hal.wire import BLOB_NAMES, Blob, BlobPacket
 
 __all__ = ["METHODS", "WEIGHTS", "FusionConfig", "RigCache", "Observations", "Rays", "Fused3D", "FusionState",
            "observations", "rays", "fuse", "fuse_methods", "fuse_paper", "fuse_lsq", "eq5"]
@@ -144,6 +147,8 @@ class FusionConfig:
     min_reliability: a ray is a candidate when R >= this (R is a pixel count: 1 means R ≠ 0).
     anchored: lsq only, the blobs whose point is kept on their most reliable used ray (see the
     module docstring: large blobs that arms occlude, where the least occluded view is best).
+    shared_pixels: lsq "visibility" only, a view where the two hands or the two feet touch
+    weighs both by the smaller of their pixel counts (`visible_counts`); False takes each R.
     """
 
     method: str = "paper"
@@ -153,6 +158,7 @@ class FusionConfig:
     visibility_power: float = 3.0
     min_reliability: float = 1.0
     anchored: tuple[str, ...] = ("torso",)
+    shared_pixels: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -234,10 +240,13 @@ class RigCache:
 @dataclass(frozen=True, eq=False)
 class Observations:
     """One instant's 2-D blobs. px: C×B×2 distorted pixels of the calibrated image.
-    reliability: C×B, the paper's R (0 = no ray: not found, or the camera sent nothing)."""
+    reliability: C×B, the paper's R (0 = no ray: not found, or the camera sent nothing).
+    shared: C×B bool or None, the view's blob touches its pair partner in the image
+    (`touching`): the same colour, so which of their pixels are whose is the k-means' guess."""
 
     px: np.ndarray
     reliability: np.ndarray
+    shared: np.ndarray | None = None
 
     @classmethod
     def empty(cls, n_cameras: int, n_blobs: int = N_BLOBS) -> "Observations":
@@ -250,6 +259,8 @@ class Rays:
 
     o: 3×C camera centres (m); o5: 5×1×C with rows x y z x y. d5: 5×B×C unit world directions,
     rows x y z x y (`d` is its first three rows). reliability: B×C (R). focal_px: C.
+    visible: B×C, the pixel counts the "visibility" weights take (`visible_counts`: R, except
+    where a pair's blobs share pixels); None means R.
     """
 
     o: np.ndarray
@@ -257,6 +268,7 @@ class Rays:
     d5: np.ndarray
     reliability: np.ndarray
     focal_px: np.ndarray
+    visible: np.ndarray | None = None
 
     @property
     def d(self) -> np.ndarray:
@@ -324,6 +336,7 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
     # A flat Python list filled and converted once: per-element numpy writes cost more than all
     # the rest of this function.
     flat = [0.0] * (C * n_blobs * 3)
+    shared = None
     for cid, pkt in mapping.items():
         if not 0 <= cid < C:
             continue
@@ -336,17 +349,65 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
                 logger.warning("camera %d sends centroids in %d×%d px but the rig calibrated it at %d×%d; "
                                "rescaling (set the edge's calibrated_size to the rig's)", cid, pkt.width,
                                pkt.height, w, h)
+        seen = {}
         for b in pkt.blobs:
             if b.id < n_blobs:
+                if b.reliability > 0:
+                    seen[b.id] = b
                 k = 3 * (cid * n_blobs + b.id)
                 if scaled:  # pixel centres map as cv2.resize maps them
                     flat[k], flat[k + 1] = (b.x_px + 0.5) * sx - 0.5, (b.y_px + 0.5) * sy - 0.5
                 else:
                     flat[k], flat[k + 1] = b.x_px, b.y_px
                 flat[k + 2] = b.reliability
+        for a, b in SAME_COLOUR:
+            if a in seen and b in seen and touching(seen[a], seen[b]):
+                shared = shared if shared is not None else np.zeros((C, n_blobs), dtype=bool)
+                shared[cid, [a, b]] = True
     a = np.array(flat).reshape(C, n_blobs, 3)
     px, rel = a[..., :2], a[..., 2]
-    return Observations(px, rel)
+    return Observations(px, rel, shared)
+
+
+SAME_COLOUR: tuple[tuple[int, int], ...] = ((1, 2), (3, 4))
+"""Blob pairs one colour class shares (the hands, the feet): the edge's k-means splits their
+pixels between them."""
+
+
+def touching(a: Blob, b: Blob) -> bool:
+    """Whether two blobs of one view touch in the image: each read as the uniform ellipse of its
+    second moments (a disc of radius ρ has σ = ρ/2 along any axis), they touch when their
+    centroids are nearer than 2·(σ_a + σ_b) along the line between them. Blobs without moments
+    (sent as 0) never touch."""
+    dx, dy = b.x_px - a.x_px, b.y_px - a.y_px
+    d2 = dx * dx + dy * dy
+    if d2 <= 0.0:
+        return True
+    va = (a.sxx * dx * dx + 2.0 * a.sxy * dx * dy + a.syy * dy * dy) / d2     # σ² along the line, px²
+    vb = (b.sxx * dx * dx + 2.0 * b.sxy * dx * dy + b.syy * dy * dy) / d2
+    if va <= 0.0 or vb <= 0.0:
+        return False
+    reach = 2.0 * (math.sqrt(va) + math.sqrt(vb))
+    return d2 < reach * reach
+
+
+def visible_counts(reliability_bc: np.ndarray, shared_cb: np.ndarray | None) -> np.ndarray | None:
+    """B×C pixel counts for the "visibility" weights: R, except that where a same-colour pair
+    touches in a view both take the smaller of the two. Where their masks meet the k-means
+    gives one blob the other's pixels (a foot on the ground beside the other: R 118 against 43
+    where the true counts were about 70 each), so R says nothing of how much of either is seen
+    and the view's two centroids are pulled towards or away from each other; the smaller count
+    is the view's weight for both. None when no pair touches."""
+    if shared_cb is None or not shared_cb.any():
+        return None
+    visible = reliability_bc.copy()
+    for a, b in SAME_COLOUR:
+        both = shared_cb[:, a] & shared_cb[:, b]
+        if both.any():
+            low = np.minimum(reliability_bc[a], reliability_bc[b])
+            visible[a] = np.where(both, low, visible[a])
+            visible[b] = np.where(both, low, visible[b])
+    return visible
 
 
 def rays(cache: RigCache, obs: Observations) -> Rays:
@@ -370,7 +431,7 @@ def rays(cache: RigCache, obs: Observations) -> Rays:
     np.multiply(dw.transpose(2, 1, 0), inv.T, out=d5[:3])
     d5[3:] = d5[:2]
     rel = np.ascontiguousarray(np.asarray(obs.reliability, dtype=np.float64).T)  # B×C
-    return Rays(cache.o, cache.o5, d5, rel, cache.focal_px)
+    return Rays(cache.o, cache.o5, d5, rel, cache.focal_px, visible_counts(rel, obs.shared))
 
 
 def _cross5(a5: np.ndarray, b5: np.ndarray) -> np.ndarray:
@@ -577,7 +638,8 @@ def fuse_lsq(r: Rays, prev_points_m: np.ndarray, config: FusionConfig) -> Fused3
         z2 = np.maximum(depth, _MIN_DEPTH_M) ** 2
         w = use * (f2 / z2)          # inverse variance of the distance to ray j, equal pixel noise
         if kind == "visibility" and gamma:
-            area = use * R * (z2 / f2)              # visible area, m²: R px at z2/f2 m² per px
+            counts = R if r.visible is None or not config.shared_pixels else r.visible
+            area = use * counts * (z2 / f2)         # visible area, m²: px at z2/f2 m² each
             w = w * (area / np.maximum(area.max(axis=1, keepdims=True), 1e-300)) ** gamma
         return w
 

@@ -11,7 +11,7 @@ import pytest
 from hal.calibration import CameraModel, Rig, arc_rig
 from hal.wire import Blob, BlobPacket, Status
 from host.fusion import (METHODS, FusionConfig, FusionState, Observations, RigCache, eq5, fuse, fuse_lsq,
-                         fuse_methods, fuse_paper, observations, rays)
+                         fuse_methods, fuse_paper, observations, rays, touching)
 from host.receiver import Assembler
 
 B = 6
@@ -549,3 +549,63 @@ def test_anchored_point_is_the_weighted_nearest_point_on_the_most_reliable_ray()
             want = cand[:, int(np.argmin(cost))]
             assert line_dist(got[:, b], o[:, j1], d[:, b, j1]) < 1e-9
             assert np.linalg.norm(got[:, b] - want) < 2e-4, b
+
+
+# -- same-colour blobs that touch in a view --------------------------------------------------------
+
+
+def _disc(b: int, x: float, y: float, n: int, radius_px: float) -> Blob:
+    """A uniform disc's blob: σ² = ρ²/4 along every axis."""
+    v = radius_px ** 2 / 4.0
+    return Blob(b, Status.TRACKED, x, y, n, n, v, 0.0, v)
+
+
+def test_touching_reads_each_blob_as_the_disc_of_its_moments():
+    a = _disc(3, 100.0, 200.0, 60, 8.0)
+    assert touching(a, _disc(4, 115.0, 200.0, 60, 8.0))          # 15 px apart, radii 8 + 8
+    assert not touching(a, _disc(4, 117.0, 200.0, 60, 8.0))
+    assert touching(a, _disc(4, 100.0, 215.0, 60, 8.0))          # any direction
+    elongated = Blob(4, Status.TRACKED, 100.0, 215.0, 60, 60, 1.0, 0.0, 64.0)   # a tall blob: ρ 16 up/down
+    assert touching(_disc(3, 100.0, 200.0, 60, 1.0), elongated)
+    assert not touching(_disc(3, 115.0, 215.0, 60, 1.0), elongated)            # beside it: ρ 2
+    assert not touching(Blob(3, Status.TRACKED, 100.0, 200.0, 60, 60), Blob(4, Status.TRACKED, 101.0, 200.0, 60, 60))
+
+
+def test_a_view_whose_feet_touch_weighs_by_the_smaller_count_and_the_merged_foot_no_longer_pulls(arc5):
+    """A foot on the ground beside the other in one view: the k-means there gave the right foot
+    the left foot's pixels (R 118 against 43, where each had ~60) and moved its centroid 5 px
+    towards the other foot, as the suite's `kick` take showed in its front camera. The other
+    views are exact."""
+    rig, cache = arc5
+    pts = np.array([[0, 0, 1.65], [0.4, 0.1, 1.0], [-0.4, 0.1, 1.0], [-0.09, 0.05, 0.04], [0.09, 0.0, 0.04],
+                    [0, 0, 1.2]])
+    px = project(rig, pts)
+    rel = np.full((5, B), 60.0)
+    bad = 2
+    towards = px[bad, 3] - px[bad, 4]
+    px[bad, 4] += 5.0 * towards / np.linalg.norm(towards)
+    rel[bad, 3], rel[bad, 4] = 43.0, 118.0
+    gap = float(np.linalg.norm(px[bad, 3] - px[bad, 4]))
+    packets = {}
+    for c in range(5):
+        blobs = [Blob(b, Status.TRACKED, float(px[c, b, 0]), float(px[c, b, 1]), int(rel[c, b]), int(rel[c, b]))
+                 for b in range(B)]
+        if c == bad:      # feet whose discs touch there: radii from their pixel counts, as the edge's moments give
+            for b in (3, 4):
+                blobs[b] = _disc(b, float(px[c, b, 0]), float(px[c, b, 1]), int(rel[c, b]), 0.6 * gap)
+        packets[c] = BlobPacket(camera_id=c, seq=0, counter=0, t_capture_ns=0, t_processed_ns=0, t_sent_ns=0,
+                                width=640, height=480, blobs=tuple(blobs))
+    obs = observations(cache, packets)
+    assert obs.shared is not None and obs.shared[bad, [3, 4]].all() and obs.shared.sum() == 2
+    r = rays(cache, obs)
+    assert r.visible[4, bad] == 43.0 and r.visible[3, bad] == 43.0 and r.visible[4, 0] == 60.0
+    config = FusionConfig(method="lsq")
+    shared, _ = fuse(cache, obs, None, config)
+    unshared, _ = fuse(cache, obs, None, dataclasses.replace(config, shared_pixels=False))
+
+    def err(f):
+        return float(np.linalg.norm(f.points_m[4] - pts[4])) * 1000
+
+    # The merged view's weight was (118/60)³ ≈ 7.6 of any other's; now (43/60)³ ≈ 0.37.
+    print(f"merged view weighed by R: {err(unshared):.1f} mm; by the smaller count: {err(shared):.1f} mm")
+    assert err(unshared) > 3 * err(shared) and err(shared) < 6.0, (err(unshared), err(shared))
