@@ -39,7 +39,7 @@ from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
 from host.feedback import Renames
-from host.subject import HeadTorso, SubjectConfig, adjust
+from host.subject import ArmReach, HeadTorso, SubjectConfig, adjust, arm_reach_m, scale_arms
 from host.track3d import TrackConfig, TrackResult, TrackState
 from host.receiver import Group, ReceiverConfig, ReceiverStats
 
@@ -58,7 +58,7 @@ class PipelineConfig:
     view decided jointly (`host.identity`). track: per-blob 3-D tracking after fusion
     (`host.track3d`). heading: the body's facing from the blobs over time (`host.heading`), used
     by the IK. subject: where the subject's torso blob sits on the trunk, measured from the
-    head–torso distance (`host.subject`). renames: apply to the edges' packets the renames the host
+    head–torso distance, and how far its arms reach (`host.subject`). renames: apply to the edges' packets the renames the host
     would tell them (`host.feedback.Renames`): for offline processing, whose edges ran before the
     host and could not be told; live edges are told instead. stats_interval_s: the status line."""
 
@@ -147,6 +147,7 @@ class Pipeline:
         self.model_dims = BodyDims.from_height(config.height_m)
         self.dims = self.model_dims
         self._head_torso = HeadTorso(config.subject, config.height_m)
+        self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
         self.renames = Renames(rig) if config.renames else None
         for subset in config.subsets:
             bad = [c for c in subset if not 0 <= c < len(rig)]
@@ -159,6 +160,15 @@ class Pipeline:
         self._track = TrackState.initial()
         self._heading = HeadingState()
         self._index = 0
+
+    def _remake_dims(self) -> None:
+        """The model's dims with what has been measured on the subject so far."""
+        dims = self.model_dims
+        if self._head_torso.value_m is not None:
+            dims = adjust(dims, self._head_torso.value_m)
+        if self._arm_reach.value_m is not None:
+            dims = scale_arms(dims, self._arm_reach.value_m)
+        self.dims = dims
 
     def process(self, group: Group, now_ns: Callable[[], int]) -> PoseFrame:
         if self.renames is not None:
@@ -201,15 +211,27 @@ class Pipeline:
             heading, self._heading = heading_mod.estimate(listed, good, self._heading, group.t_ref_ns, cfg.heading)
         else:
             heading = cfg.heading.initial_rad
-        if cfg.subject.enabled and self._head_torso.add(listed, [s == _FUSED for s in status]):
-            was_model = self.dims is self.model_dims
-            self.dims = adjust(self.model_dims, self._head_torso.value_m)
-            if was_model:
-                h = cfg.height_m
-                logger.info("subject: torso blob %.3f m below the head (%.3f H; the model's %.3f H): shoulders and hips "
-                            "placed from it", self._head_torso.value_m, self._head_torso.value_m / h,
-                            (self.model_dims.neck_m + self.model_dims.head_m) / h)
+        if cfg.subject.enabled:
+            fused_flags = [s == _FUSED for s in status]
+            before = self._head_torso.value_m
+            if self._head_torso.add(listed, fused_flags):
+                self._remake_dims()
+                if before is None:
+                    h = cfg.height_m
+                    logger.info("subject: torso blob %.3f m below the head (%.3f H; the model's %.3f H): shoulders and "
+                                "hips placed from it", self._head_torso.value_m, self._head_torso.value_m / h,
+                                (self.model_dims.neck_m + self.model_dims.head_m) / h)
         ik = solve(points, self.dims, cfg.ik, heading_rad=heading) if np.isfinite(points).all() else None
+        if ik is not None and cfg.subject.enabled and cfg.subject.arms and \
+                self._arm_reach.add(listed, ik.joints_m[3:5].tolist(), fused_flags):
+            kept_before = self.dims.upper_arm_m == self.model_dims.upper_arm_m
+            self._remake_dims()      # from the next pose on: this one is solved
+            a = self._arm_reach
+            # A line when the arms first change and when they go back to the model's; a finer step is debug.
+            log = logger.info if kept_before or a.value_m is None else logger.debug
+            log("subject: the hands reach %.3f m from the shoulders (p%g; the model's arm %.3f m): %s",
+                a.measured_m, cfg.subject.percentile, a.model_reach_m, "the model's arms kept" if a.value_m is None
+                else f"arms scaled to {a.value_m:.3f} m")
         t_solved = now_ns()
         packets = group.packets.values()
         first = group.packets[group.cameras[0]]

@@ -19,8 +19,30 @@ the frames where both are fused (`samples` of them before the first estimate, th
 above the floor, only their offsets from the blob change. The estimate is kept within
 `range_h` of the stature (a tracking error must not build a body with no neck).
 
-`measure` is pure (one distance in, nothing kept); `HeadTorso` holds the samples; `adjust` makes
-the dims. The pipeline re-makes its dims every `update_every` samples.
+The arms' length is the second thing the cameras show. The model's arm (0.386 H, shoulder to hand
+centre) is a population average; the CMU and karate performers in `../shared/data` have arms 8–16 %
+shorter than it for their statures, and an arm too long for the hands bends its elbow where the
+performer's is straight (on perfect blobs the elbows of those clips are 77–101 mm median from the
+truth with the model's arm and 44–65 mm with the measured one, `blobcap-host bench --oracle`). A
+hand can never be farther from its shoulder than the arm is long, and people stretch their arms
+now and then, so `ArmReach` keeps the distance from each solved shoulder to its fused hand, and
+its `percentile` (99th) over the recent frames is the reach. Only a reach shorter than the
+model's is taken (`reach_range` ends at 1): every error there is (a shoulder placed from the
+torso blob and the heading rather than seen, a hand fused in a wrong place) spreads the
+distances both ways, and a high percentile of a spread distribution reads long. Measured through
+the whole pipeline (`blobcap-host bench --suite`), the live reach read 5–8 % *longer* than the
+model's on `walk` (ring) and on the karate clips, whose performers' arms are 11 % shorter: their
+headings are 17–81° off, which swings the shoulders round the torso. So a short reading is
+evidence, a long one is not. Within `band` (5 %) of the model's the model is kept (the
+simulator's own performer, whose shoulders are wider than the model's, reads 2–3 % long on
+perfect blobs). Otherwise the arm's three segments are scaled to the reach (`scale_arms`). The
+first estimate waits for `arm_samples` (3 s of both hands): a performer who has not yet
+stretched reads short. The legs are not measured this way: a standing leg is
+nearly straight, but its length from the torso blob mixes the hip's height with the thigh's, and
+on perfect blobs scaling it did not bring the knees closer.
+
+`adjust`, `scale_arms` are pure; `HeadTorso` and `ArmReach` hold the samples. The pipeline
+re-makes its dims when an estimate changes (every `update_every` samples at most).
 """
 
 from __future__ import annotations
@@ -28,15 +50,17 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from host.body import BodyDims
 
-__all__ = ["SubjectConfig", "HeadTorso", "adjust"]
+__all__ = ["SubjectConfig", "HeadTorso", "ArmReach", "adjust", "scale_arms", "arm_reach_m"]
 
 HEAD, TORSO = 0, 5
+HANDS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -51,6 +75,17 @@ class SubjectConfig:
     update_every: int = 30
     range_h: tuple[float, float] = (0.16, 0.26)
     enabled: bool = True
+    arms: bool = True
+    """Measure the arms' reach (`ArmReach`); False keeps the model's arm lengths."""
+    arm_samples: int = 180
+    """Fused hand frames (both hands together) before the first reach estimate: 3 s of both."""
+    arm_window: int = 3600
+    """The most recent hand samples the reach is taken over (a minute of both hands)."""
+    percentile: float = 99.0
+    band: float = 0.05
+    """Within this share of the model's reach the model's arms are kept."""
+    reach_range: tuple[float, float] = (0.8, 1.0)
+    """The scale of the model's arms the estimate is kept within (module docstring: not above 1)."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.samples <= self.window and self.update_every >= 1):
@@ -58,6 +93,16 @@ class SubjectConfig:
         lo, hi = self.range_h
         if not 0 < lo < hi < 1:
             raise ValueError(f"SubjectConfig.range_h must be 0 < low < high < 1 (shares of stature), got {self.range_h!r}")
+        if not 1 <= self.arm_samples <= self.arm_window:
+            raise ValueError("SubjectConfig: 1 <= arm_samples <= arm_window")
+        if not 50.0 <= self.percentile <= 100.0:
+            raise ValueError(f"SubjectConfig.percentile must be 50-100 (the reach is a high percentile), got {self.percentile!r}")
+        if not 0.0 <= self.band < 0.5:
+            raise ValueError(f"SubjectConfig.band must be 0 <= band < 0.5 (a share of the model's reach), got {self.band!r}")
+        lo, hi = self.reach_range
+        if not 0 < lo <= hi <= 1:
+            raise ValueError(f"SubjectConfig.reach_range must be 0 < low <= high <= 1 (scales of the model's arm: "
+                             f"a long reading is no evidence, see host.subject), got {self.reach_range!r}")
 
 
 def adjust(dims: BodyDims, head_torso_m: float) -> BodyDims:
@@ -67,6 +112,19 @@ def adjust(dims: BodyDims, head_torso_m: float) -> BodyDims:
     shift = float(head_torso_m) - (dims.neck_m + dims.head_m)       # > 0: the blob sits lower
     return dataclasses.replace(dims, torso_up_m=dims.torso_up_m + shift, neck_m=dims.neck_m + shift,
                                torso_down_m=dims.torso_down_m - shift)
+
+
+def arm_reach_m(dims: BodyDims) -> float:
+    """Shoulder → hand centre with the arm straight (the hand is on the forearm's axis)."""
+    return dims.upper_arm_m + dims.forearm_m + dims.hand_m
+
+
+def scale_arms(dims: BodyDims, reach_m: float) -> BodyDims:
+    """`dims` with the upper arm, forearm and hand scaled together so the straight arm reaches
+    `reach_m`: their proportions are the model's, their sum the subject's."""
+    k = float(reach_m) / arm_reach_m(dims)
+    return dataclasses.replace(dims, upper_arm_m=dims.upper_arm_m * k, forearm_m=dims.forearm_m * k,
+                               hand_m=dims.hand_m * k)
 
 
 class HeadTorso:
@@ -96,4 +154,44 @@ class HeadTorso:
         value = min(max(float(np.median(self._samples)), lo * self.height_m), hi * self.height_m)
         changed = self.value_m is None or abs(value - self.value_m) > 1e-4
         self.value_m = value
+        return changed
+
+
+class ArmReach:
+    """How far the subject's hands reach from their shoulders (module docstring): None, or the
+    reach to use, metres, once `arm_samples` hand frames are in."""
+
+    def __init__(self, config: SubjectConfig, model_reach_m: float) -> None:
+        self.config = config
+        self.model_reach_m = float(model_reach_m)
+        self._samples: deque[float] = deque(maxlen=config.arm_window)
+        self._since = 0
+        self.measured_m: float | None = None
+        """The percentile itself, before the band and range: for the log and the report."""
+        self.value_m: float | None = None
+
+    def add(self, points_m: Sequence[Sequence[float]], shoulders_m: Sequence[Sequence[float]],
+            fused: Sequence[bool]) -> bool:
+        """One frame's 6×3 blob points, the solved 2×3 shoulders (left, right) and the 6 fused
+        flags. True when the reach to use changed."""
+        c = self.config
+        if not (c.enabled and c.arms and fused[TORSO]):
+            return False
+        for hand, s in zip(HANDS, shoulders_m):
+            if fused[hand]:
+                p = points_m[hand]
+                d = math.sqrt((p[0] - s[0]) ** 2 + (p[1] - s[1]) ** 2 + (p[2] - s[2]) ** 2)
+                if math.isfinite(d):
+                    self._samples.append(d)
+                    self._since += 1
+        if len(self._samples) < c.arm_samples or (self.measured_m is not None and self._since < 2 * c.update_every):
+            return False
+        self._since = 0
+        self.measured_m = float(np.percentile(np.fromiter(self._samples, float, len(self._samples)), c.percentile))
+        scale = self.measured_m / self.model_reach_m
+        lo, hi = c.reach_range
+        value = None if scale >= 1.0 - c.band else min(max(scale, lo), hi) * self.model_reach_m   # long: no evidence
+        changed = value != self.value_m and (value is None or self.value_m is None or abs(value - self.value_m) > 1e-4)
+        if changed:
+            self.value_m = value
         return changed

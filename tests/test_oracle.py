@@ -15,4 +15,7 @@ def test_true_proportions_beat_the_models_and_the_floor_is_reported():
             model, true = r["model"][joint], r["true dims"][joint]
             # Measured on this simulator's performer: 78-85 mm with the model's shoulders, 6-15 with its own.
             assert true["median"] < 0.5 * model["median"] and true["median"] < 25, (name, joint, model, true)
-    assert "true dims: elbows" in oracle.format_table(rows)
+            # What the host measures on the subject from the blobs alone comes between: 26-30 mm here.
+            measured = r["measured"][joint]
+            assert true["median"] < measured["median"] < 0.5 * model["median"], (name, joint, model, measured)
+    assert "measured: elbows" in oracle.format_table(rows)

@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from host.body import BodyDims, Pose, forward_kinematics
 from host.ik import IKConfig, solve
-from host.subject import HeadTorso, SubjectConfig, adjust
+from host.subject import ArmReach, HeadTorso, SubjectConfig, adjust, arm_reach_m, scale_arms
 
 H = 1.75
 
@@ -86,3 +88,101 @@ def test_off_keeps_the_model():
     for k in range(100):
         assert not est.add(frame(0.4), np.ones(6, dtype=bool))
     assert est.value_m is None
+
+
+# -- the arms' reach --------------------------------------------------------------------------------
+
+ELBOWS = ("left_elbow", "right_elbow")
+
+
+def test_scale_arms_makes_the_straight_arm_reach_the_given_distance_in_the_models_proportions():
+    model = BodyDims.from_height(H)
+    short = scale_arms(model, 0.60)
+    assert arm_reach_m(short) == pytest.approx(0.60)
+    assert short.upper_arm_m / short.forearm_m == pytest.approx(model.upper_arm_m / model.forearm_m)
+    assert (short.thigh_m, short.shoulder_half_width_m) == (model.thigh_m, model.shoulder_half_width_m)
+    pose = Pose.rest((0.0, 0.0, 1.0))
+    body = forward_kinematics(pose, short)
+    assert np.linalg.norm(body.joint("left_hand") - body.joint("left_shoulder")) == pytest.approx(0.60)
+
+
+def _arm_poses(dims, n, rng):
+    """n random poses of a subject of `dims`: arms anywhere in front and to the sides, elbows bent
+    0-100°, a tenth of the frames with an arm straight (people stretch now and then)."""
+    rest = Pose.rest((0.0, 0.0, 1.0))
+    out = []
+    for k in range(n):
+        limbs = rest.limbs_rad.copy()
+        limbs[:2, 0] += rng.uniform(-0.3, 1.6, 2)           # arms forward
+        limbs[:2, 1] += rng.uniform(-0.2, 0.8, 2) * np.array([-1.0, 1.0])
+        limbs[:2, 3] += 0.0 if k % 10 == 0 else rng.uniform(0.2, 1.7, 2)
+        out.append(forward_kinematics(Pose.trusted(rest.translation_m, rest.torso_rad, limbs), dims))
+    return out
+
+
+def _feed(est, bodies, dims, fused=None):
+    fused = np.ones(6, dtype=bool) if fused is None else fused
+    for body in bodies:
+        ik = solve(body.blobs_m, dims, IKConfig())
+        est.add(body.blobs_m.tolist(), ik.joints_m[3:5].tolist(), fused)
+
+
+def test_arms_shorter_than_the_models_are_measured_and_put_the_elbows_where_the_subject_has_them():
+    model = BodyDims.from_height(H)
+    subject = scale_arms(model, 0.88 * arm_reach_m(model))      # the karate performers' arms: 8-16 % short
+    bodies = _arm_poses(subject, 300, np.random.default_rng(1))
+    est = ArmReach(SubjectConfig(), arm_reach_m(model))
+    _feed(est, bodies[:89], model)
+    assert est.value_m is None and est.measured_m is None            # 178 hand samples: not yet 180
+    _feed(est, bodies[89:], model)
+    assert est.value_m == pytest.approx(arm_reach_m(subject), rel=0.01)
+
+    def median_mm(dims):
+        return 1000 * np.median([np.linalg.norm(solve(b.blobs_m, dims, IKConfig()).joints_m[_index(n)] - b.joint(n))
+                                 for b in bodies for n in ELBOWS])
+
+    before, after = median_mm(model), median_mm(scale_arms(model, est.value_m))
+    assert before > 40.0 and after < 5.0
+
+
+def test_a_reach_within_the_band_keeps_the_models_arms_and_wild_hands_do_not_shorten_them():
+    model = BodyDims.from_height(H)
+    near = scale_arms(model, 0.97 * arm_reach_m(model))          # 3 % short: within the ±5 % band
+    est = ArmReach(SubjectConfig(), arm_reach_m(model))
+    _feed(est, _arm_poses(near, 200, np.random.default_rng(2)), model)
+    assert est.measured_m == pytest.approx(arm_reach_m(near), rel=0.01)
+    assert est.value_m is None
+    # A hand fused in a wrong place (the other side of the room) reads long, never short, and a long
+    # reading is not taken (a misplaced shoulder reads long too): the model's arms stay.
+    far = ArmReach(SubjectConfig(), arm_reach_m(model))
+    wild = [SimpleNamespace(blobs_m=b.blobs_m + np.where(np.arange(6)[:, None] == 1, [0.0, 3.0, 0.0], 0.0))
+            for b in _arm_poses(model, 200, np.random.default_rng(3))]
+    _feed(far, wild, model)
+    assert far.measured_m > 1.5 * arm_reach_m(model) and far.value_m is None
+    # Longer arms than the model's are therefore read as the model's.
+    long = ArmReach(SubjectConfig(), arm_reach_m(model))
+    _feed(long, _arm_poses(scale_arms(model, 1.1 * arm_reach_m(model)), 200, np.random.default_rng(5)), model)
+    assert long.measured_m == pytest.approx(1.1 * arm_reach_m(model), rel=0.01) and long.value_m is None
+
+
+def test_hands_not_fused_are_no_samples_and_arms_off_keeps_the_model():
+    model = BodyDims.from_height(H)
+    short = scale_arms(model, 0.85 * arm_reach_m(model))
+    bodies = _arm_poses(short, 200, np.random.default_rng(4))
+    unseen = np.ones(6, dtype=bool)
+    unseen[[1, 2]] = False                          # both hands predicted, not seen
+    est = ArmReach(SubjectConfig(), arm_reach_m(model))
+    _feed(est, bodies, model, unseen)
+    assert est.measured_m is None
+    off = ArmReach(SubjectConfig(arms=False), arm_reach_m(model))
+    _feed(off, bodies, model)
+    assert off.value_m is None and off.measured_m is None
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"percentile": 30.0}, "percentile"), ({"band": 0.7}, "band"), ({"reach_range": (1.1, 1.3)}, "reach_range"), ({"reach_range": (0.8, 1.2)}, "reach_range"),
+    ({"arm_samples": 0}, "arm_samples"),
+])
+def test_bad_arm_settings_are_refused_naming_the_setting(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        SubjectConfig(**kwargs)

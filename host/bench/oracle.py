@@ -8,6 +8,9 @@ camera can do better than: the simulator's own blob centres, and the performer's
 
 * ``model``: with the body model's proportions for the performer's stature
   (`BodyDims.from_height`), as the live host does;
+* ``measured``: with what the live host measures on the subject from the blobs themselves
+  (`host.subject`: the torso blob's place below the head, the arms' reach), run over the whole
+  clip;
 * ``true dims``: with the performer's own bone lengths, shoulder and hip widths and trunk
   offsets, measured from the simulator's skeleton (medians over the clip), as a tape measure
   on the subject would give them.
@@ -66,6 +69,26 @@ def measured_dims(blobs_m: np.ndarray, joints_m: np.ndarray, names: Sequence[str
         torso_up_m=med(((shoulders - torso) * axis).sum(1)), torso_down_m=med(((torso - hips) * axis).sum(1)))
 
 
+def subject_dims(blobs_m: np.ndarray, heading: np.ndarray, height_m: float, step_s: float) -> BodyDims:
+    """The dims `host.subject` arrives at over the frames (K×6×3 blobs, all fused, `step_s`
+    apart): the torso blob's median distance below the head, then the arms' reach from the
+    shoulders solved with it (its sample counts, which are 30 fps frames live, scaled to the step)."""
+    from host.subject import ArmReach, SubjectConfig, adjust, arm_reach_m, scale_arms
+
+    model = BodyDims.from_height(height_m)
+    dims = adjust(model, float(np.median(np.linalg.norm(blobs_m[:, 0] - blobs_m[:, 5], axis=1))))
+    live = SubjectConfig()
+    per_frame = 1.0 / (30.0 * step_s)
+    config = dataclasses.replace(live, arm_samples=max(1, round(live.arm_samples * per_frame)),
+                                 update_every=max(1, round(live.update_every * per_frame)))
+    reach = ArmReach(config, arm_reach_m(model))
+    fused = [True] * 6
+    for k in range(len(blobs_m)):
+        ik = solve(blobs_m[k], dims, IKConfig(swivel="learned"), heading_rad=float(heading[k]))
+        reach.add(blobs_m[k].tolist(), ik.joints_m[3:5].tolist(), fused)
+    return dims if reach.value_m is None else scale_arms(dims, reach.value_m)
+
+
 def _errors(blobs_m, joints_m, names, heading, dims) -> dict[str, dict[str, float]]:
     config = IKConfig(swivel="learned")
     got = {n: [] for n in JOINTS}
@@ -100,6 +123,7 @@ def study(*, clips: Sequence[str] | None = None, data: Path | None = None, step_
         rows[clip.name] = {
             "frames": len(times),
             "model": _errors(blobs, joints, SIM_JOINTS, heading, BodyDims.from_height(height)),
+            "measured": _errors(blobs, joints, SIM_JOINTS, heading, subject_dims(blobs, heading, height, step_s)),
             "true dims": _errors(blobs, joints, SIM_JOINTS, heading, measured_dims(blobs, joints, SIM_JOINTS, height))}
     return rows
 
@@ -109,9 +133,11 @@ def format_table(rows: dict[str, Any]) -> str:
         return f"{r[a]['median']:.0f}/{r[a]['p95']:.0f} {r[b]['median']:.0f}/{r[b]['p95']:.0f}"
 
     lines = ["perfect blobs, true heading; elbows L R and knees L R, median/p95 mm",
-             f"{'clip':<14}{'model: elbows':>18}{'knees':>16}{'true dims: elbows':>22}{'knees':>16}"]
+             f"{'clip':<14}{'model: elbows':>18}{'knees':>16}{'measured: elbows':>21}{'knees':>16}"
+             f"{'true dims: elbows':>22}{'knees':>16}"]
     for name, r in rows.items():
-        m, t = r["model"], r["true dims"]
+        m, s, t = r["model"], r["measured"], r["true dims"]
         lines.append(f"{name:<14}{pair(m, 'left_elbow', 'right_elbow'):>18}{pair(m, 'left_knee', 'right_knee'):>16}"
+                     f"{pair(s, 'left_elbow', 'right_elbow'):>21}{pair(s, 'left_knee', 'right_knee'):>16}"
                      f"{pair(t, 'left_elbow', 'right_elbow'):>22}{pair(t, 'left_knee', 'right_knee'):>16}")
     return "\n".join(lines)
