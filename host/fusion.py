@@ -58,7 +58,8 @@ passes it and is fused.
      paper's ray 1, the least occluded view, wins: 0.55 cm against 0.63 (5 cameras, exercise).
      Where a view's two hands or two feet touch in the image (`touching`, from the blobs'
      second moments) their pixel counts are the k-means' split of one region, not what is seen
-     of each: both take the smaller (`visible_counts`, ``shared_pixels``);
+     of each; with ``shared_pixels`` (off by default, see `FusionConfig`) both take the smaller
+     (`visible_counts`);
    * "reliability": w_j = R_j (= v_j · (f_j / z_j)² up to a constant: γ = 1); "uniform": 1.
 
    z_j comes from the previous point for the first solve (1 m for every ray when there is
@@ -148,7 +149,13 @@ class FusionConfig:
     anchored: lsq only, the blobs whose point is kept on their most reliable used ray (see the
     module docstring: large blobs that arms occlude, where the least occluded view is best).
     shared_pixels: lsq "visibility" only, a view where the two hands or the two feet touch
-    weighs both by the smaller of their pixel counts (`visible_counts`); False takes each R.
+    weighs both by the smaller of their pixel counts (`visible_counts`); False (the default)
+    takes each R. Off because of what it did on a real clip: it takes the `kick` take's grounded
+    foot from 22 to 14 mm median and `turn`'s feet from 24/17 to 20/16, but on CMU 14_14 (front
+    arc) the changed weights, where the feet cross at 4.7 s, led the identity search to cross
+    two views, and the renames then crossed the feet in every view for the rest of the take
+    (feet 339 mm median, right way round in 12 % of frames). Why, and how the identity search
+    should see it, is open (issue 11).
     """
 
     method: str = "paper"
@@ -158,7 +165,7 @@ class FusionConfig:
     visibility_power: float = 3.0
     min_reliability: float = 1.0
     anchored: tuple[str, ...] = ("torso",)
-    shared_pixels: bool = True
+    shared_pixels: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
