@@ -56,10 +56,9 @@ passes it and is fused.
      against the paper's 1.05-1.18 cm; 8 cameras and 2 px, 1.28 against 1.80 cm; depth weights
      alone 0.94-1.15 cm). Without any pixel noise the occlusion bias is all there is, and the
      paper's ray 1, the least occluded view, wins: 0.55 cm against 0.63 (5 cameras, exercise).
-     Where a view's two hands or two feet touch in the image (`touching`, from the blobs'
-     second moments) their pixel counts are the k-means' split of one region, not what is seen
-     of each; with ``shared_pixels`` (off by default, see `FusionConfig`) both take the smaller
-     (`visible_counts`);
+     Where a view's two feet touch in the image (`touching`, from the blobs' second moments)
+     their pixel counts are the k-means' split of one region, not what is seen of each; with
+     ``shared_pixels`` (the default) both take the smaller (`visible_counts`);
    * "reliability": w_j = R_j (= v_j · (f_j / z_j)² up to a constant: γ = 1); "uniform": 1.
 
    z_j comes from the previous point for the first solve (1 m for every ray when there is
@@ -148,14 +147,11 @@ class FusionConfig:
     min_reliability: a ray is a candidate when R >= this (R is a pixel count: 1 means R ≠ 0).
     anchored: lsq only, the blobs whose point is kept on their most reliable used ray (see the
     module docstring: large blobs that arms occlude, where the least occluded view is best).
-    shared_pixels: lsq "visibility" only, a view where the two hands or the two feet touch
-    weighs both by the smaller of their pixel counts (`visible_counts`); False (the default)
-    takes each R. Off because of what it did on a real clip: it takes the `kick` take's grounded
-    foot from 22 to 14 mm median and `turn`'s feet from 24/17 to 20/16, but on CMU 14_14 (front
-    arc) the changed weights, where the feet cross at 4.7 s, led the identity search to cross
-    two views, and the renames then crossed the feet in every view for the rest of the take
-    (feet 339 mm median, right way round in 12 % of frames). Why, and how the identity search
-    should see it, is open (issue 11).
+    shared_pixels: lsq "visibility" only, a view where the two feet touch weighs both by the
+    smaller of their pixel counts (`visible_counts`); False takes each R. Measured on the suite's
+    takes: `kick`'s grounded foot 22 → 14 mm median, `turn`'s feet 24/17 → 20/16 (the table in
+    the README). It once crossed CMU 14_14's feet for good on the arc, through a frame the
+    identity search was not asked about (`host.identity.suspect` now is).
     """
 
     method: str = "paper"
@@ -165,7 +161,7 @@ class FusionConfig:
     visibility_power: float = 3.0
     min_reliability: float = 1.0
     anchored: tuple[str, ...] = ("torso",)
-    shared_pixels: bool = False
+    shared_pixels: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -248,8 +244,8 @@ class RigCache:
 class Observations:
     """One instant's 2-D blobs. px: C×B×2 distorted pixels of the calibrated image.
     reliability: C×B, the paper's R (0 = no ray: not found, or the camera sent nothing).
-    shared: C×B bool or None, the view's blob touches its pair partner in the image
-    (`touching`): the same colour, so which of their pixels are whose is the k-means' guess."""
+    shared: C×B bool or None, the view's blob touches its `SAME_COLOUR` partner (the other foot)
+    in the image (`touching`): which of their pixels are whose is the k-means' guess."""
 
     px: np.ndarray
     reliability: np.ndarray
@@ -376,9 +372,11 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
     return Observations(px, rel, shared)
 
 
-SAME_COLOUR: tuple[tuple[int, int], ...] = ((1, 2), (3, 4))
-"""Blob pairs one colour class shares (the hands, the feet): the edge's k-means splits their
-pixels between them."""
+SAME_COLOUR: tuple[tuple[int, int], ...] = ((3, 4),)
+"""Blob pairs one colour class holds alone (the feet: the socks' class), whose pixels the edge's
+k-means splits between them. Not the hands: they share the skin class with the head, and a hand
+on the face is a different failure (`host.track3d`'s head clearance); weighing touching hands by
+the smaller count took CMU 14_14's left hand p95 on the arc from 258 to 649 mm."""
 
 
 def touching(a: Blob, b: Blob) -> bool:
@@ -399,8 +397,8 @@ def touching(a: Blob, b: Blob) -> bool:
 
 
 def visible_counts(reliability_bc: np.ndarray, shared_cb: np.ndarray | None) -> np.ndarray | None:
-    """B×C pixel counts for the "visibility" weights: R, except that where a same-colour pair
-    touches in a view both take the smaller of the two. Where their masks meet the k-means
+    """B×C pixel counts for the "visibility" weights: R, except that where the feet touch in a
+    view both take the smaller of the two. Where their masks meet the k-means
     gives one blob the other's pixels (a foot on the ground beside the other: R 118 against 43
     where the true counts were about 70 each), so R says nothing of how much of either is seen
     and the view's two centroids are pulled towards or away from each other; the smaller count

@@ -188,8 +188,11 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
     """Whether a frame fused with the edges' own labels needs its labels decided (`resolve`):
     no prediction yet, or, for a hand or foot, a blob two cameras saw that could not be fused, a
     fused point farther than `suspect_m` from its prediction (a swap moves a blob onto its
-    partner), or a view fusion threw out whose ray passes near the partner's point (a crossed
-    view, or a lone blob under the other name). Fusion throws out a partly hidden hand's ray in
+    partner), or a view fusion threw out whose ray passes near the partner's point or its
+    prediction (a crossed view, or a lone blob under the other name; the prediction too, because
+    where two views are crossed at once the partner's own point is pulled off by them: CMU 14_14's
+    feet crossing at 4.7 s, where a straight and a crossed view met by chance on one epipolar
+    plane and the frame passed as clean). Fusion throws out a partly hidden hand's ray in
     most frames of a real take (86 % of a karate take's frames had one), and far from the
     partner that says nothing about names; without the rays `r` every one counts. Measured on
     the suite's takes: 9–57 % of frames are suspect. (Narrower tests, a jump only towards the
@@ -214,10 +217,14 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
         if n_rays[b] < n_cand[b]:
             if r is None:
                 return True
-            q = pts[other] if valid[other] else pred[other]
+            # Near the partner's point, or where the partner was predicted: when two crossed
+            # views pull the partner's point off, its prediction is still where their rays go.
+            qs = [pts[other], pred[other]] if valid[other] else [pred[other]]
             thrown = np.flatnonzero((r.reliability[b] > 0) & ~fused.used[b])
-            if len(thrown) and ray_distance(r.o[:, thrown].T, r.d[:, b, thrown].T, np.asarray(q)).min() < near:
-                return True
+            if len(thrown):
+                o, d = r.o[:, thrown].T, r.d[:, b, thrown].T
+                if any(ray_distance(o, d, np.asarray(q)).min() < near for q in qs):
+                    return True
     return False
 
 

@@ -571,7 +571,7 @@ def test_touching_reads_each_blob_as_the_disc_of_its_moments():
     assert not touching(Blob(3, Status.TRACKED, 100.0, 200.0, 60, 60), Blob(4, Status.TRACKED, 101.0, 200.0, 60, 60))
 
 
-def test_with_shared_pixels_a_view_whose_feet_touch_weighs_by_the_smaller_count(arc5):
+def test_a_view_whose_feet_touch_weighs_by_the_smaller_count(arc5):
     """A foot on the ground beside the other in one view: the k-means there gave the right foot
     the left foot's pixels (R 118 against 43, where each had ~60) and moved its centroid 5 px
     towards the other foot, as the suite's `kick` take showed in its front camera. The other
@@ -599,9 +599,8 @@ def test_with_shared_pixels_a_view_whose_feet_touch_weighs_by_the_smaller_count(
     assert obs.shared is not None and obs.shared[bad, [3, 4]].all() and obs.shared.sum() == 2
     r = rays(cache, obs)
     assert r.visible[4, bad] == 43.0 and r.visible[3, bad] == 43.0 and r.visible[4, 0] == 60.0
-    config = FusionConfig(method="lsq", shared_pixels=True)
-    shared, _ = fuse(cache, obs, None, config)
-    unshared, _ = fuse(cache, obs, None, FusionConfig(method="lsq"))             # the default: off
+    shared, _ = fuse(cache, obs, None, FusionConfig(method="lsq"))             # the default
+    unshared, _ = fuse(cache, obs, None, FusionConfig(method="lsq", shared_pixels=False))
 
     def err(f):
         return float(np.linalg.norm(f.points_m[4] - pts[4])) * 1000

@@ -356,3 +356,34 @@ def test_view_deg_follows_the_facing():
     assert view_deg(centre, np.zeros(3), 0.0) == pytest.approx(rig_view_deg(rig[0]))
     assert view_deg(centre, np.zeros(3), math.pi) == pytest.approx(rig_view_deg(rig[0]) - 180.0 if rig_view_deg(rig[0]) > 0
                                                                    else rig_view_deg(rig[0]) + 180.0)
+
+
+def test_a_thrown_out_view_through_the_partners_prediction_makes_the_frame_suspect():
+    """CMU 14_14 on the arc, 4.7 s: two of four views had the feet crossed, a straight and a
+    crossed view met by chance, so fusion put the left foot there from those two and threw the
+    other two out, and the right foot's point was pulled between the feet by the crossed views.
+    A thrown-out ray then passes far from the partner's (wrong) point but through where the
+    partner was predicted: the frame is suspect, and the identity search gets to decide it."""
+    from host.fusion import Fused3D
+    from host.identity import ray_distance, suspect
+
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    config = IdentityConfig()
+    r = rays(cache, observe(rig, BLOBS, cross_feet=(2, 3)))
+    left, right = BLOBS[3], BLOBS[4]
+    points = BLOBS.copy()
+    points[3] = left + [0.03, 0.0, 0.0]                 # from one straight and one crossed view
+    points[4] = right + 0.08 * (left - right) / np.linalg.norm(left - right)   # pulled 8 cm off: under suspect_m
+    used = np.ones((6, 4), dtype=bool)
+    used[3, [0, 2]] = False
+    n_rays = used.sum(axis=1)
+    fused = Fused3D("lsq", points, np.ones(6, dtype=bool), used, np.zeros(6), n_rays, np.full(6, 4))
+    near = config.inlier_sigmas * config.sigma_ray_m
+    thrown = r.o[:, 2], r.d[:, 3, 2]                    # camera 2's "left foot": the right foot's ray
+    assert ray_distance(*thrown, points[4]) > near      # not near the partner's point...
+    assert ray_distance(*thrown, right) < 1e-6          # ...but through its prediction
+    assert suspect(fused, BLOBS.copy(), config, r)
+    clean = Fused3D("lsq", BLOBS.copy(), np.ones(6, dtype=bool), np.ones((6, 4), dtype=bool), np.zeros(6),
+                    np.full(6, 4), np.full(6, 4))
+    assert not suspect(clean, BLOBS.copy(), config, rays(cache, observe(rig, BLOBS)))
