@@ -148,6 +148,9 @@ class Pipeline:
         self.dims = self.model_dims
         self._head_torso = HeadTorso(config.subject, config.height_m)
         self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
+        # The torso axis's per-camera constants, once: rotations, centres, (fx, fy).
+        self._torso: tuple[float, float] | None = None        # the last measured axis, held between
+        self._axis_geometry = (self.cache.R, np.ascontiguousarray(self.cache.o.T), 1.0 / self.cache.invf2[:, 0, :])
         self.renames = Renames(rig) if config.renames else None
         for subset in config.subsets:
             bad = [c for c in subset if not 0 <= c < len(rig)]
@@ -160,6 +163,33 @@ class Pipeline:
         self._track = TrackState.initial()
         self._heading = HeadingState()
         self._index = 0
+
+    def _torso_axis(self, group: Group, point_m: np.ndarray) -> tuple[float, float] | None:
+        """`host.heading.torso_axis` from the torso blob's moments in the group's views (in the
+        calibrated image's pixels, as the centroids are rescaled in `host.fusion.observations`)."""
+        cams, moments = [], []
+        sizes = self.cache.sizes
+        for cid, pkt in group.packets.items():
+            if not 0 <= cid < len(sizes):
+                continue
+            blobs = pkt.blobs
+            b = blobs[5] if len(blobs) > 5 and blobs[5].id == 5 else next((x for x in blobs if x.id == 5), None)
+            if b is None or b.reliability <= 0 or b.sxx <= 0 or b.syy <= 0:
+                continue
+            w, h = sizes[cid]
+            if (pkt.width, pkt.height) == (w, h) or pkt.width <= 0 or pkt.height <= 0:
+                moments.append((b.sxx, b.sxy, b.syy))
+            else:
+                sx, sy = w / pkt.width, h / pkt.height
+                moments.append((b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy))
+            cams.append(cid)
+        if len(cams) < 3:
+            return None
+        R, o, f = self._axis_geometry
+        if len(cams) < len(sizes) or cams != sorted(cams):
+            idx = np.array(cams)
+            R, o, f = R[idx], o[idx], f[idx]
+        return heading_mod.torso_axis(point_m, np.array(moments), R, o, f)
 
     def _remake_dims(self) -> None:
         """The model's dims with what has been measured on the subject so far."""
@@ -208,7 +238,10 @@ class Pipeline:
             status, listed = tracked.status.tolist(), points.tolist()
         if cfg.heading.enabled:
             good = [s <= _PREDICTED for s in status]
-            heading, self._heading = heading_mod.estimate(listed, good, self._heading, group.t_ref_ns, cfg.heading)
+            if cfg.heading.torso_weight > 0 and self._index % cfg.heading.torso_every == 0:
+                self._torso = self._torso_axis(group, points[5]) if status[5] == _FUSED else None
+            torso = self._torso
+            heading, self._heading = heading_mod.estimate(listed, good, self._heading, group.t_ref_ns, cfg.heading, torso)
         else:
             heading = cfg.heading.initial_rad
         if cfg.subject.enabled:

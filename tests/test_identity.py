@@ -387,3 +387,112 @@ def test_a_thrown_out_view_through_the_partners_prediction_makes_the_frame_suspe
     clean = Fused3D("lsq", BLOBS.copy(), np.ones(6, dtype=bool), np.ones((6, 4), dtype=bool), np.zeros(6),
                     np.full(6, 4), np.full(6, 4))
     assert not suspect(clean, BLOBS.copy(), config, rays(cache, observe(rig, BLOBS)))
+
+
+def _torso_moments(rig, point, heading_rad, across=0.09, through=0.055, up=0.12):
+    """Each camera's second moments (sxx, sxy, syy) of a torso whose 3-D covariance is wide across
+    the body facing `heading_rad`: the covariance carried through the camera's own (distorted)
+    projection, differentiated numerically."""
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    cov = rot @ np.diag([across ** 2, through ** 2, up ** 2]) @ rot.T
+    out = []
+    for cam in rig:
+        J = np.stack([(cam.project((point + d)[None])[0] - cam.project((point - d)[None])[0]) / 2e-5
+                      for d in np.eye(3) * 1e-5], axis=1)
+        m = J @ cov @ J.T
+        out.append((m[0, 0], m[0, 1], m[1, 1]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 20.0, 45.0, 70.0, 120.0])
+def test_the_torso_axis_from_its_moments_in_every_view_is_the_bodys_left_right_line(heading_deg):
+    from host.heading import torso_axis
+
+    point = np.array([0.0, 0.0, 1.25])
+    for rig in (arc_rig(4), ring_rig(4)):
+        cache = RigCache.of(rig)
+        args = cache.R, cache.o.T, 1.0 / cache.invf2[:, 0, :]
+        angle, sigma = torso_axis(point, _torso_moments(rig, point, math.radians(heading_deg)), *args)
+        # The pinhole Jacobian leaves out the lens (k1 = -0.08 on these rigs): a few hundredths of a degree.
+        err = (math.degrees(angle) - heading_deg + 90.0) % 180.0 - 90.0
+        assert abs(err) < 0.1 and sigma < math.radians(1.0), (rig, heading_deg, err, sigma)
+        assert torso_axis(point, _torso_moments(rig, point, 0.3)[:2], *(a[:2] for a in args))[1] == math.inf
+
+
+def test_the_torso_axis_says_how_sure_it_is_four_cameras_90_degrees_apart_barely_see_an_oblique_body():
+    """Four cameras 90° apart have image rows along two horizontal directions only, so a body at
+    45° to them shows its width only through their slight downward tilt; an arc's four cameras
+    see it from four directions. With 5 % noise on every moment the arc's error stays ~2-6°
+    and says so, the ring's says it is ~20° (it then barely moves the heading)."""
+    from host.heading import torso_axis
+
+    point = np.array([0.0, 0.0, 1.25])
+    rng = np.random.default_rng(7)
+    sig = {}
+    for name, rig in (("arc", arc_rig(4)), ("ring", ring_rig(4))):
+        cache = RigCache.of(rig)
+        m = _torso_moments(rig, point, math.radians(45.0))
+        sig[name] = np.median([torso_axis(point, m * (1 + rng.normal(0, 0.05, m.shape)), cache.R, cache.o.T,
+                                          1.0 / cache.invf2[:, 0, :])[1] for _ in range(20)])
+    assert math.degrees(sig["arc"]) < 8.0 < math.degrees(sig["ring"]), {k: math.degrees(v) for k, v in sig.items()}
+
+
+def test_the_torso_axis_sets_a_heading_the_feet_cannot_and_takes_its_sign_from_the_heading():
+    """A karate stance: the feet front to back, so their left-right vector points 90° off; the
+    torso's axis, with the sign nearer the current heading, pulls the heading to within 30° of
+    the body's (its weight 2 against the feet's 1: 27° off; leaving out the feet where they run
+    across the torso's line measured worse on the suite's `walk` and ring rows)."""
+    truth = math.radians(30.0)
+    fwd = np.array([-math.sin(truth), math.cos(truth), 0.0])
+    blobs = BLOBS.copy()
+    blobs[3] = [0.0, 0.0, 0.05] - 0.3 * fwd                 # left foot back, right foot forward
+    blobs[4] = [0.0, 0.0, 0.05] + 0.3 * fwd
+    blobs[1:3] = np.nan
+    good = np.array([True, False, False, True, True, True])
+    config = HeadingConfig()
+    state = HeadingState(math.radians(10.0), 0)
+    feet_only = state
+    with_torso = state
+    axis = (truth + math.pi) % math.pi                        # a line: either sign
+    for k in range(1, 61):
+        t = k * PERIOD_NS
+        h_feet, feet_only = estimate(blobs, good, feet_only, t, config)
+        h_torso, with_torso = estimate(blobs, good, with_torso, t, config, (axis, math.radians(3.0)))
+    assert abs(math.degrees(h_torso - truth)) < 30.0 and abs(math.degrees(h_feet - truth)) > 85.0, \
+        (math.degrees(h_feet), math.degrees(h_torso))
+    # The other sign of the same line is never taken while the heading is within 90° of it.
+    flipped = HeadingState(truth + math.radians(80.0), 0)
+    h, _ = estimate(blobs, good, flipped, PERIOD_NS, HeadingConfig(torso_weight=100.0), (axis, math.radians(3.0)))
+    assert abs(math.degrees(h - truth)) < 80.0
+
+
+def test_the_pipeline_measures_the_torso_axis_every_third_pose_and_holds_it_between(monkeypatch):
+    """The edges' moments reach the heading through the pipeline (the synthetic groups carry the
+    torso's projected 3-D spread): measured on poses 0, 3, 6, ..., the same value used between."""
+    import host.heading as heading_mod
+    from host.bench.pipeline import synthetic_groups
+    from host.loop import Pipeline, PipelineConfig
+
+    rig, groups = synthetic_groups(4, 12, 0.0, 1)
+    calls, seen = [], []
+    real_axis, real_estimate = heading_mod.torso_axis, heading_mod.estimate
+
+    def axis(*args):
+        calls.append(len(calls))
+        return real_axis(*args)
+
+    def estimate(*args):
+        seen.append(args[5] if len(args) > 5 else None)
+        return real_estimate(*args)
+
+    monkeypatch.setattr(heading_mod, "torso_axis", axis)
+    monkeypatch.setattr(heading_mod, "estimate", estimate)
+    pipeline = Pipeline(rig, PipelineConfig(compare=False))
+    for g in groups:
+        pipeline.process(g, lambda: g.t_ref_ns)
+    assert len(calls) == 4                                # poses 0, 3, 6, 9
+    assert seen[1] == seen[0] and seen[2] == seen[0] and seen[4] == seen[3]
+    angle, sigma = seen[0]
+    # `exercise` faces +y at the start: the torso's left-right line is world x.
+    assert min(angle, math.pi - angle) < math.radians(5.0) and sigma < math.radians(5.0), (math.degrees(angle), sigma)

@@ -26,10 +26,25 @@ from host.loop import PipelineConfig, Pipeline
 from host.receiver import Group
 
 
+_TORSO_COV_M2 = np.diag([0.09 ** 2, 0.055 ** 2, 0.12 ** 2])   # across, through, up: `exercise` faces +y
+_DISC_400 = 400.0 / (4.0 * np.pi)                             # σ² of a 400 px disc: ρ²/4, ρ² = 400/π
+
+
+def _projected_moments(cam, point_m: np.ndarray, cov_m2: np.ndarray) -> tuple[float, float, float]:
+    """(sxx, sxy, syy) px² of a 3-D spread `cov_m2` at `point_m` as `cam` sees it (J Σ Jᵀ)."""
+    J = np.stack([(cam.project((point_m + d)[None])[0] - cam.project((point_m - d)[None])[0]) / 2e-5
+                  for d in np.eye(3) * 1e-5], axis=1)
+    m = J @ cov_m2 @ J.T
+    return float(m[0, 0]), float(m[0, 1]), float(m[1, 1])
+
+
 def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> tuple[Any, list[Group]]:
     """An arc rig of `cameras` and `frames` complete groups of it (30 fps) seeing the simulator's
     `exercise`: each blob projected with `noise_px` of Gaussian pixel noise (seeded), 15 % of them
-    lost. What the host benches feed the pipeline."""
+    lost. Each blob has second moments, as the edges send them: the torso's its 3-D spread
+    (wide across the body) projected into the view, the others a disc of their pixel count, so
+    the stages that read them (the torso's axis, feet that touch) are timed too. What the host
+    benches feed the pipeline."""
     from hal.sim.world import SimConfig, World
 
     rig = arc_rig(cameras)
@@ -43,8 +58,10 @@ def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> t
         for c, cam in enumerate(rig):
             px = cam.project(blobs[k]) + rng.normal(0, noise_px, (6, 2))
             visible = rng.random(6) > 0.15
+            torso = _projected_moments(cam, blobs[k, 5], _TORSO_COV_M2)
             out = tuple(Blob(b, Status.TRACKED if visible[b] else Status.LOST, float(px[b, 0]), float(px[b, 1]),
-                             400 if visible[b] else 0, 400 if visible[b] else 0) for b in range(6))
+                             400 if visible[b] else 0, 400 if visible[b] else 0,
+                             *(torso if b == 5 else (_DISC_400, 0.0, _DISC_400))) for b in range(6))
             t_ns = int(t * 1e9)
             packets[c] = BlobPacket(camera_id=c, seq=k, counter=k, t_capture_ns=t_ns, t_processed_ns=t_ns,
                                     t_sent_ns=t_ns, width=cam.size[0], height=cam.size[1], blobs=out)
@@ -103,6 +120,8 @@ def run(cameras: int = 8, frames: int = 600, noise_px: float = 0.5, seed: int = 
                       "fusion_us": {"median": float(np.median(f))},
                       "ik_us": {"median": float(np.median(np.subtract(t, f)))}}
     out["body_stages_ratio"] = out["lsq"]["fusion_plus_ik_us"]["median"] / out["lsq_plain"]["fusion_plus_ik_us"]["median"]
+    # The mean too: a stage that runs on some frames only (the torso's axis, every third) shows there.
+    out["body_stages_ratio_mean"] = float(np.mean(total_us["lsq"]) / np.mean(total_us["lsq_plain"]))
     return out
 
 
@@ -114,6 +133,6 @@ def format_table(result: dict[str, Any]) -> str:
         r = result[label]
         lines.append(f"{text:<22}{r['fusion_plus_ik_us']['median']:>10.0f}{r['fusion_plus_ik_us']['p95']:>8.0f}"
                      f"{r['fusion_us']['median']:>8.0f}{r['ik_us']['median']:>8.0f}")
-    lines.append(f"body stages (identity, 3-D tracking, heading, learned swivel, measured torso): lsq {result['body_stages_ratio']:.2f}× "
-                 "its time without them")
+    lines.append(f"body stages (identity, 3-D tracking, heading, learned swivel, measured torso and arms): lsq "
+                 f"{result['body_stages_ratio']:.2f}× its time without them (mean: {result['body_stages_ratio_mean']:.2f}×)")
     return "\n".join(lines)
