@@ -352,11 +352,8 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
                 logger.warning("camera %d sends centroids in %d×%d px but the rig calibrated it at %d×%d; "
                                "rescaling (set the edge's calibrated_size to the rig's)", cid, pkt.width,
                                pkt.height, w, h)
-        seen = {}
         for b in pkt.blobs:
             if b.id < n_blobs:
-                if b.reliability > 0:
-                    seen[b.id] = b
                 k = 3 * (cid * n_blobs + b.id)
                 if scaled:  # pixel centres map as cv2.resize maps them
                     flat[k], flat[k + 1] = (b.x_px + 0.5) * sx - 0.5, (b.y_px + 0.5) * sy - 0.5
@@ -364,12 +361,19 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
                     flat[k], flat[k + 1] = b.x_px, b.y_px
                 flat[k + 2] = b.reliability
         for a, b in SAME_COLOUR:
-            if a in seen and b in seen and touching(seen[a], seen[b]):
+            ba, bb = _blob(pkt.blobs, a), _blob(pkt.blobs, b)
+            if ba is not None and bb is not None and touching(ba, bb):
                 shared = shared if shared is not None else np.zeros((C, n_blobs), dtype=bool)
                 shared[cid, [a, b]] = True
     a = np.array(flat).reshape(C, n_blobs, 3)
     px, rel = a[..., :2], a[..., 2]
     return Observations(px, rel, shared)
+
+
+def _blob(blobs: Sequence[Blob], i: int) -> Blob | None:
+    """Blob `i` of a packet if it was found (R > 0): at index i, as edges send them, else searched."""
+    b = blobs[i] if len(blobs) > i and blobs[i].id == i else next((x for x in blobs if x.id == i), None)
+    return b if b is not None and b.reliability > 0 else None
 
 
 SAME_COLOUR: tuple[tuple[int, int], ...] = ((3, 4),)

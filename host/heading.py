@@ -68,7 +68,7 @@ class HeadingConfig:
     start_weight: float = 0.5
     torso_weight: float = 2.0
     torso_sigma_rad: float = math.radians(10.0)
-    torso_every: int = 3
+    torso_every: int = 5
     initial_rad: float = 0.0
     enabled: bool = True
 

@@ -86,6 +86,9 @@ class SubjectConfig:
     """Within this share of the model's reach the model's arms are kept."""
     reach_range: tuple[float, float] = (0.8, 1.0)
     """The scale of the model's arms the estimate is kept within (module docstring: not above 1)."""
+    arm_update_every: int = 300
+    """Hand samples between reach estimates after the first (5 s of both hands): an arm does not
+    change, and a percentile of a minute's samples is the subject's costliest per-pose step."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.samples <= self.window and self.update_every >= 1):
@@ -93,8 +96,8 @@ class SubjectConfig:
         lo, hi = self.range_h
         if not 0 < lo < hi < 1:
             raise ValueError(f"SubjectConfig.range_h must be 0 < low < high < 1 (shares of stature), got {self.range_h!r}")
-        if not 1 <= self.arm_samples <= self.arm_window:
-            raise ValueError("SubjectConfig: 1 <= arm_samples <= arm_window")
+        if not (1 <= self.arm_samples <= self.arm_window and self.arm_update_every >= 1):
+            raise ValueError("SubjectConfig: 1 <= arm_samples <= arm_window, arm_update_every >= 1")
         if not 50.0 <= self.percentile <= 100.0:
             raise ValueError(f"SubjectConfig.percentile must be 50-100 (the reach is a high percentile), got {self.percentile!r}")
         if not 0.0 <= self.band < 0.5:
@@ -184,7 +187,7 @@ class ArmReach:
                 if math.isfinite(d):
                     self._samples.append(d)
                     self._since += 1
-        if len(self._samples) < c.arm_samples or (self.measured_m is not None and self._since < 2 * c.update_every):
+        if len(self._samples) < c.arm_samples or (self.measured_m is not None and self._since < c.arm_update_every):
             return False
         self._since = 0
         self.measured_m = float(np.percentile(np.fromiter(self._samples, float, len(self._samples)), c.percentile))

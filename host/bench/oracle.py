@@ -80,7 +80,7 @@ def subject_dims(blobs_m: np.ndarray, heading: np.ndarray, height_m: float, step
     live = SubjectConfig()
     per_frame = 1.0 / (30.0 * step_s)
     config = dataclasses.replace(live, arm_samples=max(1, round(live.arm_samples * per_frame)),
-                                 update_every=max(1, round(live.update_every * per_frame)))
+                                 arm_update_every=max(1, round(live.arm_update_every * per_frame)))
     reach = ArmReach(config, arm_reach_m(model))
     fused = [True] * 6
     for k in range(len(blobs_m)):
