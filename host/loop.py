@@ -58,9 +58,10 @@ class PipelineConfig:
     view decided jointly (`host.identity`). track: per-blob 3-D tracking after fusion
     (`host.track3d`). heading: the body's facing from the blobs over time (`host.heading`), used
     by the IK. subject: where the subject's torso blob sits on the trunk, measured from the
-    head–torso distance, and how far its arms reach (`host.subject`). renames: apply to the edges' packets the renames the host
-    would tell them (`host.feedback.Renames`): for offline processing, whose edges ran before the
-    host and could not be told; live edges are told instead. stats_interval_s: the status line."""
+    head–torso distance, and how far its arms reach (`host.subject`). renames: apply to the
+    edges' packets the renames the host would tell them (`host.feedback.Renames`): for offline
+    processing, whose edges ran before the host and could not be told; live edges are told
+    instead. stats_interval_s: the status line."""
 
     fusion: FusionConfig = field(default_factory=lambda: FusionConfig(method="lsq"))
     compare: bool = True
@@ -148,8 +149,8 @@ class Pipeline:
         self.dims = self.model_dims
         self._head_torso = HeadTorso(config.subject, config.height_m)
         self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
-        # The torso axis's per-camera constants, once: rotations, centres, (fx, fy).
         self._torso: tuple[float, float] | None = None        # the last measured axis, held between
+        # The torso axis's per-camera constants, once: rotations, centres, (fx, fy).
         self._axis_geometry = (self.cache.R, np.ascontiguousarray(self.cache.o.T), 1.0 / self.cache.invf2[:, 0, :])
         self.renames = Renames(rig) if config.renames else None
         for subset in config.subsets:

@@ -22,7 +22,7 @@ above the floor, only their offsets from the blob change. The estimate is kept w
 The arms' length is the second thing the cameras show. The model's arm (0.386 H, shoulder to hand
 centre) is a population average; the CMU and karate performers in `../shared/data` have arms 8–16 %
 shorter than it for their statures, and an arm too long for the hands bends its elbow where the
-performer's is straight (on perfect blobs the elbows of those clips are 77–101 mm median from the
+performer's is straight (on perfect blobs the elbows of those clips are 69–101 mm median from the
 truth with the model's arm and 44–65 mm with the measured one, `blobcap-host bench --oracle`). A
 hand can never be farther from its shoulder than the arm is long, and people stretch their arms
 now and then, so `ArmReach` keeps the distance from each solved shoulder to its fused hand, and
