@@ -218,12 +218,16 @@ def test_pushed_events_never_hold_the_producer_and_a_stalled_viewer_is_dropped()
         stalled, stalled_peer = socket.socketpair()
         reading, reading_peer = socket.socketpair()
         stalled_peer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        events.counter = 1
         assert fan.adopt(stalled, SSE_OPENING, "stalled") and fan.adopt(reading, SSE_OPENING, "reading")
         got: list[int] = []
         reader = _reader(reading_peer, got)
+        # The stream thread takes new viewers in and sends each the newest event: from then on a
+        # notify reaches them (before it, one that came under load found nobody and was no skip).
+        wait_until(lambda: got == [1], "the viewers to be taken in (the newest event at once)", 20, 0.01)
 
         def produce() -> None:
-            for n in range(1, 201):
+            for n in range(2, 202):
                 events.counter = n
                 fan.notify()
         producer = threading.Thread(target=produce, daemon=True)
@@ -232,13 +236,13 @@ def test_pushed_events_never_hold_the_producer_and_a_stalled_viewer_is_dropped()
         assert not producer.is_alive(), "the producer is stuck behind a viewer that does not read"
         # The reading viewer ends on the newest event, each one at most once and in order; the
         # stalled one is ended by the stream thread once it has taken nothing for 0.5 s.
-        wait_until(lambda: got and got[-1] == 200, "the reading viewer to get the newest event", 20, 0.01)
+        wait_until(lambda: got and got[-1] == 201, "the reading viewer to get the newest event", 20, 0.01)
         assert got == sorted(set(got))
         wait_until(lambda: fan.counters().dropped == 1, "the stalled viewer to be dropped", 20, 0.01)
         # The counters follow the bytes (a reader may see an event before its send is counted).
         wait_until(lambda: fan.counters().frames_sent >= len(got), "the events read to be counted", 20, 0.01)
         c = fan.counters()
-        assert c.streams == 1 and c.frames_skipped >= 200 - len(got) - 1
+        assert c.streams == 1 and c.frames_skipped >= 200 - (len(got) - 1) - 1
         assert events.calls <= 200 + 2        # once per pose (and once per new viewer), however many watch
     finally:
         fan.close()
