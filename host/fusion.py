@@ -404,7 +404,7 @@ def visible_counts(reliability_bc: np.ndarray, shared_cb: np.ndarray | None) -> 
     """B×C pixel counts for the "visibility" weights: R, except that where the feet touch in a
     view both take the smaller of the two. Where their masks meet the k-means
     gives one blob the other's pixels (a foot on the ground beside the other: R 118 against 43
-    where the true counts were about 70 each), so R says nothing of how much of either is seen
+    where the views that saw them apart counted about 60 each), so R says nothing of how much of either is seen
     and the view's two centroids are pulled towards or away from each other; the smaller count
     is the view's weight for both. None when no pair touches."""
     if shared_cb is None or not shared_cb.any():
