@@ -344,9 +344,10 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
         if not 0 <= cid < C:
             continue
         w, h = cache.sizes[cid]
-        scaled = (pkt.width, pkt.height) != (w, h) and pkt.width > 0 and pkt.height > 0
+        scale = image_scale(pkt, (w, h))
+        scaled = scale is not None
         if scaled:
-            sx, sy = w / pkt.width, h / pkt.height
+            sx, sy = scale
             if cid not in cache._warned:
                 cache._warned.add(cid)
                 logger.warning("camera %d sends centroids in %d×%d px but the rig calibrated it at %d×%d; "
@@ -361,7 +362,7 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
                     flat[k], flat[k + 1] = b.x_px, b.y_px
                 flat[k + 2] = b.reliability
         for a, b in SAME_COLOUR:
-            ba, bb = _blob(pkt.blobs, a), _blob(pkt.blobs, b)
+            ba, bb = found_blob(pkt.blobs, a), found_blob(pkt.blobs, b)
             if ba is not None and bb is not None and touching(ba, bb):
                 shared = shared if shared is not None else np.zeros((C, n_blobs), dtype=bool)
                 shared[cid, [a, b]] = True
@@ -370,7 +371,15 @@ def observations(cache: RigCache, packets: Any, n_blobs: int = N_BLOBS) -> Obser
     return Observations(px, rel, shared)
 
 
-def _blob(blobs: Sequence[Blob], i: int) -> Blob | None:
+def image_scale(pkt: BlobPacket, size: tuple[int, int]) -> tuple[float, float] | None:
+    """(sx, sy) from the packet's image size to the rig's calibrated `size`, or None when they
+    are the same (or the packet gives none): centroids and moments are then used as sent."""
+    if (pkt.width, pkt.height) == tuple(size) or pkt.width <= 0 or pkt.height <= 0:
+        return None
+    return size[0] / pkt.width, size[1] / pkt.height
+
+
+def found_blob(blobs: Sequence[Blob], i: int) -> Blob | None:
     """Blob `i` of a packet if it was found (R > 0): at index i, as edges send them, else searched."""
     b = blobs[i] if len(blobs) > i and blobs[i].id == i else next((x for x in blobs if x.id == i), None)
     return b if b is not None and b.reliability > 0 else None

@@ -34,7 +34,8 @@ from host import heading as heading_mod
 from host import identity, track3d
 from host.align import AlignConfig, align_group
 from host.body import BodyDims
-from host.fusion import METHODS, Fused3D, FusionConfig, FusionState, RigCache, fuse_methods, observations, rays
+from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, found_blob, fuse_methods, image_scale,
+                         observations, rays)
 from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
@@ -173,15 +174,14 @@ class Pipeline:
         for cid, pkt in group.packets.items():
             if not 0 <= cid < len(sizes):
                 continue
-            blobs = pkt.blobs
-            b = blobs[5] if len(blobs) > 5 and blobs[5].id == 5 else next((x for x in blobs if x.id == 5), None)
-            if b is None or b.reliability <= 0 or b.sxx <= 0 or b.syy <= 0:
+            b = found_blob(pkt.blobs, 5)
+            if b is None or b.sxx <= 0 or b.syy <= 0:
                 continue
-            w, h = sizes[cid]
-            if (pkt.width, pkt.height) == (w, h) or pkt.width <= 0 or pkt.height <= 0:
+            scale = image_scale(pkt, sizes[cid])
+            if scale is None:
                 moments.append((b.sxx, b.sxy, b.syy))
             else:
-                sx, sy = w / pkt.width, h / pkt.height
+                sx, sy = scale
                 moments.append((b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy))
             cams.append(cid)
         if len(cams) < 3:

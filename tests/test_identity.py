@@ -393,16 +393,12 @@ def _torso_moments(rig, point, heading_rad, across=0.09, through=0.055, up=0.12)
     """Each camera's second moments (sxx, sxy, syy) of a torso whose 3-D covariance is wide across
     the body facing `heading_rad`: the covariance carried through the camera's own (distorted)
     projection, differentiated numerically."""
+    from host.bench.pipeline import projected_moments
+
     c, s = math.cos(heading_rad), math.sin(heading_rad)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     cov = rot @ np.diag([across ** 2, through ** 2, up ** 2]) @ rot.T
-    out = []
-    for cam in rig:
-        J = np.stack([(cam.project((point + d)[None])[0] - cam.project((point - d)[None])[0]) / 2e-5
-                      for d in np.eye(3) * 1e-5], axis=1)
-        m = J @ cov @ J.T
-        out.append((m[0, 0], m[0, 1], m[1, 1]))
-    return np.array(out)
+    return np.array([projected_moments(cam, point, cov) for cam in rig])
 
 
 @pytest.mark.parametrize("heading_deg", [0.0, 20.0, 45.0, 70.0, 120.0])

@@ -30,7 +30,7 @@ _TORSO_COV_M2 = np.diag([0.09 ** 2, 0.055 ** 2, 0.12 ** 2])   # across, through,
 _DISC_400 = 400.0 / (4.0 * np.pi)                             # σ² of a 400 px disc: ρ²/4, ρ² = 400/π
 
 
-def _projected_moments(cam, point_m: np.ndarray, cov_m2: np.ndarray) -> tuple[float, float, float]:
+def projected_moments(cam, point_m: np.ndarray, cov_m2: np.ndarray) -> tuple[float, float, float]:
     """(sxx, sxy, syy) px² of a 3-D spread `cov_m2` at `point_m` as `cam` sees it (J Σ Jᵀ)."""
     J = np.stack([(cam.project((point_m + d)[None])[0] - cam.project((point_m - d)[None])[0]) / 2e-5
                   for d in np.eye(3) * 1e-5], axis=1)
@@ -58,7 +58,7 @@ def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> t
         for c, cam in enumerate(rig):
             px = cam.project(blobs[k]) + rng.normal(0, noise_px, (6, 2))
             visible = rng.random(6) > 0.15
-            torso = _projected_moments(cam, blobs[k, 5], _TORSO_COV_M2)
+            torso = projected_moments(cam, blobs[k, 5], _TORSO_COV_M2)
             out = tuple(Blob(b, Status.TRACKED if visible[b] else Status.LOST, float(px[b, 0]), float(px[b, 1]),
                              400 if visible[b] else 0, 400 if visible[b] else 0,
                              *(torso if b == 5 else (_DISC_400, 0.0, _DISC_400))) for b in range(6))
