@@ -22,10 +22,17 @@ camera's 2×3 Jacobian at the fused torso point. Three numbers per view against 
 three views or more give Σ₃ by least squares, and the major axis of its horizontal part is the
 body's left-right line, known up to its sign. The sign is the one nearer the current heading (or,
 before there is one, the hands' and feet's vector), and the axis joins that vector with
-`torso_weight`, full while its standard error (from the fit's residual and how well the views'
-directions pin it down) is within `torso_sigma_rad` (10°). Measured on
-the suite's takes against the performer's true facing: 6–12° median on `oi-zuki`, `walk` and the
-ring's front kick, where the heading from the hands and feet was 22–41° off. A pinhole J (no
+`torso_weight` (four foot pairs' worth), full while its standard error (from the fit's residual
+and how well the views' directions pin it down) is within `torso_sigma_rad` (20°). That σ is
+pessimistic where the arms stretch the blob differently in each view (`exercise`'s raised arms:
+σ ≈ 28° for a 3° error), so a 10° σ₀ left the axis too little say where the feet are wrong.
+Chosen on the whole suite (every clip, both rigs; the mean of the rows' median errors is 13.5° at
+2 and 10°, 11.2° at 4 and 20°, and 10.9–11.0° anywhere from 4 to 8 and 20° to 30°: a plateau,
+not a peak). Measured on the suite's takes against the performer's true facing: the karate
+clips 16–36° → 7–24° median on the arc, 25–44° → 16–43° on the ring, `walk` 9–10° on the arc,
+where the heading from the hands and feet alone was 22–46° off. Worse: `walk` on the ring,
+26 → 33° (long sleeves swung forward and back stretch the blob through the body in every view
+alike, so its σ does not show it). A pinhole J (no
 lens distortion, which moves a blob's shape by well under its own noise at these focal lengths)
 keeps it to a few small array operations a frame.
 
@@ -66,8 +73,8 @@ class HeadingConfig:
     lift_m: float = 0.12
     lifted_weight: float = 0.0
     start_weight: float = 0.5
-    torso_weight: float = 2.0
-    torso_sigma_rad: float = math.radians(10.0)
+    torso_weight: float = 4.0
+    torso_sigma_rad: float = math.radians(20.0)
     torso_every: int = 5
     initial_rad: float = 0.0
     enabled: bool = True
