@@ -436,9 +436,11 @@ def test_the_torso_axis_says_how_sure_it_is_four_cameras_90_degrees_apart_barely
 
 def test_the_torso_axis_sets_a_heading_the_feet_cannot_and_takes_its_sign_from_the_heading():
     """A karate stance: the feet front to back, so their left-right vector points 90° off; the
-    torso's axis, with the sign nearer the current heading, pulls the heading to within 30° of
-    the body's (its weight 2 against the feet's 1: 27° off; leaving out the feet where they run
-    across the torso's line measured worse on the suite's `walk` and ring rows)."""
+    torso's axis, with the sign nearer the current heading, pulls the heading to within 20° of
+    the body's (its weight 4 against the feet's 1: 14° off; leaving out the feet where they run
+    across the torso's line measured worse on the suite's `walk` and ring rows), and does so
+    with a 15° standard error too (the fit's σ is pessimistic where arms stretch the shirt's
+    blob: at the old 10° σ₀ and weight 2 that axis counted 0.9 and the heading stayed 48° off)."""
     truth = math.radians(30.0)
     fwd = np.array([-math.sin(truth), math.cos(truth), 0.0])
     blobs = BLOBS.copy()
@@ -449,14 +451,19 @@ def test_the_torso_axis_sets_a_heading_the_feet_cannot_and_takes_its_sign_from_t
     config = HeadingConfig()
     state = HeadingState(math.radians(10.0), 0)
     feet_only = state
-    with_torso = state
+    with_torso = wide = old = state
     axis = (truth + math.pi) % math.pi                        # a line: either sign
+    previous = HeadingConfig(torso_weight=2.0, torso_sigma_rad=math.radians(10.0))
     for k in range(1, 61):
         t = k * PERIOD_NS
         h_feet, feet_only = estimate(blobs, good, feet_only, t, config)
         h_torso, with_torso = estimate(blobs, good, with_torso, t, config, (axis, math.radians(3.0)))
-    assert abs(math.degrees(h_torso - truth)) < 30.0 and abs(math.degrees(h_feet - truth)) > 85.0, \
+        h_wide, wide = estimate(blobs, good, wide, t, config, (axis, math.radians(15.0)))
+        h_old, old = estimate(blobs, good, old, t, previous, (axis, math.radians(15.0)))
+    assert abs(math.degrees(h_torso - truth)) < 20.0 and abs(math.degrees(h_feet - truth)) > 85.0, \
         (math.degrees(h_feet), math.degrees(h_torso))
+    assert abs(math.degrees(h_wide - truth)) < 20.0 < 40.0 < abs(math.degrees(h_old - truth)), \
+        (math.degrees(h_wide), math.degrees(h_old))
     # The other sign of the same line is never taken while the heading is within 90° of it.
     flipped = HeadingState(truth + math.radians(80.0), 0)
     h, _ = estimate(blobs, good, flipped, PERIOD_NS, HeadingConfig(torso_weight=100.0), (axis, math.radians(3.0)))
