@@ -20,8 +20,12 @@ wider across the body than through it (a chest is ~0.35 m by ~0.22 m), and every
 second moments, which are the projection of the blob's 3-D covariance: Σ₂ = J Σ₃ Jᵀ, J the
 camera's 2×3 Jacobian at the fused torso point. Three numbers per view against six unknowns, so
 three views or more give Σ₃ by least squares, and the major axis of its horizontal part is the
-body's left-right line, known up to its sign. The sign is the one nearer the current heading (or,
-before there is one, the hands' and feet's vector), and the axis joins that vector with
+body's left-right line, known up to its sign. The sign is the one nearer the frame's own hands'
+and feet's vector where that runs within `torso_sign_rad` (60°) of the line, else the one nearer
+the current heading: from the heading alone, a heading once reversed (labels crossed at start-up,
+say) stayed reversed for good, the torso outvoting the feet (6 of the suite's 10 arc rows started
+reversed never came back; now all 20 are right within 1.7 s, and `walk` on the ring went 33 → 19°,
+its heading no longer dragging the line's sign). The axis joins that vector with
 `torso_weight` (four foot pairs' worth), full while its standard error (from the fit's residual
 and how well the views' directions pin it down) is within `torso_sigma_rad` (20°). That σ is
 pessimistic where the arms stretch the blob differently in each view (`exercise`'s raised arms:
@@ -30,9 +34,9 @@ Chosen on the whole suite (every clip, both rigs; the mean of the rows' median e
 2 and 10°, 11.2° at 4 and 20°, and 10.9–11.0° anywhere from 4 to 8 and 20° to 30°: a plateau,
 not a peak). Measured on the suite's takes against the performer's true facing: the karate
 clips 16–36° → 7–24° median on the arc, 25–44° → 16–43° on the ring, `walk` 9–10° on the arc,
-where the heading from the hands and feet alone was 22–46° off. Worse: `walk` on the ring,
-26 → 33° (long sleeves swung forward and back stretch the blob through the body in every view
-alike, so its σ does not show it). A pinhole J (no
+where the heading from the hands and feet alone was 22–46° off. Weakest: `walk` on the ring,
+19° (21° from the hands and feet alone): long sleeves swung forward and back stretch the blob
+through the body in every view alike, so its σ does not show it. A pinhole J (no
 lens distortion, which moves a blob's shape by well under its own noise at these focal lengths)
 keeps it to a few small array operations a frame.
 
@@ -62,7 +66,9 @@ class HeadingConfig:
     (`torso_axis`) against a foot pair, 0 to leave it out; torso_sigma_rad: the axis's standard
     error up to which it counts fully (beyond, as (σ₀/σ)²); torso_every: the axis is measured on
     every n-th pose and held between (a line that turns slower than the filter's `tau_s` needs no
-    more, and it is the heading's one costly part: ~35 µs with 8 cameras). enabled: False keeps
+    more, and it is the heading's one costly part: ~35 µs with 8 cameras). torso_sign_rad: the
+    frame's own hands' and feet's vector, with at least `start_weight`, gives the torso's line its
+    sign when within this angle of it (else the current heading does). enabled: False keeps
     `initial_rad`."""
 
     tau_s: float = 0.25
@@ -76,6 +82,7 @@ class HeadingConfig:
     torso_weight: float = 4.0
     torso_sigma_rad: float = math.radians(20.0)
     torso_every: int = 5
+    torso_sign_rad: float = math.radians(60.0)
     initial_rad: float = 0.0
     enabled: bool = True
 
@@ -84,6 +91,8 @@ class HeadingConfig:
             raise ValueError("tau_s, max_rate_rad_s, feet_sep_m and hands_sep_m must be > 0")
         if not (self.hands_weight >= 0 and self.lift_m > 0 and self.lifted_weight >= 0 and self.start_weight >= 0 and math.isfinite(self.initial_rad)):
             raise ValueError("hands_weight >= 0, lift_m > 0, start_weight >= 0 and a finite initial_rad")
+        if not 0 <= self.torso_sign_rad <= math.pi / 2:
+            raise ValueError(f"HeadingConfig: torso_sign_rad must be in [0, π/2], got {self.torso_sign_rad!r}")
         if not (self.torso_weight >= 0 and self.torso_sigma_rad > 0 and isinstance(self.torso_every, int)
                 and self.torso_every >= 1):
             raise ValueError(f"HeadingConfig: torso_weight >= 0, torso_sigma_rad > 0 and torso_every a whole number "
@@ -188,7 +197,13 @@ def estimate(blobs_m: np.ndarray, good: np.ndarray, state: HeadingState, t_ns: i
     angle, weight = measure(blobs_m, good, config)
     if torso is not None and config.torso_weight > 0 and torso[1] < math.inf:
         ref = state.heading_rad if state.heading_rad is not None else (angle if weight > 0 else None)
-        if ref is not None:          # the sign: the one nearer what the body faces now
+        # The sign: this frame's own left-right vector's where it says enough and runs along the
+        # line (feet side by side), else the current heading's (a stance across it says nothing).
+        # Never only the heading's: a heading once reversed would keep its torso reversed.
+        if weight >= config.start_weight and abs(abs(_wrap(torso[0] - angle)) - math.pi / 2) > \
+                math.pi / 2 - config.torso_sign_rad:
+            ref = angle
+        if ref is not None:
             axis = torso[0] if abs(_wrap(torso[0] - ref)) <= math.pi / 2 else _wrap(torso[0] + math.pi)
             wt = config.torso_weight * min(1.0, (config.torso_sigma_rad / max(torso[1], 1e-9)) ** 2)
             vx = weight * math.cos(angle) + wt * math.cos(axis)

@@ -470,6 +470,30 @@ def test_the_torso_axis_sets_a_heading_the_feet_cannot_and_takes_its_sign_from_t
     assert abs(math.degrees(h - truth)) < 80.0
 
 
+def test_a_reversed_heading_comes_back_when_the_feet_stand_across_the_torso_line():
+    """A heading that starts reversed (labels crossed at start-up, say): the torso's line takes
+    its sign from the frame's own feet where they run along it, so the heading comes back within
+    1 s. Signed from the heading alone (torso_sign_rad = 0) the torso outvotes the feet and the
+    heading stays reversed for good (6 of the suite's 10 arc rows did)."""
+    truth = math.radians(30.0)
+    right = np.array([math.cos(truth), math.sin(truth), 0.0])
+    blobs = BLOBS.copy()
+    blobs[3] = [0.0, 0.0, 0.05] - 0.12 * right               # feet side by side, 0.24 m apart
+    blobs[4] = [0.0, 0.0, 0.05] + 0.12 * right
+    blobs[1:3] = np.nan
+    good = np.array([True, False, False, True, True, True])
+    axis = (truth, math.radians(3.0))
+    for sign_rad, back in ((HeadingConfig().torso_sign_rad, True), (0.0, False)):
+        config = HeadingConfig(torso_sign_rad=sign_rad)
+        state = HeadingState(truth + math.pi, 0)
+        for k in range(1, 31):                                 # 1 s
+            h, state = estimate(blobs, good, state, k * PERIOD_NS, config, axis)
+        err = abs(math.degrees((h - truth + math.pi) % (2 * math.pi) - math.pi))
+        assert (err < 10.0) if back else (err > 170.0), (sign_rad, err)
+    with pytest.raises(ValueError, match="torso_sign_rad"):
+        HeadingConfig(torso_sign_rad=2.0)
+
+
 def test_the_pipeline_measures_the_torso_axis_every_fifth_pose_and_holds_it_between(monkeypatch):
     """The edges' moments reach the heading through the pipeline (the synthetic groups carry the
     torso's projected 3-D spread): measured on poses 0, 5, 10, ..., the same value used between."""
