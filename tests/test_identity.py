@@ -462,7 +462,7 @@ def test_the_torso_axis_sets_a_heading_the_feet_cannot_and_takes_its_sign_from_t
         h_old, old = estimate(blobs, good, old, t, previous, (axis, math.radians(15.0)))
     assert abs(math.degrees(h_torso - truth)) < 20.0 and abs(math.degrees(h_feet - truth)) > 85.0, \
         (math.degrees(h_feet), math.degrees(h_torso))
-    assert abs(math.degrees(h_wide - truth)) < 20.0 < 40.0 < abs(math.degrees(h_old - truth)), \
+    assert abs(math.degrees(h_wide - truth)) < 20.0 and abs(math.degrees(h_old - truth)) > 40.0, \
         (math.degrees(h_wide), math.degrees(h_old))
     # The other sign of the same line is never taken while the heading is within 90° of it.
     flipped = HeadingState(truth + math.radians(80.0), 0)
