@@ -77,6 +77,13 @@ rule below was measured on, and is needed by, some of its runs or held-out runs)
   is put right at the first crossing). For 10 frames a hidden blob stays in the k-means as a
   fixed centre coasting on its last velocity: the pixels that re-emerge there are its own, not
   its partner's, and it is back (REINITIALISED) once it shows 0.7 of its usual size.
+* Strays (feet). Two feet whose centroids lie in one region of sock pixels while a free region
+  of them (no tracker took it, touching none of the taken pixels) is larger than the smaller
+  blob's share: the smaller had strayed onto its partner, and it moves to that region
+  (REINITIALISED), its partner taking back the pixels it had lost (`_unshare`). Measured: seen
+  from behind, a kicking foot set down beside the standing one had its tracker come down on the
+  standing foot, keep a third of it for the rest of the take and leave the foot itself free
+  15 px away (the ring's `kick`, camera 3: 23 px median error on that foot).
 * Reliability (eq. 4): R = Ns when Ns ≥ `n_min`, else 0. A blob below n_min, or hidden, is LOST:
   it keeps its last position and moments, reports R = 0, and takes no part in the k-means
   until it is found again (a lost blob left where another passes would otherwise steal its
@@ -598,6 +605,10 @@ def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple
     pair = [j for j in range(nb) if kinds[j] != "head"]
     if len(pair) == 2 and tuple(pair) in touching:
         source = _occlusion(pair, kinds, tracks, config, n_out, xy, mom, status, contact, hidden)
+    floor = ("head" not in kinds) if on_floor is None else on_floor
+    if (floor and len(pair) == 2 and tuple(pair) in touching and not hidden and regions is not None
+            and taken is not None and all(status[j] != Status.LOST for j in pair)):
+        _unshare(mask, pts[taken], regions, rect, pair, labels, config, n_out, xy, mom, status, contact)
     missing = [j for j in range(nb) if status[j] == Status.LOST and j not in hidden]
     if missing:
         free = mask.copy()
@@ -608,7 +619,6 @@ def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple
             taken_mask = np.zeros_like(mask)
             taken_mask[t[:, 1], t[:, 0]] = 255
         view = [tracks[j if source is None else source[j]] for j in range(nb)]
-        floor = ("head" not in kinds) if on_floor is None else on_floor
         _recover(free, taken_mask, labels, rect, missing, kinds, tuple(view), status, config, midline_x, n_out, xy,
                  mom, floor)
     if shade is not None:
@@ -898,6 +908,65 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
         n_out[j] = len(pts)
         xy[j], mom[j] = (mx, my), m2
         status[j] = Status.REINITIALISED
+
+
+def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect: tuple[int, int, int, int],
+             pair: list[int], labels: np.ndarray | None, config: TrackerConfig, n_out: list[int], xy: list, mom: list,
+             status: list[Status], contact: list[bool]) -> None:
+    """Two feet tracked on one foot: both blobs' centroids lie in one region of the class while
+    a free region of it (no tracker took it, touching none of the taken pixels, not enclosed by
+    another class) is larger than the smaller blob's share. Then the smaller blob had strayed
+    onto its partner (a kicking foot set down beside the standing one, seen from behind: its
+    tracker came down on the standing foot and kept a third of it for the rest of the take,
+    while the foot itself stood free 15 px away) and is moved to that region (REINITIALISED);
+    the other takes back the pixels it had lost to it. In place; pts are the N×2 taken pixels."""
+    x0, y0 = rect[0], rect[1]
+    h, w = mask.shape
+
+    def region_at(j: int) -> int:
+        cx, cy = int(round(xy[j][0] - x0)), int(round(xy[j][1] - y0))
+        return int(regions[cy, cx]) if 0 <= cx < w and 0 <= cy < h and mask[cy, cx] else 0
+
+    shared = region_at(pair[0])
+    if shared == 0 or shared != region_at(pair[1]):
+        return
+    small, big = sorted(pair, key=lambda j: n_out[j])
+    free = mask.copy()
+    free[taken_pts[:, 1], taken_pts[:, 0]] = 0
+    free[regions == shared] = 0
+    n, cc, stats, _ = cv2.connectedComponentsWithStats(cv2.dilate(free, _K3), connectivity=8)
+    if n < 2:
+        return
+    cc = cv2.bitwise_and(cc, cc, mask=free)
+    sizes = np.bincount(cc.ravel(), minlength=n)
+    cand = [k for k in range(1, n) if sizes[k] >= config.n_min and sizes[k] > n_out[small]]
+    if cand and labels is not None:
+        other = cv2.compare(labels, OTHER, cv2.CMP_EQ)
+        cand = [k for k in cand if _enclosed(cc, k, stats[k], other) < _MAX_ENCLOSED]
+    if cand:
+        taken_mask = np.zeros_like(mask)
+        taken_mask[taken_pts[:, 1], taken_pts[:, 0]] = 255
+        near = cv2.dilate(taken_mask, np.ones((5, 5), np.uint8))
+        cand = [k for k in cand if not _touches(cc, k, stats[k], near)]
+    if not cand:
+        return
+    k = max(cand, key=lambda c: int(sizes[c]))
+    # The partner's share and the stray's, as one: n-weighted means and second moments.
+    na, nb_ = n_out[big], n_out[small]
+    tot = na + nb_
+    (ax, ay), (bx, by) = xy[big], xy[small]
+    mx, my = (na * ax + nb_ * bx) / tot, (na * ay + nb_ * by) / tot
+    (a11, a12, a22), (b11, b12, b22) = mom[big], mom[small]
+    dax, day, dbx, dby = ax - mx, ay - my, bx - mx, by - my
+    mom[big] = ((na * (a11 + dax * dax) + nb_ * (b11 + dbx * dbx)) / tot,
+                (na * (a12 + dax * day) + nb_ * (b12 + dbx * dby)) / tot,
+                (na * (a22 + day * day) + nb_ * (b22 + dby * dby)) / tot)
+    xy[big], n_out[big] = (mx, my), tot
+    p = cv2.findNonZero(cv2.compare(cc, k, cv2.CMP_EQ)).reshape(-1, 2)
+    cxs, cys, m2 = _stats(p[:, 0].astype(np.float64) + x0, p[:, 1].astype(np.float64) + y0)
+    n_out[small], xy[small], mom[small] = len(p), (cxs, cys), m2
+    status[small] = Status.REINITIALISED
+    contact[small] = contact[big] = False
 
 
 def _by_last_position(sides: list[int], cand: list[int], cents: np.ndarray, origin: tuple[int, int],

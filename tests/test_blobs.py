@@ -15,6 +15,7 @@ import math
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -247,6 +248,49 @@ def test_a_blob_keeps_one_region_and_leaves_the_other_to_its_partner():
                       regions=(mask > 0).astype(np.uint16) * np.array([1] * 30 + [2] * 50, np.uint16)[None, :])
     assert res.n[0] == 40 and res.xy[0] == pytest.approx((23.5, 32.0))
     assert res.status[1] == Status.REINITIALISED and res.xy[1] == pytest.approx((38.5, 32.0))
+
+
+def _regions(mask: np.ndarray) -> np.ndarray:
+    """track_blobs' regions: the mask's pieces, those a pixel apart counted as one."""
+    _, regions = cv2.connectedComponents(cv2.dilate(mask, np.ones((3, 3), np.uint8)), connectivity=8,
+                                         ltype=cv2.CV_16U)
+    return regions
+
+
+def test_a_foot_tracked_on_its_partner_moves_to_the_free_foot():
+    """Both feet's trackers on one foot (a kicking foot set down beside the standing one, its
+    tracker on the standing foot's toe), the other foot free 20 px away: the smaller share moves
+    to the free foot, and the standing foot takes back all its pixels. Without a free foot
+    larger than that share, nothing moves (two feet side by side, a stray speck of sock)."""
+    mask = np.zeros((60, 80), np.uint8)
+    _square(mask, 20, 30, 10, 5)                                  # the standing foot (50 px)
+    _square(mask, 50, 30, 8, 5)                                   # the set-down foot, free (40 px)
+    m = (5.25, 0.0, 2.0)
+    # Their usual sizes have come down to their shares (so the stray is not taken for hidden).
+    standing = BlobTrack(23.0, 32.0, 0.0, 0.0, 30, m, m, True, True, 0, 30.0)
+    stray = BlobTrack(28.5, 32.0, 0.0, 0.0, 20, (1.25, 0.0, 2.0), (1.25, 0.0, 2.0), True, True, 0, 20.0)
+    res = track_class(mask, (0, 0, 80, 60), (standing, stray), ("left", "right"), TrackerConfig(), 40.0,
+                      regions=_regions(mask))
+    assert res.status == (Status.TRACKED, Status.REINITIALISED), res
+    assert res.n == (50, 40) and res.xy[0] == pytest.approx((24.5, 32.0)) and res.xy[1] == pytest.approx((53.5, 32.0))
+    assert res.moments[0] == pytest.approx((8.25, 0.0, 2.0)) and res.contact == (False, False)
+    # The same pair with only a 3×3 speck free (smaller than the stray's share): they stay.
+    speck = np.zeros((60, 80), np.uint8)
+    _square(speck, 20, 30, 10, 5)
+    _square(speck, 50, 30, 3, 3)
+    res = track_class(speck, (0, 0, 80, 60), (standing, stray), ("left", "right"), TrackerConfig(n_min=5), 40.0,
+                      regions=_regions(speck))
+    assert res.status == (Status.TRACKED, Status.TRACKED) and res.xy[1][0] < 31.0, res
+    # Two feet side by side, each on its own, and a third free piece: each keeps its own foot.
+    apart = np.zeros((60, 80), np.uint8)
+    _square(apart, 20, 30, 8, 5)
+    _square(apart, 31, 30, 8, 5)
+    _square(apart, 60, 30, 8, 5)
+    own = (BlobTrack(23.5, 32.0, 0.0, 0.0, 40, m, m, True, True, 0, 40.0),
+           BlobTrack(34.5, 32.0, 0.0, 0.0, 40, m, m, True, True, 0, 40.0))
+    res = track_class(apart, (0, 0, 80, 60), own, ("left", "right"), TrackerConfig(), 40.0, regions=_regions(apart))
+    assert res.status == (Status.TRACKED, Status.TRACKED), res
+    assert res.xy[0] == pytest.approx((23.5, 32.0)) and res.xy[1] == pytest.approx((34.5, 32.0)), res
 
 
 def test_a_skin_fringe_along_the_shirt_is_no_hand():
