@@ -919,7 +919,8 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
     onto its partner (a kicking foot set down beside the standing one, seen from behind: its
     tracker came down on the standing foot and kept a third of it for the rest of the take,
     while the foot itself stood free 15 px away) and is moved to that region (REINITIALISED);
-    the other takes back the pixels it had lost to it. In place; pts are the N×2 taken pixels."""
+    the other takes back the pixels it had lost to it. In place. taken_pts: N×2 (x, y) rectangle
+    pixels the trackers took; regions: the rectangle's h×w region labels (`track_blobs`)."""
     x0, y0 = rect[0], rect[1]
     h, w = mask.shape
 
