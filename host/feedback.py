@@ -9,10 +9,16 @@ tells each edge (`hal.wire.Correction`, on the link the edge sends from):
   to rename them, once, then not again for `cooldown_s` (its next frames show whether it took);
   its 2-D tracker then goes on under the names every view agrees on, and its own occlusion and
   recovery rules (which depend on which hand is the near one) work again;
-* view: every `view_interval_s`, while the heading is known, where each camera now stands as the
-  subject faces it (`view_deg`: 0 in front, positive towards the subject's right), so an edge
-  whose performer has turned uses the right side for its start-up naming and depth order; a
-  rig's `[tracker] view_deg` becomes only the starting value.
+* view: every `view_interval_s`, while the heading is known and settled, where each camera now
+  stands as the subject faces it (`view_deg`: 0 in front, positive towards the subject's right),
+  so an edge whose performer has turned uses the right side for its start-up naming and depth
+  order; a rig's `[tracker] view_deg` becomes only the starting value. Settled: the heading has
+  turned less than `view_settle_rad` over the last `view_interval_s`. A heading that is swinging
+  is behind the body (a roundhouse kick turns it ~100° in 0.7 s), and an edge told a wrong side
+  names its hands by it: in the live `mawashi-geri` demo one camera's hands were crossed and
+  another's left-hand tracker strayed for 1.1 s, and fusion kept their ghost (left hand p95 621
+  mm; with no views at all, or only settled ones, 64 mm). A performer turning on the spot
+  (`turn`, ~14° in 0.5 s) still gets every view.
 
 A pose sink (`__call__(pose)`): decisions are pure functions of the poses (their capture times
 as the clock); sending is `send(camera_id, bytes)`, which never blocks (UDP).
@@ -20,8 +26,10 @@ as the clock); sending is `send(camera_id, bytes)`, which never blocks (UDP).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -40,16 +48,21 @@ logger = logging.getLogger(__name__)
 class FeedbackConfig:
     """streak: poses in a row a camera's pair must be found crossed before it is told. cooldown_s:
     after telling, how long before telling it again. view_interval_s: how often the views are
-    sent. enabled: False sends nothing."""
+    sent. view_settle_rad: the most the heading may have turned over the last view_interval_s
+    for views to be sent (module docstring; π sends them however it turns). enabled: False
+    sends nothing."""
 
     streak: int = 3
     cooldown_s: float = 0.5
     view_interval_s: float = 0.5
+    view_settle_rad: float = math.radians(20.0)
     enabled: bool = True
 
     def __post_init__(self) -> None:
         if self.streak < 1 or not (self.cooldown_s >= 0 and self.view_interval_s > 0):
             raise ValueError("streak >= 1, cooldown_s >= 0 and view_interval_s > 0")
+        if not 0 < self.view_settle_rad <= math.pi:
+            raise ValueError(f"view_settle_rad must be in (0, π], got {self.view_settle_rad!r}")
 
 
 class EdgeFeedback:
@@ -67,6 +80,7 @@ class EdgeFeedback:
         self._streak = np.zeros((C, 2), dtype=np.int64)
         self._told_ns = np.full((C, 2), np.iinfo(np.int64).min // 2, dtype=np.int64)
         self._view_ns: int | None = None
+        self._recent: collections.deque[tuple[int, float]] = collections.deque()   # (t_ns, heading) over an interval
         self._sequence = [0] * C
         self.swaps_sent = 0
         self.views_sent = 0
@@ -104,7 +118,15 @@ class EdgeFeedback:
             self._streak[c][due] = 0
             self.swaps_sent += 1
         interval = round(self.config.view_interval_s * 1e9)
-        if getattr(pose, "heading_known", False) and (self._view_ns is None or t - self._view_ns >= interval):
+        if not getattr(pose, "heading_known", False):
+            return
+        heading = float(pose.heading_rad)
+        recent = self._recent
+        recent.append((t, heading))
+        while t - recent[0][0] > interval:
+            recent.popleft()
+        turned = max(abs((h - heading + math.pi) % (2.0 * math.pi) - math.pi) for _, h in recent)
+        if turned <= self.config.view_settle_rad and (self._view_ns is None or t - self._view_ns >= interval):
             self._view_ns = t
             subject = pose.blobs_m[5]
             if not np.isfinite(subject).all():

@@ -7,6 +7,7 @@ from __future__ import annotations
 from types import MappingProxyType
 
 import numpy as np
+import pytest
 
 from hal import wire
 from hal.calibration import arc_rig
@@ -66,6 +67,34 @@ def test_views_follow_the_heading_and_edges_without_clock_sync_are_not_told():
         assert abs(v - expect) < 1e-3
     fb(FakePose(2, none, heading_known=True, heading_rad=np.pi))
     assert len(sent) == 3                                  # not again within 0.5 s
+
+
+def test_views_wait_while_the_heading_swings_and_follow_once_it_settles():
+    """A heading turning 90° in 0.5 s (a roundhouse kick) is behind the body: no view is sent
+    while it has turned more than view_settle_rad (20°) over the last 0.5 s; once it has turned
+    less than that, views go out again, every 0.5 s. A slow turn (10° in 0.5 s) gets them all."""
+    sent = []
+    fb = EdgeFeedback(arc_rig(4), lambda c, data: sent.append((c, wire.decode_message(data))) or True,
+                      lambda c: 7, FeedbackConfig(view_interval_s=0.5))
+    none = np.zeros((4, 2), dtype=bool)
+    fb(FakePose(0, none, heading_known=True, heading_rad=0.0))
+    assert len(sent) == 4                                  # the first known heading: one view each
+    for k in range(1, 16):                                 # 90° over the next 0.5 s (pose 15: 90°)
+        fb(FakePose(k, none, heading_known=True, heading_rad=np.radians(6.0 * k)))
+    assert len(sent) == 4
+    for k in range(16, 27):                                # held at 90°: 0.5 s ago it was < 70°
+        fb(FakePose(k, none, heading_known=True, heading_rad=np.radians(90.0)))
+    assert len(sent) == 4
+    fb(FakePose(27, none, heading_known=True, heading_rad=np.radians(90.0)))
+    assert len(sent) == 8                                  # 0.5 s ago 72°: settled, where it faces now
+    assert {round(m.view_deg) for _, m in sent[4:]} != {round(m.view_deg) for _, m in sent[:4]}
+    slow = []
+    fb = EdgeFeedback(arc_rig(4), lambda c, data: slow.append(c) or True, lambda c: 7, FeedbackConfig(view_interval_s=0.5))
+    for k in range(61):                                    # 10° per 0.5 s for 2 s
+        fb(FakePose(k, none, heading_known=True, heading_rad=np.radians(10.0 * k / 15.0)))
+    assert len(slow) == 4 * 4                              # poses 0, 16, 32, 48: every view interval
+    with pytest.raises(ValueError, match="view_settle_rad"):
+        FeedbackConfig(view_settle_rad=0.0)
 
 
 def test_the_edge_takes_the_newest_correction_for_its_own_process_only():
