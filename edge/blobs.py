@@ -826,10 +826,7 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
     """Start-up / recovery heuristics on the class pixels no tracked blob took (`free`; `taken`:
     those it took, or None), both h×w masks of the rectangle. See the module docstring."""
     seen = [t.seen for t in tracks]
-    # Pieces of one blob a pixel apart (a shaded band across a head) count as one.
-    n, cc, stats, cents = cv2.connectedComponentsWithStats(cv2.dilate(free, _K3), connectivity=8)
-    cc = cv2.bitwise_and(cc, cc, mask=free)
-    sizes = np.bincount(cc.ravel(), minlength=n) if n > 1 else np.zeros(1, np.int64)
+    n, cc, stats, cents, sizes = _free_pieces(free)
     cand = [k for k in range(1, n) if sizes[k] >= config.n_min]
     if not cand:
         return
@@ -848,9 +845,7 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
         if not cand:
             return
     if taken is not None:
-        # A piece touching a tracked blob is a part of it the search range left out, not a new blob.
-        near = cv2.dilate(taken, np.ones((5, 5), np.uint8))
-        cand = [k for k in cand if not _touches(cc, k, stats[k], near)]
+        cand = _apart_from(cand, cc, stats, taken)
         if not cand:
             return
     x0, y0, _, h = rect
@@ -910,6 +905,22 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
         status[j] = Status.REINITIALISED
 
 
+def _free_pieces(free: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The connected pieces of the h×w `free` mask, those a pixel apart counted as one (a shaded
+    band across a head): (count with the background, labels, stats, centroids, pixel counts)."""
+    n, cc, stats, cents = cv2.connectedComponentsWithStats(cv2.dilate(free, _K3), connectivity=8)
+    cc = cv2.bitwise_and(cc, cc, mask=free)
+    sizes = np.bincount(cc.ravel(), minlength=n) if n > 1 else np.zeros(1, np.int64)
+    return n, cc, stats, cents, sizes
+
+
+def _apart_from(cand: list[int], cc: np.ndarray, stats: np.ndarray, taken: np.ndarray) -> list[int]:
+    """The candidate pieces not touching the `taken` mask: a piece touching a tracked blob is a
+    part of it the search range left out, not a new blob."""
+    near = cv2.dilate(taken, np.ones((5, 5), np.uint8))
+    return [k for k in cand if not _touches(cc, k, stats[k], near)]
+
+
 def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect: tuple[int, int, int, int],
              pair: list[int], labels: np.ndarray | None, config: TrackerConfig, n_out: list[int], xy: list, mom: list,
              status: list[Status], contact: list[bool]) -> None:
@@ -935,11 +946,7 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
     free = mask.copy()
     free[taken_pts[:, 1], taken_pts[:, 0]] = 0
     free[regions == shared] = 0
-    n, cc, stats, _ = cv2.connectedComponentsWithStats(cv2.dilate(free, _K3), connectivity=8)
-    if n < 2:
-        return
-    cc = cv2.bitwise_and(cc, cc, mask=free)
-    sizes = np.bincount(cc.ravel(), minlength=n)
+    n, cc, stats, _, sizes = _free_pieces(free)
     cand = [k for k in range(1, n) if sizes[k] >= config.n_min and sizes[k] > n_out[small]]
     if cand and labels is not None:
         other = cv2.compare(labels, OTHER, cv2.CMP_EQ)
@@ -947,8 +954,7 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
     if cand:
         taken_mask = np.zeros_like(mask)
         taken_mask[taken_pts[:, 1], taken_pts[:, 0]] = 255
-        near = cv2.dilate(taken_mask, np.ones((5, 5), np.uint8))
-        cand = [k for k in cand if not _touches(cc, k, stats[k], near)]
+        cand = _apart_from(cand, cc, stats, taken_mask)
     if not cand:
         return
     k = max(cand, key=lambda c: int(sizes[c]))
