@@ -17,8 +17,9 @@ tells each edge (`hal.wire.Correction`, on the link the edge sends from):
   is behind the body (a roundhouse kick turns it ~100° in 0.7 s), and an edge told a wrong side
   names its hands by it: in the live `mawashi-geri` demo one camera's hands were crossed and
   another's left-hand tracker strayed for 1.1 s, and fusion kept their ghost (left hand p95 621
-  mm; with no views at all, or only settled ones, 64 mm). A performer turning on the spot
-  (`turn`, ~14° in 0.5 s) still gets every view.
+  mm in 10 of 10 runs; with only settled views 64 mm in 2 of 4, so a settled view can still
+  mislead; with no views at all 64 mm in 3 of 3, including edges on other clocks). A performer
+  turning on the spot (`turn`, ~14° in 0.5 s) still gets every view.
 
 A pose sink (`__call__(pose)`): decisions are pure functions of the poses (their capture times
 as the clock); sending is `send(camera_id, bytes)`, which never blocks (UDP).
