@@ -197,7 +197,10 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
     partner that says nothing about names; without the rays `r` every one counts. Measured on
     the suite's takes: 9–57 % of frames are suspect. (Narrower tests, a jump only towards the
     partner or a thrown-out ray only when the same camera's partner ray is thrown out too, missed
-    real swaps: the roundhouse kick's hands on the ring fell to 65 %.)"""
+    real swaps: the roundhouse kick's hands on the ring fell to 65 %.) And two thrown-out rays of
+    the pair, from two cameras, that meet (`_thrown_meet`): a ghost made of a crossed view and a
+    straight one displaces the blob's real rays, which pass near neither point, but the crossed
+    view's other ray meets them where the blob is."""
     if predicted_m is None:
         return True
     pts = fused.points_m.tolist()
@@ -225,6 +228,39 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
                 o, d = r.o[:, thrown].T, r.d[:, b, thrown].T
                 if any(ray_distance(o, d, np.asarray(q)).min() < near for q in qs):
                     return True
+    if r is not None:
+        for a, b in PAIRS:
+            if _thrown_meet(r, fused, a, b, near):
+                return True
+    return False
+
+
+def _thrown_meet(r: Rays, fused, a: int, b: int, near_m: float) -> bool:
+    """Whether two rays of the pair (a, b) that fusion threw out, from two cameras, meet each
+    other (within near_m, in front of both): a point of the pair that the fused points leave
+    unexplained. It is what a crossed view looks like when the crossed view and a straight one
+    made a ghost of one blob: the crossed view's other ray and the ray the ghost displaced meet
+    where that blob really is (the live roundhouse kick, 1.1 s of a left hand 0.6 m off)."""
+    rel, used = r.reliability, fused.used
+    thrown = [(b_, c) for b_ in (a, b) for c in np.flatnonzero((rel[b_] > 0) & ~used[b_]).tolist()]
+    if len(thrown) < 2:
+        return False
+    for i in range(len(thrown)):
+        bi, ci = thrown[i]
+        for j in range(i + 1, len(thrown)):
+            bj, cj = thrown[j]
+            if ci == cj:
+                continue
+            o1, d1, o2, d2 = r.o[:, ci], r.d[:, bi, ci], r.o[:, cj], r.d[:, bj, cj]
+            w = o1 - o2
+            k = float(d1 @ d2)
+            den = 1.0 - k * k
+            if den < 1e-9:
+                continue
+            t1 = (k * float(d2 @ w) - float(d1 @ w)) / den
+            t2 = (float(d2 @ w) - k * float(d1 @ w)) / den
+            if t1 > 0 and t2 > 0 and float(np.linalg.norm(w + t1 * d1 - t2 * d2)) < near_m:
+                return True
     return False
 
 

@@ -389,6 +389,48 @@ def test_a_thrown_out_view_through_the_partners_prediction_makes_the_frame_suspe
     assert not suspect(clean, BLOBS.copy(), config, rays(cache, observe(rig, BLOBS)))
 
 
+
+def test_two_thrown_out_views_that_meet_make_the_frame_suspect_a_ghost_of_a_crossed_view():
+    """The live roundhouse kick on the arc: camera 2 had the hands crossed and camera 1's
+    left-hand tracker was on a shin. Camera 2's crossed 'left hand' (the right hand's pixels)
+    met camera 3's left hand on one epipolar plane, so fusion put the left hand there, a ghost
+    on the far side of the body, and threw out camera 0's left hand, which came back later, and
+    camera 2's 'right hand'. Neither thrown ray passes near the partner: the frame passed as
+    clean for 1.1 s while the ghost drifted 0.6 m from the hand. The two thrown rays meet where
+    the left hand is: that makes it suspect, and the search puts camera 2 right."""
+    from host.fusion import Fused3D
+    from host.identity import ray_distance, suspect
+
+    rig = arc_rig(4)
+    cache = RigCache.of(rig)
+    config = IdentityConfig()
+    obs = observe(rig, BLOBS, crossed=(2,), hidden=((1, 1),))
+    r = rays(cache, obs)
+    left, right = BLOBS[1], BLOBS[2]
+    points = BLOBS.copy()
+    d3 = r.d[:, 1, 3]
+    points[1] = left + 0.25 * d3                        # on camera 3's left-hand ray, 25 cm farther
+    near = config.inlier_sigmas * config.sigma_ray_m
+    used = np.ones((6, 4), dtype=bool)
+    used[1] = [False, False, True, True]                # the ghost's pair
+    used[2, 2] = False                                  # camera 2's "right hand": the left hand's ray
+    fused = Fused3D("lsq", points, np.ones(6, dtype=bool), used, np.zeros(6), used.sum(axis=1), np.full(6, 4))
+    fused.n_candidates[1] = 3                           # camera 1 did not see it
+    predicted = points.copy()                           # the ghost drifted there: no jump
+    for c, b, other in ((0, 1, 2), (2, 2, 1)):          # neither thrown ray is near the partner
+        assert ray_distance(r.o[:, c], r.d[:, b, c], points[other]) > near
+        assert ray_distance(r.o[:, c], r.d[:, b, c], predicted[other]) > near
+    assert suspect(fused, predicted, config, r)
+    only_one = Fused3D("lsq", points, fused.valid, used | (np.arange(4) == 0)[None, :], fused.residual_m,
+                       fused.n_rays, fused.n_candidates)      # camera 0's left hand used after all
+    assert not suspect(only_one, predicted, config, r)
+    # Caught while the ghost is still near the hand (the prediction follows it), the search
+    # finds camera 2 crossed.
+    early = BLOBS.copy()
+    early[1] = left + 0.1 * d3
+    _, relabel = resolve(cache, obs, early, config, r)
+    assert relabel.crossed[:, 0].tolist() == [False, False, True, False]
+
 def _torso_moments(rig, point, heading_rad, across=0.09, through=0.055, up=0.12):
     """Each camera's second moments (sxx, sxy, syy) of a torso whose 3-D covariance is wide across
     the body facing `heading_rad`: the covariance carried through the camera's own (distorted)
