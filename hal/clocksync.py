@@ -32,6 +32,7 @@ conversion exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -352,9 +353,10 @@ class SyncClient:
             return
         if isinstance(reply, wire.Correction):
             with self._lock:
+                pending = self._correction
                 if reply.camera_id == self.camera_id and reply.epoch == self.epoch and (
-                        self._correction is None or reply.sequence != self._correction.sequence):
-                    self._correction = reply
+                        pending is None or reply.sequence != pending.sequence):
+                    self._correction = reply if pending is None else _merged(pending, reply)
                     self.corrections += 1
             return
         if not isinstance(reply, wire.SyncReply):
@@ -416,8 +418,11 @@ class SyncClient:
             return SyncStats(self._requests, self._replies, self._stale, since, answers, self._model)
 
     def take_correction(self) -> wire.Correction | None:
-        """The host's newest correction for this edge (`hal.wire.Correction`) since the last call,
-        or None: the agent applies it before its next frame."""
+        """The host's corrections for this edge (`hal.wire.Correction`) since the last call, as
+        one, or None: the agent applies it before its next frame. A rename is kept until taken
+        and the newest view wins: the host sends a rename and the views as separate messages,
+        and a view arriving in the same frame interval must not drop the rename (the host only
+        tells a camera again after its cooldown, half a second of crossed names)."""
         with self._lock:
             c, self._correction = self._correction, None
             return c
@@ -476,3 +481,12 @@ def models_summary(models: Mapping[int, ClockModel]) -> str:
     """One line per camera's model, for logs."""
     return "; ".join(f"camera {c}: offset {m.offset_ns / 1e6:+.3f} ms ± {m.uncertainty_ns / 1e3:.0f} µs"
                      for c, m in sorted(models.items()) if m.synced) or "no clock models"
+
+
+def _merged(pending: wire.Correction, newer: wire.Correction) -> wire.Correction:
+    """Two corrections not yet taken, as one: either's renames, the newer view (if it has one)."""
+    return dataclasses.replace(newer, swap_hands=pending.swap_hands or newer.swap_hands,
+                               swap_feet=pending.swap_feet or newer.swap_feet,
+                               view_deg=newer.view_deg if newer.view_deg is not None else pending.view_deg,
+                               t_capture_ns=newer.t_capture_ns if newer.swap_hands or newer.swap_feet
+                               else pending.t_capture_ns)

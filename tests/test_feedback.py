@@ -97,7 +97,7 @@ def test_views_wait_while_the_heading_swings_and_follow_once_it_settles():
         FeedbackConfig(view_settle_rad=0.0)
 
 
-def test_the_edge_takes_the_newest_correction_for_its_own_process_only():
+def test_the_edge_takes_its_own_process_corrections_renames_kept_until_taken_the_newest_view():
     class Link:
         def send(self, data):
             return True
@@ -109,10 +109,19 @@ def test_the_edge_takes_the_newest_correction_for_its_own_process_only():
     client.handle(wire.encode_message(wire.Correction(1, 99, 1, swap_hands=True)), 0)    # another process's
     client.handle(wire.encode_message(wire.Correction(2, 55, 1, swap_hands=True)), 0)    # another camera's
     assert client.take_correction() is None
-    client.handle(wire.encode_message(wire.Correction(1, 55, 1, swap_feet=True)), 0)
+    client.handle(wire.encode_message(wire.Correction(1, 55, 1, swap_feet=True, t_capture_ns=5)), 0)
+    client.handle(wire.encode_message(wire.Correction(1, 55, 1, swap_feet=True, t_capture_ns=5)), 0)  # a duplicate
     client.handle(wire.encode_message(wire.Correction(1, 55, 2, view_deg=-30.0)), 0)
+    client.handle(wire.encode_message(wire.Correction(1, 55, 3, view_deg=-35.0)), 0)
+    # Between two frames: the rename is kept (a view in the same interval once dropped it) and
+    # the newest view wins.
     c = client.take_correction()
-    assert c.sequence == 2 and c.view_deg == -30.0 and client.take_correction() is None
+    assert (c.sequence, c.swap_feet, c.swap_hands, c.view_deg, c.t_capture_ns) == (3, True, False, -35.0, 5)
+    assert client.take_correction() is None
+    client.handle(wire.encode_message(wire.Correction(1, 55, 4, view_deg=10.0)), 0)
+    c = client.take_correction()
+    assert (c.swap_feet, c.view_deg) == (False, 10.0)                     # taken renames are not repeated
+    assert client.corrections == 4                                      # the duplicate not counted
 
 
 def test_swap_names_and_with_view_change_only_what_they_say():
