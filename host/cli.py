@@ -697,6 +697,10 @@ def bench(
     rigs: Annotated[str, typer.Option("--rigs", metavar="arc,ring", help="With --suite: the rigs.")] = "arc,ring",
     max_seconds: Annotated[float | None, typer.Option("--max-seconds", min=1.0, metavar="S",
                                                       help="With --suite: cut every clip to S seconds.")] = None,
+    live: Annotated[bool, typer.Option("--live", help="With --suite: also run every clip live, as the demo does "
+                                                      "(edge processes, UDP, the host's corrections back to the "
+                                                      "edges), scored the same way, a row under each (adds the "
+                                                      "clips' length and a set-up per clip).")] = False,
     flood: Annotated[str | None, typer.Option(
         "--flood", metavar="garbage|forged", help="Instead: the demo while one sender floods the host's port at "
                                                   "--flood-rate datagrams/s for 5 s: pose rate before, during, "
@@ -777,12 +781,14 @@ def bench(
         r = flood_bench.auth_cost()
         typer.echo(json.dumps(r, sort_keys=True) if as_json else flood_bench.format_auth(r))
         return
+    if live and not suite:
+        raise typer.BadParameter("--live runs the suite's clips live: give it with --suite", param_hint="'--live'")
     if suite:
         from host.bench import suite as motion_suite
 
         result = motion_suite.run(clips=[c.strip() for c in clips.split(",")] if clips else None,
                                   rigs=[r.strip() for r in rigs.split(",") if r.strip()], max_seconds=max_seconds,
-                                  say=lambda text: typer.echo(text, err=True))
+                                  say=lambda text: typer.echo(text, err=True), live=live)
         typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else motion_suite.format_table(result))
         return
     if process:

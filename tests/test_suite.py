@@ -79,3 +79,29 @@ def test_a_turning_performer_on_the_ring_keeps_its_names_through_edges_and_host(
     assert row["identity"]["hands"] >= 0.99 and row["identity"]["feet"] >= 0.99
     for blob in ("head", "left_hand", "right_hand"):
         assert row["blobs"][blob]["median"] < 15.0, (blob, row["blobs"][blob])
+
+
+def test_a_live_run_is_scored_from_its_own_start_instant():
+    t = truth()
+    t0 = 123_456_789_000
+    poses = [Pose(k, t.blobs_m[k] + [0.02, 0, 0]) for k in range(10)]
+    for p in poses:
+        p.t_capture_ns += t0
+    row = suite.score(poses, t, frames=10, t0_ns=t0)
+    assert row["poses"] == 10 and row["blobs"]["head"]["median"] == pytest.approx(20.0)
+    assert suite.score(poses, t, frames=10)["poses"] == 0       # without it: no frame of the take
+
+
+@pytest.mark.slow
+def test_the_suite_runs_a_clip_live_too_with_the_corrections_reaching_the_edges(tmp_path):
+    """The live row is the closed loop (views and renames reaching the edges) the offline row
+    leaves out; it is scored against the same truth. Loose bounds: a busy machine drops frames."""
+    result = suite.run(clips=["exercise"], rigs=["arc"], max_seconds=3.0, workdir=tmp_path, live=True)
+    (row,) = result["rows"]
+    live = row["live"]
+    print("\n" + suite.format_table(result))
+    assert live["rig"] == "arc" and live["clip"] == "exercise"
+    assert live["poses"] >= 45 and live["feedback"]["views_sent"] > 0
+    for blob in ("head", "left_hand", "right_hand"):
+        assert live["blobs"][blob]["median"] < 15.0, (blob, live["blobs"][blob])
+    assert "  live" in suite.format_table(result).splitlines()[-1]

@@ -137,13 +137,14 @@ def _stats(errors_mm: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)), "n": int(e.size)}
 
 
-def score(poses: Sequence[PoseFrame], truth: TakeTruth, frames: int) -> dict[str, Any]:
-    """The suite's row for one clip and rig (module docstring)."""
+def score(poses: Sequence[PoseFrame], truth: TakeTruth, frames: int, t0_ns: int = 0) -> dict[str, Any]:
+    """The suite's row for one clip and rig (module docstring). t0_ns: the instant of frame 0 on
+    the poses' clock (0 for takes; a live run's start)."""
     from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
     from host.body import JOINT_NAMES as BODY_JOINTS
 
     period_ns = 1e9 / FPS
-    index = np.array([int(round(p.t_capture_ns / period_ns)) for p in poses], dtype=np.int64)
+    index = np.array([int(round((p.t_capture_ns - t0_ns) / period_ns)) for p in poses], dtype=np.int64)
     keep = (index >= 0) & (index < len(truth.blobs_m))
     poses = [p for p, k in zip(poses, keep) if k]
     index = index[keep]
@@ -221,9 +222,9 @@ def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[
 
 def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work: Path, data: Path,
             max_seconds: float | None, host: PipelineConfig, parallel: int,
-            variants: dict[str, PipelineConfig] | None = None) -> dict[str, Any]:
+            variants: dict[str, PipelineConfig] | None = None, live: bool = False) -> dict[str, Any]:
     """Record the clip's takes, process them, score: one row (and one per variant, fused from the
-    same packets, under "variants")."""
+    same packets, under "variants"; with `live`, the clip run live too, under "live")."""
     seconds = _clip_seconds(clip, data, max_seconds)
     frames = int(seconds * FPS)
     motion = str(data / clip.motion) if clip.is_file else clip.motion
@@ -245,6 +246,28 @@ def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work:
     row.update(clip=clip.name, seconds=seconds, height_m=height_m)
     if names:
         row["variants"] = {n: score(p, truth, frames) for n, p in zip(names, result.variant_poses)}
+    if live:
+        row["live"] = run_live(clip, rig_path, takes_dir / "live", motion, seconds, host, truth, frames)
+    return row
+
+
+def run_live(clip: Clip, rig_path: Path, work: Path, motion: str, seconds: float, host: PipelineConfig,
+             truth: TakeTruth, frames: int) -> dict[str, Any]:
+    """The clip live (`blobcap-host demo` on the rig: edge processes on sim cameras at 30 fps,
+    UDP, the host's corrections going back to the edges), scored like the offline row against
+    the truth of the takes (the same scene, frame for frame). Offline the host applies the renames
+    it would tell the edges but never sends them views; live both reach the edges' trackers, so
+    this row is the closed loop the offline one leaves out (the roundhouse kick's left hand was
+    lost live for 1.1 s and never offline: `host.identity.suspect`)."""
+    from host.demo.run import DemoConfig, run_demo
+
+    result = run_demo(DemoConfig(rig=rig_path, motion=motion, seconds=seconds, host=host, render=None, workdir=work))
+    if result.t0_ns is None:
+        raise RuntimeError(f"suite: {clip.name} live: the demo stopped before it ran")
+    row = score(result.poses, truth, frames, t0_ns=result.t0_ns)
+    feedback = result.report.get("feedback", {})
+    row.update(clip=clip.name, seconds=seconds, height_m=host.height_m, feedback=feedback,
+               latency_ms=result.report.get("latency_ms"))
     return row
 
 
@@ -256,11 +279,13 @@ def _performer_height(motion: str) -> float:
 
 def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ring"), data: Path | None = None,
         max_seconds: float | None = None, host: PipelineConfig | None = None, workdir: Path | None = None,
-        say: Callable[[str], None] = lambda _: None, variants: dict[str, PipelineConfig] | None = None) -> dict[str, Any]:
+        say: Callable[[str], None] = lambda _: None, variants: dict[str, PipelineConfig] | None = None,
+        live: bool = False) -> dict[str, Any]:
     """Every clip on every rig (module docstring). clips: names from CLIPS (None: all); clips
     from the shared data are skipped, and listed, when it is absent. variants: named host
-    configurations also scored on the same packets (each row's "variants"). Returns {"rows":
-    [...], "skipped": [...]}."""
+    configurations also scored on the same packets (each row's "variants"). live: each clip also
+    run live (`run_live`, each row's "live"; as long as the clip, plus the set-up). Returns
+    {"rows": [...], "skipped": [...]}."""
     import shutil
     import tempfile
 
@@ -286,10 +311,14 @@ def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ri
             rig, rig_path, configs = _prepare_rig(rig_name, work / rig_name, parallel)
             for clip in wanted:
                 say(f"suite: {clip.name} on the {rig_name} rig ...")
-                row = run_one(clip, rig, rig_path, configs, work / rig_name, data, max_seconds, host, parallel, variants)
+                row = run_one(clip, rig, rig_path, configs, work / rig_name, data, max_seconds, host, parallel, variants,
+                              live)
                 row["rig"] = rig_name
                 rows.append(row)
                 say("  " + format_row(row))
+                if live:
+                    row["live"]["rig"] = rig_name
+                    say("  " + format_row(row["live"], live=True))
     finally:
         if own:
             shutil.rmtree(work, ignore_errors=True)
@@ -323,10 +352,12 @@ def _hidden(row: dict[str, Any]) -> str:
     return f"{100 * share:.0f}/" + (f"{max(p95):.0f}" if p95 else "–")
 
 
-def format_row(row: dict[str, Any]) -> str:
+def format_row(row: dict[str, Any], live: bool = False) -> str:
+    """One line of the table; `live`: a row's live run, under it."""
     ident = row["identity"]
     pct = lambda v: "–" if v != v else f"{100 * v:.1f}"  # noqa: E731
-    return (f"{row['clip']:<13}{row['rig']:<5}{_mp(row['blobs']['head']):>8}"
+    name = "  live" if live else row["clip"]
+    return (f"{name:<13}{row['rig']:<5}{_mp(row['blobs']['head']):>8}"
             f"{_pair(row, ('left_hand', 'right_hand')):>16}{_pair(row, ('left_foot', 'right_foot')):>16}"
             f"{_mp(row['blobs']['torso']):>8}{pct(ident['hands']) + '/' + pct(ident['feet']):>14}"
             f"{pct(ident['hands_2d_crossed']) + '/' + pct(ident['feet_2d_crossed']):>15}"
@@ -338,7 +369,10 @@ def format_table(result: dict[str, Any]) -> str:
     lines = ["median/p95 mm (blobs over frames two cameras see them); identity: fused left/right the right way "
              "round, % of frames; 2-D crossed: camera frames whose labels were crossed, %; <2 views: the hands' "
              "and feet's frames fewer than two cameras see, % (largest) / worst p95 mm there", HEADER]
-    lines += [format_row(r) for r in result["rows"]]
+    for r in result["rows"]:
+        lines.append(format_row(r))
+        if "live" in r:
+            lines.append(format_row(r["live"], live=True))
     if result.get("skipped"):
         lines.append(f"skipped (no {result['data']}): {', '.join(result['skipped'])}")
     return "\n".join(lines)

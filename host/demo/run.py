@@ -143,8 +143,12 @@ def demo_config(config: HostConfig) -> DemoConfig:
 
 @dataclass
 class DemoResult:
+    """report: the figures (`format_report`); poses: every live pose; t0_ns: the scene's start
+    on the host's clock (frame k was captured at t0_ns + k / fps; None when stopped in set-up)."""
+
     report: dict[str, Any]
     poses: list[PoseFrame]
+    t0_ns: int | None = None
 
 
 def sim_url(config: DemoConfig, rig_path: Path, camera: int, **options: Any) -> str:
@@ -493,7 +497,7 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             # After the host closed them: every pose each stream and file took, dropped and cost.
             "sinks": [s.stats().as_dict() for s in [*host.stream_sinks, *host.export_sinks]],
         })
-        return DemoResult(report, poses)
+        return DemoResult(report, poses, t0_ns)
     finally:
         if own_work:
             shutil.rmtree(work, ignore_errors=True)
