@@ -100,7 +100,9 @@ rule below was measured on, and is needed by, some of its runs or held-out runs)
   size apart along it, else the pair waits for a clearer frame (mid-stride in a side view the
   feet can be level on it). With one to place: in a side view (|θ| ≥ 45°, where the far one
   is hidden behind the body whenever it is near it) it is the near one, else it goes to the side
-  of the body's midline it lies on (the torso's centroid, else the rectangle's centre); one lost
+  of the body's midline it lies on (the torso's centroid, else the rectangle's centre), along
+  the lateral axis (from behind the subject's left is the image's left; a rear camera once named
+  every hand that came back from behind the body by the front's rule, the wrong one); one lost
   hand (foot) whose partner is tracked takes the largest candidate. Two more additions, both
   measured to matter in side views: (1) when both blobs of a pair were lost in the last 30
   frames, a candidate goes to the one lost nearest to it, if clearly nearer (half the
@@ -190,7 +192,7 @@ _REF_GAIN = 0.3            # weight of the newest Ns in a blob's usual size (n_r
 _REF_GAIN_CONTACT = 0.1    # ... and while it touches another blob
 _DEPTH_MIN_DEG = 10.0      # |view_deg| from which the near side is known (occlusion order)
 _CLEAR = 0.25              # start-up: the pair's two candidates must lie this share of their size apart
-_SIDE_COS = math.cos(math.radians(45.0))   # a side view: one blob of a pair seen alone is the near one
+_SIDE_MIN_DEG = 45.0       # a side view (|view_deg| in [45, 135]): one blob of a pair seen alone is the near one
 _FLOOR_K = 0.5             # start-up: image-y foreshortening of depth (sin of the camera's look-down angle)
 _K3 = np.ones((3, 3), dtype=np.uint8)
 _UNCLAIMED = np.zeros(256, np.uint8)       # label -> 255 where no tracked class claims the pixel
@@ -634,6 +636,13 @@ def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple
                        None if source is None else tuple(source), occluded)
 
 
+def _is_side(view_deg: float) -> bool:
+    """A side view: |view_deg| from 45° to 135°, both ends included (in degrees, so that a camera
+    the rig puts at exactly 45° or 135°, as a ring of four does, is not decided by how the
+    cosine rounds: it made the ring's rear cameras side views and its front ones not)."""
+    return _SIDE_MIN_DEG <= abs(view_deg) <= 180.0 - _SIDE_MIN_DEG
+
+
 def _near_kind(view_deg: float) -> str | None:
     """Which blob of a pair is nearer the camera ("left", "right"), or None when the view does
     not say (a camera in front of or behind the subject)."""
@@ -883,11 +892,13 @@ def _recover(free: np.ndarray, taken: np.ndarray | None, labels: np.ndarray | No
                     chosen[j] = [left_most if kinds[j] == "left" else right_most]
         elif len(sides) == 2:
             k = cand[0]
-            near = _near_kind(config.view_deg) if abs(math.cos(math.radians(config.view_deg))) < _SIDE_COS else None
+            near = _near_kind(config.view_deg) if _is_side(config.view_deg) else None
             if near is not None:
                 side = near
             else:
-                side = "left" if cents[k, 0] + x0 > midline_x else "right"
+                # The subject's left is the image's right from the front, its left from behind.
+                lateral = math.cos(math.radians(config.view_deg)) * (cents[k, 0] + x0 - midline_x)
+                side = "left" if lateral > 0 else "right"
             chosen[next(j for j in sides if kinds[j] == side)] = [k]
         else:
             chosen[sides[0]] = [cand[0]]

@@ -214,6 +214,23 @@ def test_hands_are_named_by_image_side_alone_whatever_their_heights():
     assert res.xy[1][0] > res.xy[2][0]                           # left hand = image right
 
 
+
+@pytest.mark.parametrize("view_deg, name", [(0.0, "left"), (30.0, "left"), (-30.0, "left"),
+                                            (180.0, "right"), (150.0, "right"), (-160.0, "right"),
+                                            (45.0, "right"), (135.0, "right"), (90.0, "right"),
+                                            (-45.0, "left"), (-135.0, "left")])
+def test_one_hand_seen_alone_is_named_from_the_view_front_rear_or_side(view_deg, name):
+    """A pair lost, one blob comes back, right of the body's midline in the image. From the
+    front it is the subject's left hand (the paper); from behind the subject's right (a rear
+    camera once named it by the front's rule); in a side view, |θ| from 45° to 135° with both
+    ends included (a ring of four stands at exactly ±45° and ±135°), the near one."""
+    mask = np.zeros((60, 80), np.uint8)
+    _square(mask, 60, 30, 5, 6)
+    res = track_class(mask, (0, 0, 80, 60), (BlobTrack(), BlobTrack()), ("left", "right"),
+                      TrackerConfig(view_deg=view_deg), 40.0)
+    found = [k for k, st in zip(("left", "right"), res.status) if st == Status.REINITIALISED]
+    assert found == [name], (view_deg, res)
+
 def _tracked(x: float, y: float, n: int) -> BlobTrack:
     m = (5.25, 0.0, 2.0)                                          # an 8×5 block's moments
     return BlobTrack(x, y, 0.0, 0.0, n, m, m, True, True, 0, float(n))
