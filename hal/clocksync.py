@@ -44,7 +44,7 @@ from hal import auth, setupwire, wire
 from hal.clock import Anchor, Clock, ClockModel, IDENTITY, SyncState, SystemClock, domain_id
 from hal.errors import WireError
 
-__all__ = ["Exchange", "EstimatorConfig", "OffsetEstimator", "SyncConfig", "SyncClient", "SyncStats"]
+__all__ = ["Exchange", "EstimatorConfig", "OffsetEstimator", "SyncConfig", "SyncClient", "SyncStats", "merge_corrections"]
 
 logger = logging.getLogger(__name__)
 
@@ -356,7 +356,7 @@ class SyncClient:
                 pending = self._correction
                 if reply.camera_id == self.camera_id and reply.epoch == self.epoch and (
                         pending is None or reply.sequence != pending.sequence):
-                    self._correction = reply if pending is None else _merged(pending, reply)
+                    self._correction = reply if pending is None else merge_corrections(pending, reply)
                     self.corrections += 1
             return
         if not isinstance(reply, wire.SyncReply):
@@ -483,7 +483,7 @@ def models_summary(models: Mapping[int, ClockModel]) -> str:
                      for c, m in sorted(models.items()) if m.synced) or "no clock models"
 
 
-def _merged(pending: wire.Correction, newer: wire.Correction) -> wire.Correction:
+def merge_corrections(pending: wire.Correction, newer: wire.Correction) -> wire.Correction:
     """Two corrections not yet taken, as one: either's renames, the newer view (if it has one)."""
     return dataclasses.replace(newer, swap_hands=pending.swap_hands or newer.swap_hands,
                                swap_feet=pending.swap_feet or newer.swap_feet,

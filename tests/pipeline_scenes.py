@@ -119,3 +119,73 @@ def grouped(per_camera, latency_ns: int = 4_000_000) -> list[Group]:
             groups += asm.poll(nd)
         groups += asm.push(p, t)
     return groups + asm.flush(arrivals[-1][0] + 1_000_000_000)
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoop:
+    """poses: the host's poses, frame by frame; truth_blobs_m: T×6×3; views: (frame, camera,
+    view_deg) as applied at the edges; renames: (frame, camera, hands, feet) as applied."""
+
+    poses: list
+    truth_blobs_m: np.ndarray
+    views: list
+    renames: list
+
+
+def closed_loop(motion: str, frames: int, cameras: int = 4, feedback_from: int = 0, feedback=None,
+                host=None) -> ClosedLoop:
+    """The live loop in lockstep, deterministically: every camera's edge pipeline (as
+    `_perception` makes it) and the host's `Pipeline` frame by frame, the host's corrections
+    (`host.feedback.EdgeFeedback`: renames, views) going back to the edges and applied before
+    their next frame, as the agent applies what its clock-sync client kept
+    (`hal.clocksync.SyncClient.take_correction`). feedback_from: the first frame whose pose is
+    handed to the feedback (where the half-second view interval falls, as a live run's start
+    does). Not cached: each call runs the loop."""
+    from edge.blobs import swap_names
+    from hal import wire
+    from hal.clocksync import merge_corrections
+    from host.feedback import EdgeFeedback, FeedbackConfig
+    from host.loop import Pipeline, PipelineConfig
+
+    rig = arc_rig(cameras)
+    period_ns = round(1e9 / 30)
+    cams = [SimCamera.from_url(_url(cameras, c, motion=motion)) for c in range(cameras)]
+    perceptions = [_perception(cameras, c) for c in range(cameras)]
+    states: list = [None] * cameras
+    pending: dict[int, wire.Correction] = {}
+
+    def send(camera: int, data: bytes) -> bool:
+        message = wire.decode_message(data)
+        pending[camera] = message if camera not in pending else merge_corrections(pending[camera], message)
+        return True
+
+    pipeline = Pipeline(rig, host or PipelineConfig(compare=False))
+    tell = EdgeFeedback(rig, send, lambda camera: 1, feedback or FeedbackConfig())
+    poses, views, renames = [], [], []
+    for k in range(frames):
+        packets, t = {}, k * period_ns
+        for c in range(cameras):
+            correction = pending.pop(c, None)
+            if correction is not None:
+                if states[c] is not None and (correction.swap_hands or correction.swap_feet):
+                    states[c] = swap_names(states[c], correction.swap_hands, correction.swap_feet)
+                    renames.append((k, c, correction.swap_hands, correction.swap_feet))
+                if correction.view_deg is not None:
+                    perceptions[c] = perceptions[c].with_view(correction.view_deg)
+                    views.append((k, c, correction.view_deg))
+            frame = cams[c].read()
+            blobs, states[c] = extract_blobs(resize_to(frame.image, PROCESSING), perceptions[c], states[c])
+            packets[c] = BlobPacket(camera_id=c, seq=k, counter=k, t_capture_ns=t, t_processed_ns=t, t_sent_ns=t,
+                                    width=640, height=480, blobs=blobs)
+        times = {c: t for c in range(cameras)}
+        group = Group(index=k, t_ref_ns=t, packets=packets, t_received_ns=times, t_capture_ns=times,
+                      expected=tuple(range(cameras)), complete=True, reason="complete", t_first_received_ns=t,
+                      t_emitted_ns=t)
+        pose = pipeline.process(group, lambda: t)
+        poses.append(pose)
+        if k >= feedback_from:
+            tell(pose)
+    truth = cams[0].world.truth_3d_at(np.arange(frames) / 30.0)[0]
+    for cam in cams:
+        cam.close()
+    return ClosedLoop(poses, truth, views, renames)

@@ -170,3 +170,27 @@ def test_offline_renames_apply_from_the_pose_after_the_host_would_have_told_the_
         renames.feedback(FakePose(k, crossed if k < 3 else np.zeros((4, 2), dtype=bool)))
     assert feet_x == [30.0, 30.0, 30.0, 40.0, 40.0, 40.0]   # told after the third crossed pose
     assert [b.x_px for b in renames.apply(group(9)).packets[0].blobs][3] == 30.0   # the others untouched
+
+
+@pytest.mark.slow
+def test_in_closed_loop_the_roundhouse_kick_keeps_its_left_hand():
+    """The live roundhouse kick on the arc, edges and host in lockstep with the corrections going
+    back (`pipeline_scenes.closed_loop`), the feedback starting on the frame that put the view
+    interval where the failing live runs had it. Camera 2's hands cross while they touch (frame
+    ~60); before the identity search was asked about two thrown-out rays that meet, its crossed
+    view and camera 3 made a ghost left hand that drifted 0.6 m (34 frames over 200 mm, p95 643
+    mm) until frame 98. Now the host renames camera 2's hands by frame 70 and no hand or foot is
+    200 mm off."""
+    from helpers import need_shared
+    from pipeline_scenes import closed_loop
+
+    motion = need_shared("cmu-karate-bvh/mawashigeri.bvh")
+    run = closed_loop(str(motion), 110, feedback_from=7)
+    points = np.array([p.blobs_m for p in run.poses])
+    err_mm = np.linalg.norm(points - run.truth_blobs_m, axis=2) * 1000.0
+    print(f"\nleft hand median {np.median(err_mm[:, 1]):.1f} p95 {np.percentile(err_mm[:, 1], 95):.0f} "
+          f"max {err_mm[:, 1].max():.0f} mm; renames {run.renames}; views applied {len(run.views)}")
+    assert any(c == 2 and hands and k <= 70 for k, c, hands, _ in run.renames)
+    assert (err_mm[:, 1:5] < 200.0).all(), np.argwhere(err_mm[:, 1:5] >= 200.0)[:5]
+    assert np.median(err_mm[:, 1]) < 15.0
+    assert len(run.views) >= 4 * 3                        # the views did reach every edge
