@@ -13,13 +13,21 @@ tells each edge (`hal.wire.Correction`, on the link the edge sends from):
   stands as the subject faces it (`view_deg`: 0 in front, positive towards the subject's right),
   so an edge whose performer has turned uses the right side for its start-up naming and depth
   order; a rig's `[tracker] view_deg` becomes only the starting value. Settled: the heading has
-  turned less than `view_settle_rad` over the last `view_interval_s`. A heading that is swinging
-  is behind the body (a roundhouse kick turns it ~100° in 0.7 s), and an edge told a wrong side
-  names its hands by it: in the live `mawashi-geri` demo one camera's hands were crossed and
-  another's left-hand tracker strayed for 1.1 s, and fusion kept their ghost (left hand p95 621
-  mm in 10 of 10 runs; with only settled views 64 mm in 2 of 4, so a settled view can still
-  mislead; with no views at all 64 mm in 3 of 3, including edges on other clocks). A performer
-  turning on the spot (`turn`, ~14° in 0.5 s) still gets every view.
+  turned less than `view_settle_rad` over the last `view_interval_s`: a heading that is swinging
+  is behind the body (a roundhouse kick turns it ~100° in 0.7 s), and a view from it would give
+  an edge the wrong near side. A performer turning on the spot (`turn`, ~14° in 0.5 s) still
+  gets every view. (The live roundhouse kick's left hand, lost for 1.1 s in most runs, was first
+  put down to the views; it was the host's identity search not being asked, `host.identity.suspect`.
+  Replayed in closed loop, edges and host in lockstep on the suite's takes, the views once cost
+  the ring's `exercise` its hands (p95 39 and 34 mm against 13 and 19 without views): a rear
+  camera named a hand that came back from behind the body by the front's rule, which the rig's
+  own view hid by how a cosine rounded (`edge.blobs`). Since then, on every clip and both rigs,
+  views with the gate, without it, or none at all differ by at most 0.3 mm in a blob's median
+  and 5 mm in its p95 (the ring's roundhouse kick's right hand: 17 with the gate, 22 without, 18
+  with none), and not in left/right: on the simulator the host's renames already keep a turned
+  performer's names, so the views are a safeguard measured to do no harm, not a gain.)
+
+The edge keeps a rename it has not applied yet when a view arrives (`hal.clocksync.SyncClient.take_correction`).
 
 A pose sink (`__call__(pose)`): decisions are pure functions of the poses (their capture times
 as the clock); sending is `send(camera_id, bytes)`, which never blocks (UDP).
