@@ -406,7 +406,7 @@ def test_two_thrown_out_views_that_meet_make_the_frame_suspect_a_ghost_of_a_cros
     config = IdentityConfig()
     obs = observe(rig, BLOBS, crossed=(2,), hidden=((1, 1),))
     r = rays(cache, obs)
-    left, right = BLOBS[1], BLOBS[2]
+    left = BLOBS[1]
     points = BLOBS.copy()
     d3 = r.d[:, 1, 3]
     points[1] = left + 0.25 * d3                        # on camera 3's left-hand ray, 25 cm farther
