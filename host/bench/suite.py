@@ -29,6 +29,12 @@ A row per clip and rig:
   largest of the four) and the worst of their p95 errors there, where the position is bridged,
   held or put on one ray: not a target, but what an avatar or robot is given meanwhile.
 
+With ``live`` (``--live``) each clip is also run live (`run_live`: `blobcap-host demo` on the
+rig, the edges as processes on sim cameras at 30 fps, UDP, the host's renames and views going
+back to them), scored in a row of its own against the same truth: offline, the edges never hear
+from the host (its renames are applied to their packets at the host), so only the live row has
+the closed loop, and frames a live host drops.
+
 Each edge's config is what an operator deploys from the rig (`host.demo.run.edge_configs`:
 ``[tracker] view_deg`` for a subject facing +y), and the host is given the performer's stature as
 its ``--height`` (1.75 m for the built-in motions, 1.54–1.79 m for the clips' skeletons), as an
