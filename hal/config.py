@@ -230,11 +230,17 @@ def _located(source: str, path: str, message: str, keys: typing.Iterable[str]) -
 
 
 def from_table(cls: type[T], table: Mapping[str, Any], source: str, /, *, path: str = "",
-               base: Path | None = None, **given: Any) -> T:
+               base: Path | None = None, default: Any = None, **given: Any) -> T:
     """An instance of dataclass `cls` from the TOML `table`; `given` supplies fields the caller
     builds itself (they are not read from the table). `source` names the file in every error
     ("edge config cam0.toml"), `path` is the table's dotted key within it, `base` the folder
-    relative paths are resolved against.
+    relative paths are resolved against. `default`: an instance of `cls` whose values the keys
+    the table leaves out keep (None: the fields' own defaults).
+
+    A sub-table keeps, for the keys it leaves out, the values of the field's default, not its
+    class's: a host config's ``[pipeline]`` that sets only ``height_m`` is the live pipeline
+    with that height (before, it was `PipelineConfig`'s own defaults, which fuse every estimator
+    side by side: a file that set the height also slowed every pose).
 
     A field's ``metadata`` can say more than its type: ``key`` (its TOML key, when that is not
     the field's name), ``read`` (a function from the TOML value to the field's, for a file form
@@ -268,7 +274,14 @@ def from_table(cls: type[T], table: Mapping[str, Any], source: str, /, *, path: 
         if name in nulled:
             continue
         if name in table:
-            values[f.name] = _field(f, table[name], hints[f.name], source, key, base)
+            inner = _default_of(f, default)
+            if (dataclasses.is_dataclass(inner) and not isinstance(inner, type) and isinstance(table[name], Mapping)
+                    and not f.metadata.get("read") and hints[f.name] is type(inner)):
+                values[f.name] = from_table(type(inner), table[name], source, path=key, base=base, default=inner)
+            else:
+                values[f.name] = _field(f, table[name], hints[f.name], source, key, base)
+        elif default is not None:
+            values[f.name] = getattr(default, f.name)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             what = f.metadata.get("doc") if f.metadata else None
             raise ConfigError(f"{source}: {key}: missing" + (f" ({what})" if what else ""))
@@ -278,6 +291,16 @@ def from_table(cls: type[T], table: Mapping[str, Any], source: str, /, *, path: 
         return cls(**values)
     except (ValueError, TypeError) as exc:
         raise ConfigError(_located(source, path, str(exc), [*names, *given])) from None
+
+
+def _default_of(f: dataclasses.Field, default: Any) -> Any:
+    """The value field `f` takes when its key is left out: the given default instance's, else
+    the field's own default (None when it has none)."""
+    if default is not None:
+        return getattr(default, f.name)
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
 
 
 def to_table(obj: Any) -> Any:

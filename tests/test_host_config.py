@@ -123,6 +123,18 @@ def test_host_config_defaults_are_the_live_ones():
     assert cfg.key is None and cfg.console.serve and cfg.robot.relay() is None
 
 
+def test_a_pipeline_table_that_sets_one_key_keeps_the_live_defaults_for_the_rest(tmp_path):
+    """A host.toml with ``[pipeline] height_m`` once got PipelineConfig's own defaults for every
+    other key, which fuse every estimator side by side on every live pose."""
+    path = tmp_path / "host.toml"
+    path.write_text("[pipeline]\nheight_m = 1.62\n\n[pipeline.track]\ngate_m = 0.2\n")
+    cfg = host_config.load(path)
+    live = HostConfig().pipeline
+    assert cfg.pipeline.height_m == 1.62 and cfg.pipeline.track.gate_m == 0.2
+    assert cfg.pipeline.compare is False and cfg.pipeline.fusion == live.fusion
+    assert cfg.pipeline.track.reach == live.track.reach and cfg.pipeline.identity == live.identity
+
+
 @pytest.mark.parametrize("args, line", [
     (["demo", "--report", "/nonexistent-dir/r.json"], "report file /nonexistent-dir/r.json: its folder does not exist"),
     (["run", "--rig", str(REPO / "deploy/rigs/sim-4cam.toml"), "--robot", "sim", "--robot-profile", "nope"],
