@@ -46,7 +46,7 @@ import numpy as np
 
 from hal import wire
 from hal.calibration import Rig
-from host.heading import view_deg
+from host.heading import view_deg, wrap_rad
 
 __all__ = ["FeedbackConfig", "EdgeFeedback", "Renames", "renamed"]
 
@@ -134,7 +134,7 @@ class EdgeFeedback:
         recent.append((t, heading))
         while t - recent[0][0] > interval:
             recent.popleft()
-        turned = max(abs((h - heading + math.pi) % (2.0 * math.pi) - math.pi) for _, h in recent)
+        turned = max(abs(wrap_rad(h - heading)) for _, h in recent)
         if turned <= self.config.view_settle_rad and (self._view_ns is None or t - self._view_ns >= interval):
             self._view_ns = t
             subject = pose.blobs_m[5]

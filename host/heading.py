@@ -51,7 +51,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["HeadingConfig", "HeadingState", "estimate", "torso_axis", "view_deg"]
+__all__ = ["HeadingConfig", "HeadingState", "estimate", "torso_axis", "view_deg", "wrap_rad"]
 
 LH, RH, LF, RF = 1, 2, 3, 4
 
@@ -107,7 +107,8 @@ class HeadingState(NamedTuple):
     t_ns: int | None = None
 
 
-def _wrap(a: float) -> float:
+def wrap_rad(a: float) -> float:
+    """An angle in radians as the same direction in [−π, π)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -200,11 +201,11 @@ def estimate(blobs_m: np.ndarray, good: np.ndarray, state: HeadingState, t_ns: i
         # The sign: this frame's own left-right vector's where it says enough and runs along the
         # line (feet side by side), else the current heading's (a stance across it says nothing).
         # Never only the heading's: a heading once reversed would keep its torso reversed.
-        if weight >= config.start_weight and abs(abs(_wrap(torso[0] - angle)) - math.pi / 2) > \
+        if weight >= config.start_weight and abs(abs(wrap_rad(torso[0] - angle)) - math.pi / 2) > \
                 math.pi / 2 - config.torso_sign_rad:
             ref = angle
         if ref is not None:
-            axis = torso[0] if abs(_wrap(torso[0] - ref)) <= math.pi / 2 else _wrap(torso[0] + math.pi)
+            axis = torso[0] if abs(wrap_rad(torso[0] - ref)) <= math.pi / 2 else wrap_rad(torso[0] + math.pi)
             wt = config.torso_weight * min(1.0, (config.torso_sigma_rad / max(torso[1], 1e-9)) ** 2)
             vx = weight * math.cos(angle) + wt * math.cos(axis)
             vy = weight * math.sin(angle) + wt * math.sin(axis)
@@ -217,9 +218,9 @@ def estimate(blobs_m: np.ndarray, good: np.ndarray, state: HeadingState, t_ns: i
         return state.heading_rad, HeadingState(state.heading_rad, int(t_ns))
     dt = max(0.0, (int(t_ns) - (state.t_ns if state.t_ns is not None else int(t_ns))) / 1e9)
     gain = 1.0 - math.exp(-dt * min(1.0, weight) / config.tau_s)
-    step = _wrap(angle - state.heading_rad) * gain
+    step = wrap_rad(angle - state.heading_rad) * gain
     limit = config.max_rate_rad_s * dt
-    heading = _wrap(state.heading_rad + max(-limit, min(limit, step)))
+    heading = wrap_rad(state.heading_rad + max(-limit, min(limit, step)))
     return heading, HeadingState(heading, int(t_ns))
 
 
