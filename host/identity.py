@@ -230,7 +230,7 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
                     return True
     if r is not None:
         for a, b in PAIRS:
-            if _thrown_meet(r, fused, a, b, near):
+            if n_cand[a] - n_rays[a] + n_cand[b] - n_rays[b] >= 2 and _thrown_meet(r, fused, a, b, near):
                 return True
     return False
 
@@ -243,8 +243,30 @@ def _thrown_meet(r: Rays, fused, a: int, b: int, near_m: float) -> bool:
     where that blob really is (the live roundhouse kick, 1.1 s of a left hand 0.6 m off)."""
     rel, used = r.reliability, fused.used
     thrown = [(b_, c) for b_ in (a, b) for c in np.flatnonzero((rel[b_] > 0) & ~used[b_]).tolist()]
-    if len(thrown) < 2:
+    if len(thrown) < 2 or len({c for _, c in thrown}) < 2:
         return False
+    # Scalar arithmetic on lists: a handful of rays, and this runs on most frames.
+    rays_ = [(c, r.o[:, c].tolist(), r.d[:, b_, c].tolist()) for b_, c in thrown]
+    near2 = near_m * near_m
+    for i, (ci, o1, d1) in enumerate(rays_):
+        for cj, o2, d2 in rays_[i + 1:]:
+            if ci == cj:
+                continue
+            w = [o1[0] - o2[0], o1[1] - o2[1], o1[2] - o2[2]]
+            k = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+            den = 1.0 - k * k
+            if den < 1e-9:
+                continue
+            d1w = d1[0] * w[0] + d1[1] * w[1] + d1[2] * w[2]
+            d2w = d2[0] * w[0] + d2[1] * w[1] + d2[2] * w[2]
+            t1 = (k * d2w - d1w) / den
+            t2 = (d2w - k * d1w) / den
+            if t1 <= 0 or t2 <= 0:
+                continue
+            gap = [w[m] + t1 * d1[m] - t2 * d2[m] for m in range(3)]
+            if gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] < near2:
+                return True
+    return False
     for i in range(len(thrown)):
         bi, ci = thrown[i]
         for j in range(i + 1, len(thrown)):
