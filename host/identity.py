@@ -195,12 +195,14 @@ def suspect(fused, predicted_m, config: IdentityConfig = IdentityConfig(), r: Ra
     plane and the frame passed as clean). Fusion throws out a partly hidden hand's ray in
     most frames of a real take (86 % of a karate take's frames had one), and far from the
     partner that says nothing about names; without the rays `r` every one counts. Measured on
-    the suite's takes: 9–57 % of frames are suspect. (Narrower tests, a jump only towards the
+    the suite's takes, edges and host in closed loop: 0.3–56 % of frames are suspect (the
+    built-in motions but `turn` under 2 % on the arc, the CMU and karate clips 12–56 %). (Narrower tests, a jump only towards the
     partner or a thrown-out ray only when the same camera's partner ray is thrown out too, missed
     real swaps: the roundhouse kick's hands on the ring fell to 65 %.) And two thrown-out rays of
     the pair, from two cameras, that meet (`_thrown_meet`): a ghost made of a crossed view and a
     straight one displaces the blob's real rays, which pass near neither point, but the crossed
-    view's other ray meets them where the blob is."""
+    view's other ray meets them where the blob is (it made `turn` on the arc 12.8 → 16.9 %
+    suspect, the front-facing built-in motions 0.3 → 0.7 % at most)."""
     if predicted_m is None:
         return True
     pts = fused.points_m.tolist()
