@@ -42,7 +42,11 @@ def takes(tmp_path_factory):
 
 def play(work: Path, rig, configs, stagger_s: float) -> list:
     """Start one replay edge per take, `stagger_s` apart, and run the host until every stream ends."""
-    config = PipelineConfig(receiver=ReceiverConfig(fps=FPS), compare=False)
+    # A group waits up to 2 s for a late view: on a loaded machine a replay edge can be starved
+    # for longer than half a period (it was, with ../shared/tools/busy and a second test run
+    # sharing the two cores: a group without camera 1), and this test is about which instants
+    # are grouped, not how soon.
+    config = PipelineConfig(receiver=ReceiverConfig(fps=FPS, deadline_ms=2000.0), compare=False)
     poses: list = []
     with Receiver.open("udp://127.0.0.1:0", range(CAMERAS), config.receiver) as receiver, EdgeProcesses() as edges:
         port = receiver.address[1]
