@@ -50,6 +50,19 @@ def test_the_clock_offset_is_read_against_the_tightest_bracket():
     assert clock_offset_s(lambda: next(lsl), lambda: next(mono), reads=3) == pytest.approx(200.0, abs=1e-6)
 
 
+
+def test_a_capture_instant_of_zero_is_not_sent_as_lsls_now(poses):
+    """LSL reads a timestamp of 0.0 as "now": a take's first pose (t = 0) with a measured clock
+    offset of exactly 0.0 (it happens: CLOCK_MONOTONIC on both sides) was stamped with the
+    sending instant, 13.5 hours off on this machine."""
+    sink = LslSink.__new__(LslSink)               # only the timestamp: no outlet needed
+    sink.offset_s = 0.0
+    first = dataclasses.replace(poses[0], t_capture_ns=0)
+    ts = sink.timestamp_s(first)
+    assert ts != 0.0 and abs(ts) < 1e-300
+    sink.offset_s = 2.5
+    assert sink.timestamp_s(first) == 2.5 and sink.timestamp_s(dataclasses.replace(first, t_capture_ns=10**9)) == 3.5
+
 def test_an_inlet_receives_every_pose_at_its_capture_instant_with_labels_and_units(poses):
     pylsl = pytest.importorskip("pylsl", reason="pylsl is a test extra (pip install -e '.[test]')")
     if load_pylsl() is None:

@@ -97,6 +97,9 @@ def load_pylsl(say: Callable[[str], None] | None = None) -> Any:
     return None
 
 
+_TINY_S = 5e-324          # the smallest positive double: not LSL's "now" (0.0)
+
+
 def clock_offset_s(lsl_clock: Callable[[], float], monotonic_ns: Callable[[], int] = time.monotonic_ns,
                    reads: int = 9) -> float:
     """LSL's clock minus CLOCK_MONOTONIC, seconds: of `reads` bracketed reads (monotonic, LSL,
@@ -148,8 +151,11 @@ class LslSink:
         self.pushed = 0
 
     def timestamp_s(self, pose: PoseFrame) -> float:
-        """The pose's capture instant on LSL's clock, seconds."""
-        return pose.t_capture_ns / 1e9 + self.offset_s
+        """The pose's capture instant on LSL's clock, seconds. LSL reads a timestamp of 0.0 as
+        "now": an instant of exactly 0 (a take's first frame, when the clocks' offset measures
+        0.0) is sent as the smallest positive double instead, which is 0 to any reader."""
+        t = pose.t_capture_ns / 1e9 + self.offset_s
+        return t if t != 0.0 else _TINY_S
 
     def write(self, pose: PoseFrame) -> None:
         self.outlet.push_sample(sample_of(pose), self.timestamp_s(pose))
