@@ -27,7 +27,14 @@ what keeps the two blobs from trading names.
 P are the blobs' predicted positions (`host.track3d`: the last 3-D positions moved on by their
 velocity), so the choice is consistent with the rays (a crossed view does not meet the others)
 and with the motion (which of the two consistent assignments keeps the left hand where it was);
-without a prediction the fewest crossings win, i.e. most edges' own labels. The search runs only
+without a prediction the fewest crossings win, i.e. most edges' own labels, except that an
+assignment putting the body's right blob on its left (`facing_rad`: the heading as known, else
+its configured start) costs more than crossing every view. Crossing every view is as consistent
+as crossing none, and an edge's start-up naming is least sure in a side view, which on a loaded
+PC may be the one that starts first: in closed loop with the edges joining at random frames,
+`exercise` and `turn` on the arc kept both hands crossed for the whole take in 4 of 18 runs, the
+renames crossing every edge to match (the live `exercise` of the suite's test once, 777 mm);
+with the facing, in none. The search runs only
 on frames fusion finds `suspect` (a thrown-out view, a blob it could not fuse, a jump from the
 prediction, no prediction): the usual frame costs nothing more than fusion already did. With more than
 `max_exhaustive` such cameras the views are decided one at a time against the prediction instead.
@@ -61,7 +68,12 @@ class IdentityConfig:
     scored. suspect_m: a fused hand or foot this far from its prediction makes the frame
     suspect. inlier_sigmas: a ray farther than this many σ_ray from its point counts as a stray
     (its cost is truncated there); seed_sigmas: rays within this many σ_pred of the prediction
-    place the point. enabled: False leaves the edges' labels as they are."""
+    place the point. facing_cost, facing_sep_m: where a pair has no prediction, an assignment
+    that puts its right blob this far or more on the left of the body's facing (`resolve`'s
+    facing_rad) costs this much more, in σ²-units (less the nearer the line), so that the whole
+    rig's labels are not crossed at birth; more than `max_exhaustive` crossings cost, so it
+    decides between two consistent assignments. enabled: False leaves the edges' labels as they
+    are."""
 
     sigma_ray_m: float = 0.01
     sigma_pred_m: float = 0.06
@@ -72,6 +84,8 @@ class IdentityConfig:
     suspect_m: float = 0.12
     inlier_sigmas: float = 5.0
     seed_sigmas: float = 3.0
+    facing_cost: float = 10.0
+    facing_sep_m: float = 0.1
     enabled: bool = True
 
     def __post_init__(self) -> None:
@@ -79,6 +93,9 @@ class IdentityConfig:
             raise ValueError("sigma_ray_m and sigma_pred_m must be > 0, flip_cost >= 0")
         if not (self.single_margin_m >= 0 and 0 < self.single_ratio <= 1 and self.max_exhaustive >= 1):
             raise ValueError("single_margin_m >= 0, 0 < single_ratio <= 1, max_exhaustive >= 1")
+        if not (self.facing_cost >= 0 and self.facing_sep_m > 0):
+            raise ValueError(f"IdentityConfig: facing_cost >= 0 and facing_sep_m > 0, got {self.facing_cost!r}, "
+                             f"{self.facing_sep_m!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,32 +286,18 @@ def _thrown_meet(r: Rays, fused, a: int, b: int, near_m: float) -> bool:
             if gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2] < near2:
                 return True
     return False
-    for i in range(len(thrown)):
-        bi, ci = thrown[i]
-        for j in range(i + 1, len(thrown)):
-            bj, cj = thrown[j]
-            if ci == cj:
-                continue
-            o1, d1, o2, d2 = r.o[:, ci], r.d[:, bi, ci], r.o[:, cj], r.d[:, bj, cj]
-            w = o1 - o2
-            k = float(d1 @ d2)
-            den = 1.0 - k * k
-            if den < 1e-9:
-                continue
-            t1 = (k * float(d2 @ w) - float(d1 @ w)) / den
-            t2 = (float(d2 @ w) - k * float(d1 @ w)) / den
-            if t1 > 0 and t2 > 0 and float(np.linalg.norm(w + t1 * d1 - t2 * d2)) < near_m:
-                return True
-    return False
 
 
 def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
-            config: IdentityConfig = IdentityConfig(), r: Rays | None = None) -> tuple[Observations, Relabel]:
+            config: IdentityConfig = IdentityConfig(), r: Rays | None = None,
+            facing_rad: float | None = None) -> tuple[Observations, Relabel]:
     """The observations with every camera's left/right labels decided (module docstring).
 
     predicted_m: 6×3 predicted blob positions (NaN rows: none). r: the observations' rays if
-    already computed. Returns the relabelled observations (the same object when nothing changed)
-    and what changed."""
+    already computed. facing_rad: the body's heading as far as it is known (`host.heading`'s
+    convention: its right is (cos, sin)), for a pair without a prediction; None: no prior.
+    Returns the relabelled observations (the same object when nothing changed) and what
+    changed."""
     C = obs.px.shape[0]
     crossed = np.zeros((C, len(PAIRS)), dtype=bool)
     moved = np.zeros((C, len(PAIRS)), dtype=np.int8)
@@ -334,6 +337,14 @@ def resolve(cache: RigCache, obs: Observations, predicted_m: np.ndarray | None,
             # (hands merged, a tracker on the wrong blob) continuity is what keeps the two blobs
             # from trading names.
             cost = ca + cb + config.flip_cost * combos.sum(axis=1)
+            if not has_pred and facing_rad is not None and config.facing_cost > 0:
+                # A pair born without a prediction: crossing every view costs only a flip each,
+                # and the edges' start-up naming is least sure in the views that start first
+                # under load, so the rig's labels could be born crossed and continuity would
+                # keep them so (a live `exercise` whose hands stayed crossed for the whole take).
+                # The body's facing breaks that tie: its right blob on its right.
+                side = (xb_k[:, 0] - xa_k[:, 0]) * math.cos(facing_rad) + (xb_k[:, 1] - xa_k[:, 1]) * math.sin(facing_rad)
+                cost = cost + config.facing_cost * np.clip(-side / config.facing_sep_m, 0.0, 1.0)
             order = np.argsort(cost, kind="stable")
             best = order[0]
             flips = combos[best]

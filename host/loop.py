@@ -215,8 +215,10 @@ class Pipeline:
         if cfg.identity.enabled:
             predicted = self._track.predict_lists(group.t_ref_ns, cfg.track.max_bridge_s) if cfg.track.enabled else None
             if identity.suspect(results[cfg.fusion.method][0], predicted, cfg.identity, r):
+                facing = self._heading.heading_rad if cfg.heading.enabled else None
+                facing = cfg.heading.initial_rad if facing is None else facing
                 obs, relabel = identity.resolve(self.cache, obs, None if predicted is None else np.array(predicted),
-                                                cfg.identity, r)
+                                                cfg.identity, r, facing)
                 if relabel.any:   # fuse again under the names every view agrees on
                     r = rays(self.cache, obs)
                     results = fuse_methods(self.cache, r, self._states, self.config.fusion, self._methods)

@@ -74,14 +74,18 @@ def packet_take(cameras: int, motion: str, frames: int) -> PacketTake:
         per_camera.append(packets)
         if truth3d is None:
             truth3d = cam.world.truth_3d_at(np.arange(frames) / 30.0)
-    groups = []
-    for k in range(frames):
-        packets = {c: per_camera[c][k] for c in range(cameras)}
-        t = {c: k * period_ns for c in range(cameras)}
-        groups.append(Group(index=k, t_ref_ns=k * period_ns, packets=packets, t_received_ns=t, t_capture_ns=t,
-                            expected=tuple(range(cameras)), complete=True, reason="complete",
-                            t_first_received_ns=k * period_ns, t_emitted_ns=k * period_ns))
+    groups = [_group(k, k * period_ns, {c: per_camera[c][k] for c in range(cameras)}, cameras) for k in range(frames)]
     return PacketTake(rig, groups, truth3d[0], truth3d[1])
+
+
+def _group(index: int, t_ns: int, packets: dict[int, BlobPacket], cameras: int) -> Group:
+    """The receiver's group of one instant, every packet captured and received at t_ns (lockstep);
+    complete when every camera is in it."""
+    times = {c: t_ns for c in packets}
+    complete = len(packets) == cameras
+    return Group(index=index, t_ref_ns=t_ns, packets=packets, t_received_ns=times, t_capture_ns=times,
+                 expected=tuple(range(cameras)), complete=complete, reason="complete" if complete else "deadline",
+                 t_first_received_ns=t_ns, t_emitted_ns=t_ns)
 
 
 @functools.lru_cache(maxsize=None)
@@ -123,7 +127,7 @@ def grouped(per_camera, latency_ns: int = 4_000_000) -> list[Group]:
 
 @dataclass(frozen=True, eq=False)
 class ClosedLoop:
-    """poses: the host's poses, frame by frame; truth_blobs_m: T×6×3; views: (frame, camera,
+    """poses: the host's poses, frame by frame (None before any camera started); truth_blobs_m: T×6×3; views: (frame, camera,
     view_deg) as applied at the edges; renames: (frame, camera, hands, feet) as applied."""
 
     poses: list
@@ -133,14 +137,15 @@ class ClosedLoop:
 
 
 def closed_loop(motion: str, frames: int, cameras: int = 4, feedback_from: int = 0, feedback=None,
-                host=None) -> ClosedLoop:
+                host=None, starts: tuple[int, ...] | None = None) -> ClosedLoop:
     """The live loop in lockstep, deterministically: every camera's edge pipeline (as
     `_perception` makes it) and the host's `Pipeline` frame by frame, the host's corrections
     (`host.feedback.EdgeFeedback`: renames, views) going back to the edges and applied before
     their next frame, as the agent applies what its clock-sync client kept
     (`hal.clocksync.SyncClient.take_correction`). feedback_from: the first frame whose pose is
     handed to the feedback (where the half-second view interval falls, as a live run's start
-    does). Not cached: each call runs the loop."""
+    does). starts: each camera's first frame (an edge that joins late, as on a loaded PC; the
+    groups before it go without it). Not cached: each call runs the loop."""
     from edge.blobs import swap_names
     from hal import wire
     from hal.clocksync import merge_corrections
@@ -165,6 +170,9 @@ def closed_loop(motion: str, frames: int, cameras: int = 4, feedback_from: int =
     for k in range(frames):
         packets, t = {}, k * period_ns
         for c in range(cameras):
+            frame = cams[c].read()
+            if starts is not None and k < starts[c]:
+                continue
             correction = pending.pop(c, None)
             if correction is not None:
                 if states[c] is not None and (correction.swap_hands or correction.swap_feet):
@@ -173,15 +181,13 @@ def closed_loop(motion: str, frames: int, cameras: int = 4, feedback_from: int =
                 if correction.view_deg is not None:
                     perceptions[c] = perceptions[c].with_view(correction.view_deg)
                     views.append((k, c, correction.view_deg))
-            frame = cams[c].read()
             blobs, states[c] = extract_blobs(resize_to(frame.image, PROCESSING), perceptions[c], states[c])
             packets[c] = BlobPacket(camera_id=c, seq=k, counter=k, t_capture_ns=t, t_processed_ns=t, t_sent_ns=t,
                                     width=640, height=480, blobs=blobs)
-        times = {c: t for c in range(cameras)}
-        group = Group(index=k, t_ref_ns=t, packets=packets, t_received_ns=times, t_capture_ns=times,
-                      expected=tuple(range(cameras)), complete=True, reason="complete", t_first_received_ns=t,
-                      t_emitted_ns=t)
-        pose = pipeline.process(group, lambda: t)
+        if not packets:             # a receiver emits no empty group
+            poses.append(None)
+            continue
+        pose = pipeline.process(_group(k, t, packets, cameras), lambda: t)
         poses.append(pose)
         if k >= feedback_from:
             tell(pose)

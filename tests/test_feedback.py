@@ -194,3 +194,24 @@ def test_in_closed_loop_the_roundhouse_kick_keeps_its_left_hand():
     assert (err_mm[:, 1:5] < 200.0).all(), np.argwhere(err_mm[:, 1:5] >= 200.0)[:5]
     assert np.median(err_mm[:, 1]) < 15.0
     assert len(run.views) >= 4 * 3                        # the views did reach every edge
+
+
+@pytest.mark.slow
+def test_a_rig_whose_side_cameras_start_first_is_not_born_with_its_hands_crossed():
+    """Edges that join late, as on a loaded PC: the arc's outer camera 0 starts alone at a
+    moment its start-up naming gets wrong (its side view, 60°, sees the twisting arms' sides
+    swap), camera 1 and 2 later. The first poses' labels were a tie between crossing camera 0
+    and crossing camera 1, continuity kept whichever won, and the renames then crossed every
+    edge to match: a live `exercise` kept its hands crossed for the whole take (777 mm median,
+    in 2 of 10 random staggered starts in closed loop). The body's facing now breaks the tie
+    (`host.identity.resolve`)."""
+    from pipeline_scenes import closed_loop
+
+    run = closed_loop("exercise", 150, starts=(11, 27, 11, 40))
+    points = np.array([p.blobs_m if p is not None else np.full((6, 3), np.nan) for p in run.poses])
+    err_mm = np.linalg.norm(points - run.truth_blobs_m, axis=2) * 1000.0
+    print(f"\nhands median {np.nanmedian(err_mm[40:, 1]):.1f} / {np.nanmedian(err_mm[40:, 2]):.1f} mm; renames {run.renames}")
+    assert (err_mm[40:, 1:3] < 100.0).all(), np.argwhere(err_mm[40:, 1:3] >= 100.0)[:5]
+    assert (np.nanmedian(err_mm[40:, 1:5], axis=0) < 15.0).all()
+    assert any(c == 0 and hands for _, c, hands, _ in run.renames)    # the crossed camera was told
+

@@ -55,6 +55,33 @@ def test_crossed_views_are_found_from_the_rays_alone_and_the_majority_keeps_its_
         assert np.abs(points[1:5] - BLOBS[1:5]).max() < 1e-6
 
 
+@pytest.mark.parametrize("rig", [arc_rig(4), ring_rig(4)], ids=["arc", "ring"])
+def test_without_a_prediction_the_bodys_facing_decides_between_consistent_labels(rig):
+    """Every view crossed is as consistent as none: without a prediction the fewest crossings
+    would win and the rig's labels would be born crossed for good (a live `exercise` whose two
+    side cameras started first). The facing breaks the tie; without one, the old rule."""
+    cache = RigCache.of(rig)
+    everyone = tuple(range(len(rig)))
+    # (views crossed, the facing, the views resolve crosses back)
+    cases = [(everyone, 0.0, everyone),                     # the body faces +y: all put right
+             ((0, 1, 2), 0.0, (0, 1, 2)),                   # a crossed majority too
+             ((), 0.0, ()),                                 # right as they are
+             ((), math.pi, everyone),                       # the same blobs facing away: its right is −x
+             ((0, 1, 2), math.radians(60.0), (0, 1, 2)),    # within 90° of the truth is enough
+             (everyone, None, ())]                          # no facing: the edges' own labels
+    for crossed, facing, expect in cases:
+        obs = observe(rig, BLOBS, crossed=crossed, cross_feet=crossed)
+        _, relabel = resolve(cache, obs, None, facing_rad=facing)
+        for pair in (0, 1):
+            assert set(np.flatnonzero(relabel.crossed[:, pair]).tolist()) == set(expect), (crossed, facing, pair)
+    # With a prediction the facing is not asked: continuity decides (a body seen mid-turn).
+    obs = observe(rig, BLOBS, crossed=everyone)
+    predicted = BLOBS.copy()
+    predicted[[1, 2]] = predicted[[2, 1]]
+    _, relabel = resolve(cache, obs, predicted, facing_rad=0.0)
+    assert not relabel.crossed.any()
+
+
 def test_with_a_prediction_even_a_crossed_majority_is_put_right():
     rig = arc_rig(4)
     cache = RigCache.of(rig)
