@@ -54,6 +54,7 @@ stature H, as tabulated by D. A. Winter, *Biomechanics and Motor Control of Huma
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -245,6 +246,85 @@ class BodyDims:
     def head_above_torso_m(self) -> float:
         """Torso centroid → head centre along the torso axis (the model's head–torso blob distance)."""
         return self.neck_m + self.head_m
+
+
+# A measurement outside these is a slip (centimetres typed as metres, a height in a width).
+_MEASURE_RANGE_M = (0.02, 1.0)
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """A subject's own proportions, as a tape measure gives them: metres, joint centre to joint
+    centre; None keeps the model's for the stature (`BodyDims.from_height`).
+
+    The model's are population averages, and the performer's bones are not: the CMU and karate
+    performers in ../shared/data have arms 8–16 % shorter than the model's for their statures,
+    and on the simulator's own blobs and true heading their elbows come 69–101 mm median from the
+    truth with the model's proportions, 27–55 with their own (`blobcap-host bench --oracle`).
+    How to measure (the joint centres lie inside the bony landmarks a tape finds):
+    shoulder_width_m: across the back between the shoulder joints, the distance between the two
+    acromions (the bony tips of the shoulders) less about 8 cm. hip_width_m: between the hip
+    joints, the distance between the two front hip bones (ASIS) less about 4 cm. upper_arm_m:
+    acromion to the elbow's outer bony point, less about 3 cm. forearm_m: that elbow point to the
+    wrist's bony knob on the little-finger side. hand_m: that knob to the middle of the palm
+    (the hand blob's centre). thigh_m: the bony bump on the side of the hip (greater
+    trochanter) to the knee's outer side at the joint line. shin_m: that point to the outer
+    ankle bone. Measured arms replace the host's estimate of the reach (`host.subject.ArmReach`);
+    where the torso blob sits on the trunk is still measured from the head (`HeadTorso`), as no
+    tape finds a shirt's centroid."""
+
+    shoulder_width_m: float | None = None
+    hip_width_m: float | None = None
+    upper_arm_m: float | None = None
+    forearm_m: float | None = None
+    hand_m: float | None = None
+    thigh_m: float | None = None
+    shin_m: float | None = None
+
+    def __post_init__(self) -> None:
+        lo, hi = _MEASURE_RANGE_M
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or not lo <= value <= hi:
+                raise ValueError(f"body measurement {f.name} = {value!r} is not a length of {lo}–{hi} m: "
+                                 f"give it in metres, joint centre to joint centre, or leave it out")
+
+    @property
+    def arms(self) -> bool:
+        """Whether any arm segment is measured (then the arms are not estimated from the reach)."""
+        return any(v is not None for v in (self.upper_arm_m, self.forearm_m, self.hand_m))
+
+    @property
+    def given(self) -> dict[str, float]:
+        """The measurements given, by field name."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) is not None}
+
+    def apply(self, dims: BodyDims) -> BodyDims:
+        """`dims` with the measured proportions in place of the model's. Measured legs move the
+        hips with them, so that the straight leg still stands on the floor where the model's
+        did: the hips are placed from the torso blob, and a leg longer than the hip's height
+        above the ankle bends its knee where the performer's is straight (the CMU clips' knees
+        went 63–79 → 82–108 mm median with the legs alone)."""
+        change: dict[str, float] = {}
+        for name, value in self.given.items():
+            if name == "shoulder_width_m":
+                change["shoulder_half_width_m"] = value / 2.0
+            elif name == "hip_width_m":
+                change["hip_half_width_m"] = value / 2.0
+            else:
+                change[name] = float(value)
+        if not change:
+            return dims
+        longer = change.get("thigh_m", dims.thigh_m) + change.get("shin_m", dims.shin_m) - dims.thigh_m - dims.shin_m
+        if longer:
+            change["torso_down_m"] = dims.torso_down_m - longer
+            if change["torso_down_m"] <= 0:
+                raise ValueError(f"body measurements: legs of {dims.thigh_m + dims.shin_m + longer:.3f} m reach above "
+                                 f"the torso blob for a {dims.height_m} m stature: check thigh_m, shin_m and height_m")
+        return dataclasses.replace(dims, **change)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

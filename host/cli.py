@@ -701,6 +701,9 @@ def bench(
                                                       "(edge processes, UDP, the host's corrections back to the "
                                                       "edges), scored the same way, a row under each (adds the "
                                                       "clips' length and a set-up per clip).")] = False,
+    tape: Annotated[bool, typer.Option("--tape", help="With --suite: also fuse every clip with the performer's own "
+                                                      "proportions (as a tape measure gives them, [pipeline.body]), a "
+                                                      "row under each.")] = False,
     flood: Annotated[str | None, typer.Option(
         "--flood", metavar="garbage|forged", help="Instead: the demo while one sender floods the host's port at "
                                                   "--flood-rate datagrams/s for 5 s: pose rate before, during, "
@@ -783,12 +786,15 @@ def bench(
         return
     if live and not suite:
         raise typer.BadParameter("--live runs the suite's clips live: give it with --suite", param_hint="'--live'")
+    if tape and not suite:
+        raise typer.BadParameter("--tape fuses the suite's clips with the performers' proportions: give it with --suite",
+                                 param_hint="'--tape'")
     if suite:
         from host.bench import suite as motion_suite
 
         result = motion_suite.run(clips=[c.strip() for c in clips.split(",")] if clips else None,
                                   rigs=[r.strip() for r in rigs.split(",") if r.strip()], max_seconds=max_seconds,
-                                  say=lambda text: typer.echo(text, err=True), live=live)
+                                  say=lambda text: typer.echo(text, err=True), live=live, tape=tape)
         typer.echo(json.dumps(result, sort_keys=True, default=float) if as_json else motion_suite.format_table(result))
         return
     if process:

@@ -33,7 +33,7 @@ from hal.wire import BlobPacket
 from host import heading as heading_mod
 from host import identity, track3d
 from host.align import AlignConfig, align_group
-from host.body import BodyDims
+from host.body import BodyDims, Measurements
 from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, found_blob, fuse_methods, image_scale,
                          observations, rays)
 from host.heading import HeadingConfig, HeadingState
@@ -54,7 +54,8 @@ class PipelineConfig:
     compare: also run every other estimator on the same rays, for side-by-side figures.
     subsets: extra camera subsets to fuse beside the full rig (e.g. ((1, 2),) reproduces the
     paper's 5.2 comparison live). height_m: the subject's height, for the body's segment
-    lengths. ik: the IK's free parameters. receiver: grouping. align: moving each view to its
+    lengths. body: the subject's own proportions where measured (`host.body.Measurements`), in
+    place of the stature's. ik: the IK's free parameters. receiver: grouping. align: moving each view to its
     group's instant (free-running cameras, `host.align`). identity: the left/right labels of every
     view decided jointly (`host.identity`). track: per-blob 3-D tracking after fusion
     (`host.track3d`). heading: the body's facing from the blobs over time (`host.heading`), used
@@ -68,6 +69,7 @@ class PipelineConfig:
     compare: bool = True
     subsets: tuple[tuple[int, ...], ...] = ()
     height_m: float = 1.75
+    body: Measurements = field(default_factory=Measurements)
     ik: IKConfig = field(default_factory=lambda: IKConfig(swivel="learned"))
     receiver: ReceiverConfig = field(default_factory=ReceiverConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -146,7 +148,7 @@ class Pipeline:
         self.rig = rig
         self.config = config
         self.cache = RigCache.of(rig)
-        self.model_dims = BodyDims.from_height(config.height_m)
+        self.model_dims = config.body.apply(BodyDims.from_height(config.height_m))
         self.dims = self.model_dims
         self._head_torso = HeadTorso(config.subject, config.height_m)
         self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
@@ -258,7 +260,7 @@ class Pipeline:
                                 "hips placed from it", self._head_torso.value_m, self._head_torso.value_m / h,
                                 (self.model_dims.neck_m + self.model_dims.head_m) / h)
         ik = solve(points, self.dims, cfg.ik, heading_rad=heading) if np.isfinite(points).all() else None
-        if ik is not None and cfg.subject.enabled and cfg.subject.arms and \
+        if ik is not None and cfg.subject.enabled and cfg.subject.arms and not cfg.body.arms and \
                 self._arm_reach.add(listed, ik.joints_m[3:5].tolist(), fused_flags):
             kept_before = self.dims.upper_arm_m == self.model_dims.upper_arm_m
             self._remake_dims()      # from the next pose on: this one is solved

@@ -169,3 +169,56 @@ def test_fk_keeps_every_segment_rigid_for_any_pose(pose):
         np.testing.assert_allclose(f[k], heading, atol=1e-12)
         local = heading.T @ (j(f"{side}_foot") - j(f"{side}_ankle"))
         np.testing.assert_allclose(local, (0.0, DIMS.foot_forward_m, -DIMS.foot_down_m), atol=1e-12)
+
+
+def test_measurements_replace_the_models_proportions_and_measured_legs_keep_the_feet_on_the_floor():
+    from host.body import Measurements
+
+    model = BodyDims.from_height(1.75)
+    tape = Measurements(shoulder_width_m=0.34, hip_width_m=0.16, upper_arm_m=0.27, forearm_m=0.22, hand_m=0.08,
+                        thigh_m=0.46, shin_m=0.44)
+    dims = tape.apply(model)
+    assert (dims.shoulder_half_width_m, dims.hip_half_width_m) == (0.17, 0.08)
+    assert (dims.upper_arm_m, dims.forearm_m, dims.hand_m, dims.thigh_m, dims.shin_m) == (0.27, 0.22, 0.08, 0.46, 0.44)
+    assert tape.arms and not Measurements(thigh_m=0.46).arms and Measurements().apply(model) is model
+    # Standing straight, the longer legs reach the floor where the model's did: the hips moved up.
+    a, b = forward_kinematics(Pose.rest((0, 0, 1.0)), model), forward_kinematics(Pose.rest((0, 0, 1.0)), dims)
+    for side in ("left_ankle", "right_ankle"):
+        assert b.joint(side)[2] == pytest.approx(a.joint(side)[2], abs=1e-9)
+    assert b.joint("left_hip")[2] - a.joint("left_hip")[2] == pytest.approx(0.46 + 0.44 - model.thigh_m - model.shin_m)
+    assert b.joint("left_shoulder")[2] == pytest.approx(a.joint("left_shoulder")[2])
+
+
+@pytest.mark.parametrize("kwargs, word", [({"upper_arm_m": 27.0}, "upper_arm_m = 27.0"),
+                                          ({"shin_m": -0.4}, "shin_m = -0.4"),
+                                          ({"hip_width_m": float("nan")}, "hip_width_m = nan"),
+                                          ({"forearm_m": True}, "forearm_m = True")])
+def test_a_measurement_that_is_no_length_in_metres_is_refused_naming_it(kwargs, word):
+    from host.body import Measurements
+
+    with pytest.raises(ValueError, match="body measurement " + word.replace(".", r"\.")):
+        Measurements(**kwargs)
+
+
+def test_with_the_subjects_measurements_the_ik_puts_elbows_and_knees_where_the_subject_has_them():
+    """The performer's own bones, not the stature's averages: a subject with short arms and long
+    shins, in a pose with bent elbows and knees, solved from its six blobs."""
+    from host.body import Measurements
+    from host.ik import IKConfig, solve
+
+    model = BodyDims.from_height(1.75)
+    tape = Measurements(shoulder_width_m=0.36, upper_arm_m=0.28, forearm_m=0.23, thigh_m=0.42, shin_m=0.47)
+    subject = tape.apply(model)
+    pose = Pose.rest((0.0, 0.0, 1.0))
+    limbs = pose.limbs_rad.copy()
+    limbs[:, 0] += np.radians([40.0, -30.0, 25.0, -35.0])           # arms and legs forward / back
+    limbs[:, 3] += np.radians([60.0, 45.0, 20.0, 30.0])             # elbows and knees bent
+    truth = forward_kinematics(Pose.trusted(pose.translation_m, pose.torso_rad, limbs), subject)
+    names = ("left_elbow", "right_elbow", "left_knee", "right_knee")
+
+    def worst_mm(dims):
+        got = solve(truth.blobs_m, dims, IKConfig())
+        return max(np.linalg.norm(got.joints_m[JOINT_NAMES.index(n)] - truth.joint(n)) for n in names) * 1000
+
+    assert worst_mm(model) > 30.0
+    assert worst_mm(subject) < 1.0

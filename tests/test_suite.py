@@ -105,3 +105,29 @@ def test_the_suite_runs_a_clip_live_too_with_the_corrections_reaching_the_edges(
     for blob in ("head", "left_hand", "right_hand"):
         assert live["blobs"][blob]["median"] < 15.0, (blob, live["blobs"][blob])
     assert "  live" in suite.format_table(result).splitlines()[-1]
+
+
+def test_the_tape_measurements_are_the_skeletons_own_lengths():
+    """`--tape`: what an operator's tape measure gives, from the take's skeleton (here a known
+    one, moved about frame by frame: rigid lengths, whatever the pose)."""
+    from hal.sim.truth import JOINT_NAMES as SIM
+
+    rng = np.random.default_rng(4)
+    K = 7
+    joints = np.zeros((K, len(SIM), 3))
+    blobs = np.zeros((K, 6, 3))
+    for k in range(K):
+        o = rng.normal(0, 0.3, 3)
+        for side, x in (("left", -1.0), ("right", 1.0)):
+            put = {"shoulder": (0.17 * x, 0, 1.45), "elbow": (0.17 * x, 0, 1.17), "wrist": (0.17 * x, 0, 0.94),
+                   "hip": (0.08 * x, 0, 0.95), "knee": (0.08 * x, 0, 0.52), "ankle": (0.08 * x, 0, 0.08)}
+            for name, p in put.items():
+                joints[k, SIM.index(f"{side}_{name}")] = o + p
+            blobs[k, 1 if side == "left" else 2] = o + (0.17 * x, 0, 0.86)
+    truth = suite.TakeTruth(blobs_m=blobs, joints_m=joints, seen=np.ones((K, 4, 6), bool), centroid_px=np.zeros((K, 4, 6, 2)))
+    got = suite.tape_measurements(truth).given
+    expect = dict(shoulder_width_m=0.34, hip_width_m=0.16, upper_arm_m=0.28, forearm_m=0.23, hand_m=0.08, thigh_m=0.43,
+                  shin_m=0.44)
+    assert got.keys() == expect.keys()
+    for name, value in expect.items():
+        assert got[name] == pytest.approx(value, abs=1e-9), name

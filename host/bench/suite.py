@@ -56,6 +56,7 @@ import numpy as np
 from hal.calibration import Rig, arc_rig, ring_rig
 from hal.take import TRUTH
 from hal.wire import BLOB_NAMES
+from host.body import Measurements
 from host.demo.edges import EdgeStep, run_steps
 from host.loop import PipelineConfig, PoseFrame
 from host.recording.process import CameraTake, ProcessConfig, process
@@ -226,11 +227,36 @@ def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[
     return rig, rig_path, deployed_edge_configs(rig, work)
 
 
+def tape_measurements(truth: TakeTruth) -> Measurements:
+    """The performer's proportions as a tape measure would give them (`host.body.Measurements`):
+    medians over the take of its skeleton's joint distances, left and right averaged; the hand
+    from the wrist to the hand's centre."""
+    from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
+
+    ok = np.isfinite(truth.joints_m).all(axis=(1, 2)) & np.isfinite(truth.blobs_m[:, 1:3]).all(axis=(1, 2))
+    J, B = truth.joints_m[ok], truth.blobs_m[ok]
+    if not len(J):
+        raise ValueError("tape_measurements: no frame of the take has the whole skeleton")
+    j = {n: J[:, SIM_JOINTS.index(n)] for n in SIM_JOINTS}
+
+    def length(a: str, b: str) -> float:
+        return float(np.median(np.linalg.norm(j[a] - j[b], axis=1)))
+
+    def limb(a: str, b: str) -> float:
+        return (length("left_" + a, "left_" + b) + length("right_" + a, "right_" + b)) / 2.0
+
+    hand = np.concatenate([np.linalg.norm(j["left_wrist"] - B[:, 1], axis=1), np.linalg.norm(j["right_wrist"] - B[:, 2], axis=1)])
+    return Measurements(shoulder_width_m=length("left_shoulder", "right_shoulder"), hip_width_m=length("left_hip", "right_hip"),
+                        upper_arm_m=limb("shoulder", "elbow"), forearm_m=limb("elbow", "wrist"),
+                        hand_m=float(np.median(hand)), thigh_m=limb("hip", "knee"), shin_m=limb("knee", "ankle"))
+
+
 def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work: Path, data: Path,
             max_seconds: float | None, host: PipelineConfig, parallel: int,
-            variants: dict[str, PipelineConfig] | None = None, live: bool = False) -> dict[str, Any]:
+            variants: dict[str, PipelineConfig] | None = None, live: bool = False, tape: bool = False) -> dict[str, Any]:
     """Record the clip's takes, process them, score: one row (and one per variant, fused from the
-    same packets, under "variants"; with `live`, the clip run live too, under "live")."""
+    same packets, under "variants"; with `live`, the clip run live too, under "live"; with `tape`,
+    a variant "tape" with the performer's own proportions, `tape_measurements`)."""
     seconds = _clip_seconds(clip, data, max_seconds)
     frames = int(seconds * FPS)
     motion = str(data / clip.motion) if clip.is_file else clip.motion
@@ -244,12 +270,18 @@ def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work:
     # The subject's height, as an operator enters it (--height): the performer's stature.
     height_m = round(_performer_height(motion), 2)
     host = dataclasses.replace(host, height_m=height_m)
-    names = list(variants or {})
-    others = tuple(dataclasses.replace(v, height_m=height_m) for v in (variants or {}).values())
-    result = process(cameras, rig, ProcessConfig(host=host, keep_poses=True, jobs=parallel, variants=others))
     truth = TakeTruth.load([c.take for c in cameras])
+    variants = dict(variants or {})
+    measured = tape_measurements(truth) if tape else None
+    if measured is not None:
+        variants["tape"] = dataclasses.replace(host, body=measured)
+    names = list(variants)
+    others = tuple(dataclasses.replace(v, height_m=height_m) for v in variants.values())
+    result = process(cameras, rig, ProcessConfig(host=host, keep_poses=True, jobs=parallel, variants=others))
     row = score(result.poses, truth, frames)
     row.update(clip=clip.name, seconds=seconds, height_m=height_m)
+    if measured is not None:
+        row["tape"] = {k: round(v, 4) for k, v in measured.given.items()}
     if names:
         row["variants"] = {n: score(p, truth, frames) for n, p in zip(names, result.variant_poses)}
     if live:
@@ -286,11 +318,13 @@ def _performer_height(motion: str) -> float:
 def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ring"), data: Path | None = None,
         max_seconds: float | None = None, host: PipelineConfig | None = None, workdir: Path | None = None,
         say: Callable[[str], None] = lambda _: None, variants: dict[str, PipelineConfig] | None = None,
-        live: bool = False) -> dict[str, Any]:
+        live: bool = False, tape: bool = False) -> dict[str, Any]:
     """Every clip on every rig (module docstring). clips: names from CLIPS (None: all); clips
     from the shared data are skipped, and listed, when it is absent. variants: named host
     configurations also scored on the same packets (each row's "variants"). live: each clip also
-    run live (`run_live`, each row's "live"; as long as the clip, plus the set-up). Returns
+    run live (`run_live`, each row's "live"; as long as the clip, plus the set-up). tape: each
+    clip also fused with the performer's own proportions (`tape_measurements`: what entering a
+    tape measure's figures in `[pipeline.body]` gives), a "tape" row under each. Returns
     {"rows": [...], "skipped": [...]}."""
     import shutil
     import tempfile
@@ -318,13 +352,15 @@ def run(*, clips: Sequence[str] | None = None, rigs: Sequence[str] = ("arc", "ri
             for clip in wanted:
                 say(f"suite: {clip.name} on the {rig_name} rig ...")
                 row = run_one(clip, rig, rig_path, configs, work / rig_name, data, max_seconds, host, parallel, variants,
-                              live)
+                              live, tape)
                 row["rig"] = rig_name
                 rows.append(row)
                 say("  " + format_row(row))
                 if live:
                     row["live"]["rig"] = rig_name
                     say("  " + format_row(row["live"], live=True))
+                if tape:
+                    say("  " + format_row(dict(row["variants"]["tape"], rig=rig_name), label="  tape"))
     finally:
         if own:
             shutil.rmtree(work, ignore_errors=True)
@@ -358,11 +394,12 @@ def _hidden(row: dict[str, Any]) -> str:
     return f"{100 * share:.0f}/" + (f"{max(p95):.0f}" if p95 else "–")
 
 
-def format_row(row: dict[str, Any], live: bool = False) -> str:
-    """One line of the table; `live`: a row's live run, under it."""
+def format_row(row: dict[str, Any], live: bool = False, label: str | None = None) -> str:
+    """One line of the table; `live`: a row's live run, under it; label: the name shown instead
+    of the clip's (a variant's row)."""
     ident = row["identity"]
     pct = lambda v: "–" if v != v else f"{100 * v:.1f}"  # noqa: E731
-    name = "  live" if live else row["clip"]
+    name = label if label is not None else "  live" if live else row["clip"]
     return (f"{name:<13}{row['rig']:<5}{_mp(row['blobs']['head']):>8}"
             f"{_pair(row, ('left_hand', 'right_hand')):>16}{_pair(row, ('left_foot', 'right_foot')):>16}"
             f"{_mp(row['blobs']['torso']):>8}{pct(ident['hands']) + '/' + pct(ident['feet']):>14}"
@@ -379,6 +416,8 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(format_row(r))
         if "live" in r:
             lines.append(format_row(r["live"], live=True))
+        if "tape" in r.get("variants", {}):
+            lines.append(format_row(dict(r["variants"]["tape"], rig=r["rig"]), label="  tape"))
     if result.get("skipped"):
         lines.append(f"skipped (no {result['data']}): {', '.join(result['skipped'])}")
     return "\n".join(lines)
