@@ -257,7 +257,7 @@ def demo(
     against the true ones. --config FILE takes the settings from a host config (its [demo] table
     for these options).
     """
-    from host.demo.run import demo_config, format_report, run_demo, write_report
+    from host.demo.run import demo_config, format_report, nothing_solved, run_demo, write_report
     from host.space.console import StatusBoard, console_session
 
     options = _shared(fusion, height=None, fps=None, console=console, console_token=console_token,
@@ -282,6 +282,10 @@ def demo(
         write_report(result.report, cfg.output.report)
     if signal.SIGINT in caught:
         raise typer.Exit(130)
+    failed = None if caught else nothing_solved(result.report)
+    if failed:     # a run that solved nothing is no success, however cleanly it ended
+        typer.echo(f"blobcap-host demo: {failed}", err=True)
+        raise typer.Exit(1)
 
 
 def _parse_cameras(text: str | None) -> tuple[int, ...] | None:

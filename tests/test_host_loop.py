@@ -291,3 +291,15 @@ def test_run_goes_on_without_a_dead_edge_and_takes_it_back_when_it_restarts(tmp_
     n = len(rig)
     assert views.get(n, 0) >= 60 and views.get(n - 1, 0) >= 20          # all views, and the others alone
     assert data["packets"]["auth_failed"] == {} and "Traceback" not in "".join(lines)
+
+
+def test_a_demo_that_solved_no_pose_says_why_instead_of_passing():
+    """`blobcap-host demo` exits 1 with this line when nothing was solved (once seen with edges
+    joining late on two overloaded cores: six seconds of poses, not one with a fused blob)."""
+    from host.demo.run import nothing_solved
+
+    nan = float("nan")
+    assert "no group of packets reached the host" in nothing_solved({"frames": 0})
+    line = nothing_solved({"frames": 180, "error_mm": {"all": {"median": nan, "p95": nan}}})
+    assert line.startswith("no pose was solved in 180 groups") and "--seconds" in line
+    assert nothing_solved({"frames": 180, "error_mm": {"all": {"median": 7.4}}}) is None

@@ -503,6 +503,19 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             shutil.rmtree(work, ignore_errors=True)
 
 
+def nothing_solved(report: dict[str, Any]) -> str | None:
+    """One line saying why the run gave no result worth its exit code 0, or None: no pose came,
+    or not one of them had a solved body (no blob fused the whole run: edges that joined too
+    late, cameras that saw no performer)."""
+    if not report.get("frames"):
+        return "no pose was solved: no group of packets reached the host (see the edges' logs above)"
+    median = report.get("error_mm", {}).get("all", {}).get("median")
+    if median is None or not math.isfinite(median):
+        return (f"no pose was solved in {report['frames']} groups: no blob was fused from two views (edges that "
+                f"joined late on a loaded PC, or cameras that do not see the performer); try a longer --seconds")
+    return None
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The summary table printed at the end of the demo."""
     if not report.get("frames"):
