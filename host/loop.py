@@ -40,7 +40,7 @@ from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
 from host.feedback import Renames
-from host.subject import ArmReach, HeadTorso, SubjectConfig, adjust, arm_reach_m, scale_arms
+from host.subject import ArmReach, HeadTorso, StatureCheck, SubjectConfig, adjust, arm_reach_m, scale_arms
 from host.track3d import TrackConfig, TrackResult, TrackState
 from host.receiver import Group, ReceiverConfig, ReceiverStats
 
@@ -152,6 +152,7 @@ class Pipeline:
         self.dims = self.model_dims
         self._head_torso = HeadTorso(config.subject, config.height_m)
         self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
+        self._stature = StatureCheck(config.subject, config.height_m)
         self._torso: tuple[float, float] | None = None        # the last measured axis, held between
         # The torso axis's per-camera constants, once: rotations, centres, (fx, fy).
         self._axis_geometry = (self.cache.R, np.ascontiguousarray(self.cache.o.T), 1.0 / self.cache.invf2[:, 0, :])
@@ -251,6 +252,9 @@ class Pipeline:
             heading = cfg.heading.initial_rad
         if cfg.subject.enabled:
             fused_flags = [s == _FUSED for s in status]
+            warning = self._stature.add(listed[0], fused_flags[0]) if self._stature.stature_m is None else None
+            if warning:
+                logger.warning(warning)
             before = self._head_torso.value_m
             if self._head_torso.add(listed, fused_flags):
                 self._remake_dims()

@@ -57,7 +57,7 @@ import numpy as np
 
 from host.body import BodyDims
 
-__all__ = ["SubjectConfig", "HeadTorso", "ArmReach", "adjust", "scale_arms", "arm_reach_m"]
+__all__ = ["SubjectConfig", "HeadTorso", "ArmReach", "StatureCheck", "adjust", "scale_arms", "arm_reach_m"]
 
 HEAD, TORSO = 0, 5
 HANDS = (1, 2)
@@ -89,6 +89,11 @@ class SubjectConfig:
     arm_update_every: int = 300
     """Hand samples between reach estimates after the first (5 s of both hands): an arm does not
     change, and a percentile of a minute's samples is the subject's costliest per-pose step."""
+    stature_samples: int = 300
+    """Fused head frames (10 s) after which the head's height is checked against height_m, once."""
+    stature_range: tuple[float, float] = (0.90, 1.06)
+    """The head's 99th-percentile height as a share of where the model stands it (0.935 H) that
+    passes without a warning (`StatureCheck`)."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.samples <= self.window and self.update_every >= 1):
@@ -102,6 +107,10 @@ class SubjectConfig:
             raise ValueError(f"SubjectConfig.percentile must be 50-100 (the reach is a high percentile), got {self.percentile!r}")
         if not 0.0 <= self.band < 0.5:
             raise ValueError(f"SubjectConfig.band must be 0 <= band < 0.5 (a share of the model's reach), got {self.band!r}")
+        slo, shi = self.stature_range
+        if not (self.stature_samples >= 1 and 0 < slo < 1 < shi):
+            raise ValueError(f"SubjectConfig: stature_samples >= 1 and stature_range low < 1 < high, got "
+                             f"{self.stature_samples!r}, {self.stature_range!r}")
         lo, hi = self.reach_range
         if not 0 < lo <= hi <= 1:
             raise ValueError(f"SubjectConfig.reach_range must be 0 < low <= high <= 1 (scales of the model's arm: "
@@ -158,6 +167,52 @@ class HeadTorso:
         changed = self.value_m is None or abs(value - self.value_m) > 1e-4
         self.value_m = value
         return changed
+
+
+_HEAD_CENTRE_H = 0.935    # the head's centre above the floor standing, in statures (`BodyDims.from_height`)
+
+
+class StatureCheck:
+    """Whether the subject is as tall as `height_m` says, from the head blob, once.
+
+    Every length of the body model comes from the height the operator gives (`--height`,
+    `[pipeline] height_m`), and 4 cm too much moves the knees' medians on perfect blobs by 12–41 mm;
+    the default 1.75 m left in place for a shorter performer is the usual slip. The head's
+    centre stands at 0.935 of the stature, and people stand up now and then: over the suite's
+    clips the 99th percentile of its height is 0.88–0.99 of the stature (0.88: the punch, a
+    low stance throughout; 0.99: CMU 14_14's jumps). So after `stature_samples` fused frames,
+    a 99th percentile outside `stature_range` of 0.935 · height_m says the height is wrong
+    (a 1.55 m performer under the default 1.75 reads 0.89; under 1.65 a 1.75 m one reads 1.06):
+    `add` returns the line to warn with, once. The model is not changed: a crouching performer
+    reads short, and the operator knows the height."""
+
+    def __init__(self, config: SubjectConfig, height_m: float) -> None:
+        self.config = config
+        self.height_m = float(height_m)
+        self._z: list[float] = []
+        self.stature_m: float | None = None
+
+    def add(self, head_m: Sequence[float], fused: bool) -> str | None:
+        """One frame's head point (3, m) and whether it was fused. A warning line, once, when
+        the check fails; None otherwise."""
+        if self.stature_m is not None or not (self.config.enabled and fused):
+            return None
+        self._z.append(float(head_m[2]))
+        if len(self._z) < self.config.stature_samples:
+            return None
+        high = float(np.percentile(self._z, 99))
+        self._z = []
+        self.stature_m = high / _HEAD_CENTRE_H
+        share = self.stature_m / self.height_m
+        lo, hi = self.config.stature_range
+        if lo <= share <= hi:
+            return None
+        standing = _HEAD_CENTRE_H * self.height_m
+        where = "above where" if share > hi else "below where"
+        return (f"subject: the head stood at most {high:.2f} m high (99th percentile of {self.config.stature_samples} "
+                f"frames), {where} a {self.height_m:.2f} m subject's stands ({standing:.2f} m), as a "
+                f"{self.stature_m:.2f} m subject's would: if the performer is not {self.height_m:.2f} m tall, "
+                f"give their height ([pipeline] height_m, --height); every body length comes from it")
 
 
 class ArmReach:

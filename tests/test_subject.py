@@ -186,3 +186,28 @@ def test_hands_not_fused_are_no_samples_and_arms_off_keeps_the_model():
 def test_bad_arm_settings_are_refused_naming_the_setting(kwargs, word):
     with pytest.raises(ValueError, match=word):
         SubjectConfig(**kwargs)
+
+
+def test_a_height_the_head_contradicts_is_warned_about_once_and_a_crouch_is_not():
+    from host.subject import StatureCheck
+
+    config = SubjectConfig(stature_samples=50)
+
+    def run(true_h, given_h, crouch=1.0, fused=True):
+        check, lines = StatureCheck(config, given_h), []
+        for k in range(200):
+            line = check.add([0.0, 0.0, 0.935 * true_h * crouch * (1.0 - 0.002 * (k % 7))], fused)
+            lines += [line] if line else []
+        return check, lines
+
+    check, lines = run(1.55, 1.75)            # the default left in place for a shorter performer
+    assert len(lines) == 1 and "if the performer is not 1.75 m tall" in lines[0] and "below where" in lines[0]
+    assert check.stature_m == pytest.approx(1.55, abs=0.01) and "as a 1.55 m subject's would" in lines[0]
+    _, lines = run(1.86, 1.75)
+    assert len(lines) == 1 and "above where" in lines[0]
+    assert run(1.75, 1.75)[1] == [] and run(1.70, 1.75)[1] == []
+    assert run(1.786, 1.786, crouch=0.944)[1] == []     # the punch's low stance throughout: 0.88 H
+    check, lines = run(1.55, 1.75, fused=False)      # held or predicted heads are no evidence
+    assert lines == [] and check.stature_m is None
+    with pytest.raises(ValueError, match="stature_range"):
+        SubjectConfig(stature_range=(1.0, 1.1))
