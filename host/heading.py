@@ -15,7 +15,12 @@ to `max_rate_rad_s`: a step forward or a kick turns the feet's vector for a mome
 body. Frames that say nothing keep the last heading.
 
 The feet fail where they stand front to back (a stride, a karate stance: `walk` 17°, the karate
-clips 38–81° median error), and there the torso says more (`torso_axis`). The shirt's blob is
+clips 38–81° median error). Feet farther apart than twice a hip width mostly are (a step, a
+stance), so from `stance_m` (0.5 m) their weight falls, to nothing at 0.9 m: on the suite's
+takes the mean of the rows' median errors went 10.5 → 8.8° (the ring's front kick 16 → 6°, its
+roundhouse kick 43 → 36°, its punch 18 → 12°, `walk` 19 → 14°; worst, CMU 131_01 on the ring
+12 → 15°); the other settings tried, from (0.4, 0.6) to (0.6, 1.0) m, give 8.8–9.3°, (0.7, 1.2)
+10.0°: a plateau, not a peak. And there the torso says more (`torso_axis`). The shirt's blob is
 wider across the body than through it (a chest is ~0.35 m by ~0.22 m), and every camera sends its
 second moments, which are the projection of the blob's 3-D covariance: Σ₂ = J Σ₃ Jᵀ, J the
 camera's 2×3 Jacobian at the fused torso point. Three numbers per view against six unknowns, so
@@ -61,7 +66,9 @@ class HeadingConfig:
     """tau_s: the filter's time constant at full weight. max_rate_rad_s: the fastest turn
     followed (a pirouette is ~2 turns/s). feet_sep_m, hands_sep_m: separations at which a pair
     counts fully. hands_weight: a hand pair's weight against a foot pair's. lift_m: a foot this
-    far above the other is off the floor (its pair counts `lifted_weight`). start_weight: the total
+    far above the other is off the floor (its pair counts `lifted_weight`). stance_m: feet farther
+    apart than the first stand in a stride or a stance, front to back more than across, and
+    count less and less, not at all from the second (None: always fully). start_weight: the total
     weight a first frame needs to set the heading. torso_weight: the torso's left-right axis
     (`torso_axis`) against a foot pair, 0 to leave it out; torso_sigma_rad: the axis's standard
     error up to which it counts fully (beyond, as (σ₀/σ)²); torso_every: the axis is measured on
@@ -78,6 +85,7 @@ class HeadingConfig:
     hands_weight: float = 0.33
     lift_m: float = 0.12
     lifted_weight: float = 0.0
+    stance_m: tuple[float, float] | None = (0.5, 0.9)
     start_weight: float = 0.5
     torso_weight: float = 4.0
     torso_sigma_rad: float = math.radians(20.0)
@@ -91,6 +99,9 @@ class HeadingConfig:
             raise ValueError("tau_s, max_rate_rad_s, feet_sep_m and hands_sep_m must be > 0")
         if not (self.hands_weight >= 0 and self.lift_m > 0 and self.lifted_weight >= 0 and self.start_weight >= 0 and math.isfinite(self.initial_rad)):
             raise ValueError("hands_weight >= 0, lift_m > 0, start_weight >= 0 and a finite initial_rad")
+        if self.stance_m is not None and not (0 < self.stance_m[0] < self.stance_m[1]):
+            raise ValueError(f"HeadingConfig: stance_m must be None or (start, end) metres with 0 < start < end, "
+                             f"got {self.stance_m!r}")
         if not 0 <= self.torso_sign_rad <= math.pi / 2:
             raise ValueError(f"HeadingConfig: torso_sign_rad must be in [0, π/2], got {self.torso_sign_rad!r}")
         if not (self.torso_weight >= 0 and self.torso_sigma_rad > 0 and isinstance(self.torso_every, int)
@@ -126,8 +137,12 @@ def measure(blobs_m: np.ndarray, good: np.ndarray, config: HeadingConfig = Headi
         if sep < 1e-3 or not math.isfinite(sep):
             continue
         w = w0 * min(1.0, sep / sep_full)
-        if a == LF and abs(d[2]) > config.lift_m:
-            w *= config.lifted_weight
+        if a == LF:
+            if abs(d[2]) > config.lift_m:
+                w *= config.lifted_weight
+            if config.stance_m is not None and sep > config.stance_m[0]:
+                lo, hi = config.stance_m
+                w *= max(0.0, (hi - sep) / (hi - lo))
         vx += w * d[0] / sep
         vy += w * d[1] / sep
     weight = math.hypot(vx, vy)

@@ -375,6 +375,32 @@ def test_a_kick_does_not_turn_the_body_and_a_frame_without_pairs_keeps_the_headi
     assert estimate(BLOBS, np.zeros(6, dtype=bool), state, 11 * 33_333_333, cfg)[0] == h
 
 
+def test_feet_in_a_stance_front_to_back_do_not_turn_the_body_and_feet_side_by_side_do():
+    """A front stance puts the feet 0.8 m apart along the facing (a hip width across): their
+    vector is 80° off the body's right, and counted fully it pulled the heading most of the way
+    there. Beyond `stance_m` they count less, then not at all; a hip width apart they count."""
+    cfg = HeadingConfig(torso_weight=0.0)
+    good = np.ones(6, dtype=bool)
+    stance = BLOBS.copy()
+    stance[3], stance[4] = [-0.07, -0.45, 0.05], [0.07, 0.45, 0.05]        # left foot back, right forward
+    stance[1], stance[2] = [-0.30, 0.10, 1.1], [0.30, 0.10, 1.1]           # hands across, as the body faces
+    for config, most_deg in ((cfg, 1.0), (HeadingConfig(torso_weight=0.0, stance_m=None), 20.0)):
+        h, state = estimate(BLOBS, good, HeadingState(), 0, config)
+        for k in range(1, 60):
+            h, state = estimate(stance, good, state, k * 33_333_333, config)
+        if config.stance_m is None:
+            assert math.degrees(abs(h)) > most_deg          # the old rule: dragged towards the feet
+        else:
+            assert math.degrees(abs(h)) < most_deg
+    angle, weight = measure(BLOBS, good, cfg)
+    assert weight > 1.0 and abs(angle) < math.radians(15)
+    half = stance.copy()
+    half[3], half[4] = [-0.07, -0.35, 0.05], [0.07, 0.35, 0.05]           # 0.71 m apart: part weight
+    assert 0.3 < measure(half, good, HeadingConfig(hands_weight=0.0))[1] < 0.7
+    with pytest.raises(ValueError, match="stance_m"):
+        HeadingConfig(stance_m=(0.9, 0.5))
+
+
 def test_view_deg_follows_the_facing():
     rig = arc_rig(4)
     centre = rig[0].centre
