@@ -252,7 +252,7 @@ class Pipeline:
             heading = cfg.heading.initial_rad
         if cfg.subject.enabled:
             fused_flags = [s == _FUSED for s in status]
-            warning = self._stature.add(listed[0], fused_flags[0]) if self._stature.stature_m is None else None
+            warning = self._stature.add(listed[0], fused_flags[0])
             if warning:
                 logger.warning(warning)
             before = self._head_torso.value_m

@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from host.body import JOINT_NAMES as BODY_JOINTS
-from host.body import BodyDims
+from host.body import BodyDims, Measurements
 from host.ik import IKConfig, solve
 
 JOINTS = ("left_elbow", "right_elbow", "left_knee", "right_knee")
@@ -44,29 +44,45 @@ def true_heading_rad(joints_m: np.ndarray, names: Sequence[str]) -> np.ndarray:
     return np.arctan2(right[:, 1], right[:, 0])
 
 
-def measured_dims(blobs_m: np.ndarray, joints_m: np.ndarray, names: Sequence[str], height_m: float) -> BodyDims:
-    """The model's dims with the performer's own proportions (medians over the frames)."""
+def skeleton_measurements(blobs_m: np.ndarray, joints_m: np.ndarray, names: Sequence[str],
+                          sides: Sequence[str] = ("left", "right")) -> Measurements:
+    """What a tape measure gives on a skeleton (`host.body.Measurements`): medians over the K
+    frames (K×6×3 blobs, K×J×3 joints named `names`) of its joint distances, each limb's averaged
+    over `sides`; the hand from the wrist to the hand blob's centre."""
     j = {n: joints_m[:, names.index(n)] for n in names}
 
-    def med(a: np.ndarray) -> float:
-        return float(np.median(a))
+    def length(a: str, b: str) -> float:
+        return float(np.median(np.linalg.norm(j[a] - j[b], axis=1)))
 
-    def dist(a: str, b: str) -> np.ndarray:
-        return np.linalg.norm(j[a] - j[b], axis=1)
+    def limb(a: str, b: str) -> float:
+        return sum(length(f"{s}_{a}", f"{s}_{b}") for s in sides) / len(sides)
 
+    hand_blob = {"left": 1, "right": 2}
+    hand = np.concatenate([np.linalg.norm(j[f"{s}_wrist"] - blobs_m[:, hand_blob[s]], axis=1) for s in sides])
+    return Measurements(shoulder_width_m=length("left_shoulder", "right_shoulder"), hip_width_m=length("left_hip", "right_hip"),
+                        upper_arm_m=limb("shoulder", "elbow"), forearm_m=limb("elbow", "wrist"),
+                        hand_m=float(np.median(hand)), thigh_m=limb("hip", "knee"), shin_m=limb("knee", "ankle"))
+
+
+def measured_dims(blobs_m: np.ndarray, joints_m: np.ndarray, names: Sequence[str], height_m: float) -> BodyDims:
+    """The model's dims with the performer's own proportions (medians over the frames; the left
+    limbs) and trunk offsets from its torso blob."""
+    j = {n: joints_m[:, names.index(n)] for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")}
     shoulders = (j["left_shoulder"] + j["right_shoulder"]) / 2
     hips = (j["left_hip"] + j["right_hip"]) / 2
     axis = shoulders - hips
     axis /= np.linalg.norm(axis, axis=1)[:, None]
     torso = blobs_m[:, 5]
+    tape = skeleton_measurements(blobs_m, joints_m, names, sides=("left",)).given
+    # Not Measurements.apply: this sets the trunk's offsets itself, where apply moves the hips
+    # with the legs.
     return dataclasses.replace(
         BodyDims.from_height(height_m),
-        shoulder_half_width_m=med(dist("left_shoulder", "right_shoulder")) / 2,
-        hip_half_width_m=med(dist("left_hip", "right_hip")) / 2,
-        upper_arm_m=med(dist("left_shoulder", "left_elbow")), forearm_m=med(dist("left_elbow", "left_wrist")),
-        hand_m=med(np.linalg.norm(j["left_wrist"] - blobs_m[:, 1], axis=1)),
-        thigh_m=med(dist("left_hip", "left_knee")), shin_m=med(dist("left_knee", "left_ankle")),
-        torso_up_m=med(((shoulders - torso) * axis).sum(1)), torso_down_m=med(((torso - hips) * axis).sum(1)))
+        shoulder_half_width_m=tape["shoulder_width_m"] / 2, hip_half_width_m=tape["hip_width_m"] / 2,
+        upper_arm_m=tape["upper_arm_m"], forearm_m=tape["forearm_m"], hand_m=tape["hand_m"],
+        thigh_m=tape["thigh_m"], shin_m=tape["shin_m"],
+        torso_up_m=float(np.median(((shoulders - torso) * axis).sum(1))),
+        torso_down_m=float(np.median(((torso - hips) * axis).sum(1))))
 
 
 def subject_dims(blobs_m: np.ndarray, heading: np.ndarray, height_m: float, step_s: float) -> BodyDims:

@@ -228,27 +228,15 @@ def _prepare_rig(name: str, work: Path, parallel: int) -> tuple[Rig, Path, list[
 
 
 def tape_measurements(truth: TakeTruth) -> Measurements:
-    """The performer's proportions as a tape measure would give them (`host.body.Measurements`):
-    medians over the take of its skeleton's joint distances, left and right averaged; the hand
-    from the wrist to the hand's centre."""
+    """The performer's proportions as a tape measure would give them (`host.body.Measurements`,
+    `host.bench.oracle.skeleton_measurements`) over the take's frames with the whole skeleton."""
     from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
+    from host.bench.oracle import skeleton_measurements
 
     ok = np.isfinite(truth.joints_m).all(axis=(1, 2)) & np.isfinite(truth.blobs_m[:, 1:3]).all(axis=(1, 2))
-    J, B = truth.joints_m[ok], truth.blobs_m[ok]
-    if not len(J):
+    if not ok.any():
         raise ValueError("tape_measurements: no frame of the take has the whole skeleton")
-    j = {n: J[:, SIM_JOINTS.index(n)] for n in SIM_JOINTS}
-
-    def length(a: str, b: str) -> float:
-        return float(np.median(np.linalg.norm(j[a] - j[b], axis=1)))
-
-    def limb(a: str, b: str) -> float:
-        return (length("left_" + a, "left_" + b) + length("right_" + a, "right_" + b)) / 2.0
-
-    hand = np.concatenate([np.linalg.norm(j["left_wrist"] - B[:, 1], axis=1), np.linalg.norm(j["right_wrist"] - B[:, 2], axis=1)])
-    return Measurements(shoulder_width_m=length("left_shoulder", "right_shoulder"), hip_width_m=length("left_hip", "right_hip"),
-                        upper_arm_m=limb("shoulder", "elbow"), forearm_m=limb("elbow", "wrist"),
-                        hand_m=float(np.median(hand)), thigh_m=limb("hip", "knee"), shin_m=limb("knee", "ankle"))
+    return skeleton_measurements(truth.blobs_m[ok], truth.joints_m[ok], SIM_JOINTS)
 
 
 def run_one(clip: Clip, rig: Rig, rig_path: Path, configs: Sequence[Path], work: Path, data: Path,
