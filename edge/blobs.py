@@ -53,9 +53,11 @@ rule below was measured on, and is needed by, some of its runs or held-out runs)
   stay fixed within a frame, and may grow by at most 1.5× a frame (a blob that absorbed clutter
   would otherwise widen its own range, absorb more and run away).
 * One blob, one region. Of the pieces of its class its pixels fall in (pieces one pixel apart
-  count as one), a blob keeps the piece holding most of them; the rest go back to the free
-  pixels. A blob that took two separate regions (both feet merged in a side view at start-up,
-  then one foot kicked away) would otherwise keep both for good.
+  count as one; pieces of the class's own pixels, after the skin fringes below are dropped), a
+  blob keeps the piece holding most of them; the rest go to the blob that alone keeps the
+  piece they lie in, else back to the free pixels. A blob that took two separate regions (both
+  feet merged in a side view at start-up, then one foot kicked away) would otherwise keep both
+  for good; and a foot's heel that lies nearer its partner's centre than its own is its own.
 * Skin fringes. Along the boundary between two other colours (plum trousers or the blue shirt
   against a grey floor or a beige wall) the mixed pixels can fall on the skin curve: lines one
   pixel wide that a lost hand took for itself and a tracked hand's search range grew along
@@ -197,8 +199,6 @@ _FLOOR_K = 0.5             # start-up: image-y foreshortening of depth (sin of t
 _K3 = np.ones((3, 3), dtype=np.uint8)
 _UNCLAIMED = np.zeros(256, np.uint8)       # label -> 255 where no tracked class claims the pixel
 _UNCLAIMED[[0, OTHER]] = 255
-_TRACKED = np.zeros(256, np.uint8)         # label -> 255 for the labels blobs are clustered from
-_TRACKED[[SKIN, SOCK, HEAD_ONLY]] = 255
 
 
 @dataclass(frozen=True)
@@ -797,10 +797,17 @@ def _kmeans(px: np.ndarray, py: np.ndarray, active: list[int], tracks: tuple[Blo
         nc = int(comp.max()) + 1
         cnt = np.bincount(assign * nc + comp, minlength=(na + 1) * nc).reshape(na + 1, nc)[:na]
         if (np.count_nonzero(cnt, axis=1) > 1).any():
-            main = np.append(cnt.argmax(axis=1), -1)               # the "no blob" lane keeps none
-            drop = (comp != main[assign]) & (assign < na)
-            assign[drop] = na
-            W[:, drop] = 0.0
+            main = np.where(cnt.max(axis=1) > 0, cnt.argmax(axis=1), -1)  # -1: no pixel
+            keep = np.append(main, -1)                             # the "no blob" lane keeps none
+            drop = (comp != keep[assign]) & (assign < na)
+            # A stray pixel goes to the blob whose piece it is, when one blob alone keeps that
+            # piece: the heel of a foot nearer its partner's centre than its own is the foot's.
+            owner = np.full(nc, na, np.int64)
+            for a, c in enumerate(main.tolist()):
+                if c >= 0 and a not in fixed and int((main == c).sum()) == 1:
+                    owner[c] = a
+            assign[drop] = owner[comp[drop]]
+            W = (assign == lanes).astype(np.float32)
     P[:, 3] = px * px
     P[:, 4] = px * py
     P[:, 5] = py * py
@@ -1061,10 +1068,6 @@ def track_blobs(labels: np.ndarray, fg: np.ndarray, rect: tuple[int, int, int, i
     """The k-means stage for the tracked classes (h×w labels and foreground of the rectangle):
     one result per group (the paper's: [skin result, sock result])."""
     out = []
-    # The tracked classes' pieces, those a pixel apart counted as one (a shaded band across a head,
-    # holes where a hand matches the background): one labelling serves both classes.
-    tracked = cv2.LUT(labels, _TRACKED)
-    _, regions = cv2.connectedComponents(cv2.dilate(tracked, _K3), connectivity=8, ltype=cv2.CV_16U)
     for group in groups:
         mask = class_mask(labels, group.label)
         shade = shade_pixels(mask, labels, fg, config.head_shade_px) if group.shade else None
@@ -1074,6 +1077,12 @@ def track_blobs(labels: np.ndarray, fg: np.ndarray, rect: tuple[int, int, int, i
             thin = cv2.compare(cv2.boxFilter(mask // 255, cv2.CV_8U, (3, 3), normalize=False), 3, cv2.CMP_LE)
             edge = cv2.bitwise_and(cv2.bitwise_and(bg, cloth), thin)
             mask = cv2.bitwise_and(mask, cv2.bitwise_not(edge))
+        # The class's own pieces, those a pixel apart counted as one (a shaded band across a head,
+        # holes where a hand matches the background). Of its own pixels only: labelled with the
+        # other tracked classes, two feet apart were one piece joined by the skin-coloured edges
+        # of the trouser legs between them (the turn, camera 20°: each foot's centroid 5-11 px
+        # off for 40 frames).
+        _, regions = cv2.connectedComponents(cv2.dilate(mask, _K3), connectivity=8, ltype=cv2.CV_16U)
         out.append(track_class(mask, rect, tuple(state.blobs[j] for j in group.ids), group.kinds, config, midline_x,
                                labels, shade, regions, on_floor=group.on_floor))
     return out

@@ -546,3 +546,28 @@ def test_a_head_of_its_own_colour_is_found_wherever_it_is_in_the_rectangle():
     with_hands = track_class(mask, (0, 0, 80, 60), (BlobTrack(),) * 3, ("head", "left", "right"), TrackerConfig(),
                              40.0)
     assert with_hands.status[0] == Status.LOST
+
+
+def test_feet_apart_but_joined_by_a_skin_fringe_keep_their_own_pixels():
+    """Two feet 3 px apart in the sock mask, the gap bridged by skin-coloured pixels (the mixed
+    edge of a trouser leg): each foot is a piece of its own. The left foot's search range (a
+    shape kept from before the contact, longer than the foot is now) reaches over its partner's
+    heel; that heel is the right foot's, not the left's and not nobody's. Labelled with the
+    other tracked classes, the fringe made the feet one piece, and the heel went to the left
+    foot (the turn, camera 20°: both feet's centroids 5-11 px off for 40 frames)."""
+    from edge.blobs import SKIN, SOCK, BlobGroup, track_blobs
+
+    labels = np.zeros((60, 80), np.uint8)
+    labels[30:35, 20:30] = SOCK                                   # left foot, 10×5: centre (24.5, 32)
+    labels[32:37, 33:43] = SOCK                                   # right foot, 10×5: centre (37.5, 34)
+    labels[33, 30:33] = SKIN                                      # the fringe across the gap
+    blobs = list(initial_state().blobs)
+    blobs[BLOB_NAMES.index("left_foot")] = BlobTrack(24.5, 32.0, 0.0, 0.0, 50, (20.0, 0.0, 2.0), (20.0, 0.0, 2.0),
+                                                     True, True, 0, 50.0)
+    blobs[BLOB_NAMES.index("right_foot")] = BlobTrack(37.5, 34.0, 0.0, 0.0, 50, (2.0, 0.0, 2.0), (2.0, 0.0, 2.0),
+                                                      True, True, 0, 50.0)
+    feet = BlobGroup(SOCK, (3, 4), ("left", "right"), on_floor=True)
+    fg = np.full((60, 80), 255, np.uint8)
+    (res,) = track_blobs(labels, fg, (0, 0, 80, 60), TrackState(tuple(blobs), 10), TrackerConfig(), 40.0, (feet,))
+    assert res.n == (50, 50), res
+    assert res.xy[0] == pytest.approx((24.5, 32.0), abs=1e-6) and res.xy[1] == pytest.approx((37.5, 34.0), abs=1e-6), res
