@@ -19,8 +19,10 @@ p̂ = p + v·Δt:
 * no ray: p̂ for up to `max_bridge_s` ("predicted"), then held where it was last seen relative
   to the torso ("held": it moves as the torso has moved since, so a hand hidden from every
   camera while the performer walks on goes along instead of staying behind in the room);
-* a blob lost for longer than that (or never seen) is not taken back from a point of fewer than
-  three rays when one of its rays is explained by another blob: it passes within
+* a blob not fused for longer than that (or never seen) is not taken back from a point of fewer
+  than three rays when one of its rays is explained by another blob (fused: from two rays or
+  more; a chain of one-view frames does not count, since the one ray it follows may be a
+  tracker already on the other hand): it passes within
   `explained_m` of that blob's fused point, itself `apart_m` or more away (`EXPLAINERS`: a hand
   by the other hand or the head, the head by a hand, a foot by the other foot). Two rays always
   pass near each other somewhere; when a hidden hand's trackers sit on the other hand in one
@@ -112,7 +114,8 @@ class TrackConfig:
 class TrackState:
     """points_m 6×3 (last accepted, NaN: never), velocity_m_s 6×3, t_seen_ns 6 (when last
     accepted), refused 6 (refusals in a row), torso_at_m 6×3 (the torso's point when each was
-    last accepted, NaN: unknown). Kept as Python lists: the per-pose update is scalar code
+    last accepted, NaN: unknown), t_fused_ns 6 (when last fused from two rays or more: a one-view
+    frame is accepted, but is no evidence that the blob is where its trackers are). Kept as Python lists: the per-pose update is scalar code
     (numpy's per-call cost is most of the time for 18 numbers)."""
 
     points_m: list
@@ -120,11 +123,13 @@ class TrackState:
     t_seen_ns: list
     refused: list
     torso_at_m: list = dataclasses.field(default_factory=lambda: [_NAN3] * len(BLOB_NAMES))
+    t_fused_ns: list = dataclasses.field(default_factory=lambda: [0] * len(BLOB_NAMES))
 
     @classmethod
     def initial(cls) -> "TrackState":
         n = len(BLOB_NAMES)
-        return cls([[math.nan] * 3 for _ in range(n)], [[0.0] * 3 for _ in range(n)], [0] * n, [0] * n, [_NAN3] * n)
+        return cls([[math.nan] * 3 for _ in range(n)], [[0.0] * 3 for _ in range(n)], [0] * n, [0] * n, [_NAN3] * n,
+                   [0] * n)
 
     def predict(self, t_ns: int, max_bridge_s: float = 0.3) -> np.ndarray:
         """6×3 predicted positions at `t_ns` (NaN: never seen; the last position past the bridge)."""
@@ -214,6 +219,7 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
     t_seen = list(state.t_seen_ns)
     refused = list(state.refused)
     torso_at = list(state.torso_at_m)
+    t_fused = list(state.t_fused_ns)
     xs = fused.points_m.tolist()
     valid = fused.valid.tolist()
     bridge_s, gate, gain0 = config.max_bridge_s, config.gate_m, config.velocity_gain
@@ -231,6 +237,7 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
     status = [_NONE] * n
     for b in range(n):
         recent = known[b] and dt[b] <= bridge_s
+        fused_lately = known[b] and (t_ns - t_fused[b]) / 1e9 <= bridge_s
         new, gain = None, gain0
         if ok_x[b]:
             x = xs[b]
@@ -243,7 +250,7 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
                 if x is not None and math.dist(x, xs[HEAD]) >= clearance and \
                         not (recent and math.dist(x, pred[b]) > gate + max_speed[b] * max(dt[b], 0.0)):
                     new, refused[b], status[b] = x, 0, _FUSED
-            elif not recent and r is not None and config.explained_m > 0 and fused.n_rays[b] < 3 \
+            elif not fused_lately and r is not None and config.explained_m > 0 and fused.n_rays[b] < 3 \
                     and _explained(b, x, xs, ok_x, fused, r, config):
                 pass                         # a ghost: kept lost (docstring)
             elif not far or not known[b] or refused[b] + 1 >= reacquire:
@@ -279,6 +286,8 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             else:
                 vel[b] = _ZERO3
             pts[b], t_seen[b], out[b] = new, t_ns, new
+            if status[b] == _FUSED:
+                t_fused[b] = t_ns
             torso_at[b] = torso if torso_ok else _NAN3
         elif recent:
             out[b], status[b] = pred[b], _PREDICTED
@@ -289,4 +298,4 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             out[b], status[b] = p, _HELD
             vel[b] = _ZERO3
     return (TrackResult(np.array(out), np.array(status, dtype=np.int64)),
-            TrackState(pts, vel, t_seen, refused, torso_at))
+            TrackState(pts, vel, t_seen, refused, torso_at, t_fused))

@@ -288,6 +288,29 @@ def test_a_lost_hand_is_not_taken_back_at_a_ghost_of_two_rays_one_on_the_other_h
         assert np.linalg.norm(res.points_m[1] - ghost) < 1e-6
 
 
+def test_a_hand_followed_on_one_ray_is_not_taken_back_at_a_ghost_either():
+    """The left hand hidden from all cameras but one, which follows it for half a second (one
+    view a frame: accepted, so the hand is never "lost"), then loses it too while two others'
+    trackers sit on the right hand and on a point of that ray (CMU 131_01 on the arc, frames
+    193-203: the one view's ray still passed the prediction, and the ghost of the two was taken
+    1.06 m off and followed for 0.4 s). One-view frames are no evidence, so the ghost test
+    counts from the last frame the hand was fused."""
+    rig = arc_rig(4)
+    cache, period = RigCache.of(rig), PERIOD_NS
+    state = still(cache, 5, period)
+    for k in range(5, 20):
+        f, r = fused_of(cache, BLOBS, hidden=[(c, 1) for c in (0, 1, 3)])
+        res, state = update(state, f, r, k * period, 1.75)
+        assert res.status[1] == Status.ONE_VIEW, k
+    obs, ghost = _ghost_views(rig)
+    for k in range(20, 26):
+        f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
+        assert f.valid[1] and np.linalg.norm(f.points_m[1] - ghost) < 1e-6
+        res, state = update(state, f, rays(cache, obs), k * period, 1.75)
+        assert res.status[1] != Status.FUSED and np.linalg.norm(res.points_m[1] - BLOBS[1]) < 0.01, (k, res)
+    assert res.status[2] == Status.FUSED
+
+
 def test_a_lost_hand_seen_again_by_two_views_is_taken_back_at_once():
     rig = arc_rig(4)
     cache, period = RigCache.of(rig), PERIOD_NS
