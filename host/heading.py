@@ -72,8 +72,10 @@ class HeadingConfig:
     weight a first frame needs to set the heading. torso_weight: the torso's left-right axis
     (`torso_axis`) against a foot pair, 0 to leave it out; torso_sigma_rad: the axis's standard
     error up to which it counts fully (beyond, as (σ₀/σ)²); torso_every: the axis is measured on
-    every n-th pose and held between (a line that turns slower than the filter's `tau_s` needs no
-    more, and it is the heading's one costly part: ~35 µs with 8 cameras). torso_sign_rad: the
+    every n-th pose and held between (it is the heading's one costly part: ~35 µs with 8 cameras;
+    held for 5 poses, 0.17 s, it lagged a roundhouse kick's hips: every 3rd took the suite's mean
+    elbow and knee median 67.9 → 66.9 mm and mean p95 154.8 → 151.9, 16 of 80 medians better by
+    more than 2 mm and one worse by 2.6; every pose gave the same, at 5× the cost). torso_sign_rad: the
     frame's own hands' and feet's vector, with at least `start_weight`, gives the torso's line its
     sign when within this angle of it (else the current heading does). enabled: False keeps
     `initial_rad`."""
@@ -89,7 +91,7 @@ class HeadingConfig:
     start_weight: float = 0.5
     torso_weight: float = 4.0
     torso_sigma_rad: float = math.radians(20.0)
-    torso_every: int = 5
+    torso_every: int = 3
     torso_sign_rad: float = math.radians(60.0)
     initial_rad: float = 0.0
     enabled: bool = True

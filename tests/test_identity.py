@@ -612,9 +612,9 @@ def test_a_reversed_heading_comes_back_when_the_feet_stand_across_the_torso_line
         HeadingConfig(torso_sign_rad=2.0)
 
 
-def test_the_pipeline_measures_the_torso_axis_every_fifth_pose_and_holds_it_between(monkeypatch):
+def test_the_pipeline_measures_the_torso_axis_every_third_pose_and_holds_it_between(monkeypatch):
     """The edges' moments reach the heading through the pipeline (the synthetic groups carry the
-    torso's projected 3-D spread): measured on poses 0, 5, 10, ..., the same value used between."""
+    torso's projected 3-D spread): measured on poses 0, 3, 6, 9, the same value used between."""
     import host.heading as heading_mod
     from host.bench.pipeline import synthetic_groups
     from host.loop import Pipeline, PipelineConfig
@@ -636,8 +636,8 @@ def test_the_pipeline_measures_the_torso_axis_every_fifth_pose_and_holds_it_betw
     pipeline = Pipeline(rig, PipelineConfig(compare=False))
     for g in groups:
         pipeline.process(g, lambda: g.t_ref_ns)
-    assert len(calls) == 3                                # poses 0, 5, 10
-    assert seen[1] == seen[0] and seen[4] == seen[0] and seen[6] == seen[5] and seen[5] != seen[0]
+    assert len(calls) == 4                                # poses 0, 3, 6, 9
+    assert seen[1] == seen[0] and seen[2] == seen[0] and seen[4] == seen[3] and seen[3] != seen[0]
     angle, sigma = seen[0]
     # `exercise` faces +y at the start: the torso's left-right line is world x.
     assert min(angle, math.pi - angle) < math.radians(5.0) and sigma < math.radians(5.0), (math.degrees(angle), sigma)

@@ -120,7 +120,7 @@ def run(cameras: int = 8, frames: int = 600, noise_px: float = 0.5, seed: int = 
                       "fusion_us": {"median": float(np.median(f))},
                       "ik_us": {"median": float(np.median(np.subtract(t, f)))}}
     out["body_stages_ratio"] = out["lsq"]["fusion_plus_ik_us"]["median"] / out["lsq_plain"]["fusion_plus_ik_us"]["median"]
-    # The mean too: a stage that runs on some frames only (the torso's axis, every fifth) shows there.
+    # The mean too: a stage that runs on some frames only (the torso's axis, every third) shows there.
     out["body_stages_ratio_mean"] = float(np.mean(total_us["lsq"]) / np.mean(total_us["lsq_plain"]))
     return out
 
