@@ -75,8 +75,8 @@ class HeadingConfig:
     every n-th pose and held between (it is the heading's one costly part: ~35 µs with 8 cameras;
     held for 5 poses, 0.17 s, it lagged a roundhouse kick's hips: every 3rd took the suite's mean
     elbow and knee median 67.9 → 66.9 mm and mean p95 154.8 → 151.9, 16 of 80 medians better by
-    more than 2 mm and one worse by 2.6; every pose gave the same, at 5× the cost). torso_sign_rad: the
-    frame's own hands' and feet's vector, with at least `start_weight`, gives the torso's line its
+    more than 2 mm and one worse by 2.6; every pose gave the same, at 3× the cost). torso_sign_rad:
+    the frame's own hands' and feet's vector, with at least `start_weight`, gives the torso's line its
     sign when within this angle of it (else the current heading does). enabled: False keeps
     `initial_rad`."""
 

@@ -115,8 +115,9 @@ class TrackState:
     """points_m 6×3 (last accepted, NaN: never), velocity_m_s 6×3, t_seen_ns 6 (when last
     accepted), refused 6 (refusals in a row), torso_at_m 6×3 (the torso's point when each was
     last accepted, NaN: unknown), t_fused_ns 6 (when last fused from two rays or more: a one-view
-    frame is accepted, but is no evidence that the blob is where its trackers are). Kept as Python lists: the per-pose update is scalar code
-    (numpy's per-call cost is most of the time for 18 numbers)."""
+    frame is accepted, but is no evidence that the blob is where its trackers are). Kept as
+    Python lists: the per-pose update is scalar code (numpy's per-call cost is most of the time
+    for 18 numbers)."""
 
     points_m: list
     velocity_m_s: list
