@@ -15,7 +15,9 @@ p̂ = p + v·Δt:
   taken where fusion puts it (it really went there: a tracking loss, not a jump);
 * one ray, or a fused point refused: the point nearest to p̂ of the ray that passes nearest to
   it, when that is within the gate ("one view"; along the ray the point is the prediction
-  itself, so the velocity is not updated from it, only halved each frame);
+  itself, so the velocity is not updated from it, only halved each frame), leaving out a ray
+  explained by another blob as below (a hidden hand's tracker on the other hand: followed, the
+  hand slid onto that ray, CMU 131_01 on the arc 124 → 425 mm off in eight frames);
 * no ray: p̂ for up to `max_bridge_s` ("predicted"), then held where it was last seen relative
   to the torso ("held": it moves as the torso has moved since, so a hand hidden from every
   camera while the performer walks on goes along instead of staying behind in the room);
@@ -264,10 +266,14 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             # put their blob elsewhere).
             best, best_d = None, gate
             p_b = np.array(pred[b])
+            others = [np.array(xs[k]) for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2
+                      and math.dist(xs[k], pred[b]) >= config.apart_m] if config.explained_m > 0 else []
             for c in np.flatnonzero(r.reliability[b] > 0).tolist():
                 y = _nearest_on_ray(r.o[:, c], r.d[:, b, c], p_b).tolist()
                 dist = math.dist(y, pred[b])
-                if dist <= best_d:
+                if dist <= best_d and not any(
+                        np.linalg.norm(_nearest_on_ray(r.o[:, c], r.d[:, b, c], q) - q) <= config.explained_m
+                        for q in others):
                     best, best_d = y, dist
             if best is not None:
                 new, status[b] = best, _ONE_VIEW

@@ -311,6 +311,41 @@ def test_a_hand_followed_on_one_ray_is_not_taken_back_at_a_ghost_either():
     assert res.status[2] == Status.FUSED
 
 
+@pytest.mark.parametrize("explained_m", [0.05, 0.0], ids=["default", "test off"])
+def test_a_hidden_hand_is_not_followed_along_a_ray_through_the_other_hand(explained_m):
+    """The left hand hidden from every camera; camera 0's left-hand tracker sits on the right
+    hand, whose ray passes 0.12 m from the left hand's prediction, inside the one-view gate. That
+    ray is the right hand's, no evidence for the left: the hand is predicted, then held, where
+    it was. Followed, the hand slid onto the ray (CMU 131_01 on the arc, frames 193-200: 124 →
+    425 mm off in eight frames, its worst unseen p95 419 mm, 165 mm without it)."""
+    rig = arc_rig(4)
+    cache, period = RigCache.of(rig), PERIOD_NS
+    config = TrackConfig(explained_m=explained_m)
+    c0 = rig[0].centre
+    ray = (BLOBS[2] - c0) / np.linalg.norm(BLOBS[2] - c0)
+    side = np.cross(ray, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    pts = BLOBS.copy()
+    pts[1] = BLOBS[2] + 0.3 * ray + 0.12 * side                    # behind the right hand, 0.12 m off its ray
+    state = TrackState.initial()
+    for k in range(5):
+        f, r = fused_of(cache, pts)
+        res, state = update(state, f, r, k * period, 1.75, config)
+    obs = observe(rig, pts, hidden=[(c, 1) for c in range(4)])
+    px, rel = obs.px.copy(), obs.reliability.copy()
+    px[0, 1] = rig[0].project(pts[2][None])[0]
+    rel[0, 1] = 300.0
+    obs = Observations(px, rel)
+    for k in range(5, 20):
+        f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
+        res, state = update(state, f, rays(cache, obs), k * period, 1.75, config)
+    off = np.linalg.norm(res.points_m[1] - pts[1])
+    if explained_m:
+        assert res.status[1] == Status.HELD and off < 1e-6, (res.names, off)
+    else:                                                             # what happened before the test
+        assert off > 0.1, off
+
+
 def test_a_lost_hand_seen_again_by_two_views_is_taken_back_at_once():
     rig = arc_rig(4)
     cache, period = RigCache.of(rig), PERIOD_NS
