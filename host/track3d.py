@@ -174,18 +174,23 @@ def _nearest_on_ray(o: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
     return o + t * d
 
 
+def _explainers(b: int, ref, xs: list, ok_x: list, fused: Fused3D, config: TrackConfig) -> list:
+    """The fused points (two rays or more) of the blobs that may explain blob `b`'s rays
+    (`EXPLAINERS`), `apart_m` or more from `ref` (`b`'s point or prediction)."""
+    return [xs[k] for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2 and math.dist(ref, xs[k]) >= config.apart_m]
+
+
+def _ray_explained(o: np.ndarray, d: np.ndarray, others: list, explained_m: float) -> bool:
+    """Whether the ray (o, d) passes within `explained_m` of one of the points `others`."""
+    return any(math.dist(_nearest_on_ray(o, d, np.array(q)).tolist(), q) <= explained_m for q in others)
+
+
 def _explained(b: int, x, xs: list, ok_x: list, fused: Fused3D, r: Rays, config: TrackConfig) -> bool:
     """Whether one of the rays blob `b`'s point `x` was fused from passes within `explained_m`
     of another blob's fused point (`EXPLAINERS`) that is `apart_m` or more from `x`."""
-    others = [xs[k] for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2 and math.dist(x, xs[k]) >= config.apart_m]
-    if not others:
-        return False
-    for c in np.flatnonzero(fused.used[b]).tolist():
-        o, d = r.o[:, c], r.d[:, b, c]
-        for q in others:
-            if math.dist(_nearest_on_ray(o, d, np.array(q)).tolist(), q) <= config.explained_m:
-                return True
-    return False
+    others = _explainers(b, x, xs, ok_x, fused, config)
+    return bool(others) and any(_ray_explained(r.o[:, c], r.d[:, b, c], others, config.explained_m)
+                                for c in np.flatnonzero(fused.used[b]).tolist())
 
 
 def _place(b: int, r: Rays, away_from, clearance_m: float, tol_m: float):
@@ -266,14 +271,11 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
             # put their blob elsewhere).
             best, best_d = None, gate
             p_b = np.array(pred[b])
-            others = [np.array(xs[k]) for k in EXPLAINERS[b] if ok_x[k] and fused.n_rays[k] >= 2
-                      and math.dist(xs[k], pred[b]) >= config.apart_m] if config.explained_m > 0 else []
+            others = _explainers(b, pred[b], xs, ok_x, fused, config) if config.explained_m > 0 else []
             for c in np.flatnonzero(r.reliability[b] > 0).tolist():
                 y = _nearest_on_ray(r.o[:, c], r.d[:, b, c], p_b).tolist()
                 dist = math.dist(y, pred[b])
-                if dist <= best_d and not any(
-                        np.linalg.norm(_nearest_on_ray(r.o[:, c], r.d[:, b, c], q) - q) <= config.explained_m
-                        for q in others):
+                if dist <= best_d and not _ray_explained(r.o[:, c], r.d[:, b, c], others, config.explained_m):
                     best, best_d = y, dist
             if best is not None:
                 new, status[b] = best, _ONE_VIEW
