@@ -54,6 +54,7 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import cv2
 import numpy as np
 
 __all__ = ["HeadingConfig", "HeadingState", "estimate", "torso_axis", "view_deg", "wrap_rad"]
@@ -151,10 +152,13 @@ def measure(blobs_m: np.ndarray, good: np.ndarray, config: HeadingConfig = Headi
     return (math.atan2(vy, vx), weight) if weight > 0 else (0.0, 0.0)
 
 
-# Σ₃'s six unknowns (xx, yy, zz, xy, xz, yz): u Σ w = Σ_k (u_I w_K + u_K w_I) h_k S_k over them.
+# Σ₃'s six unknowns (xx, yy, zz, xy, xz, yz): u Σ w = Σ_k (u_I w_K + u_K w_I) h_k S_k over them,
+# for the (u, w) pairs of a view's three moments (sxx: a·a, syy: b·b, sxy: a·b; _P, _Q pick a or b).
 _I = np.array([0, 1, 2, 0, 0, 1])
 _K = np.array([0, 1, 2, 1, 2, 2])
 _H = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
+_P, _Q = np.array([0, 1, 0]), np.array([0, 1, 1])
+_MOMENTS = np.array([0, 2, 1])          # (sxx, sxy, syy) → the rows' order (uu, vv, uv)
 
 
 def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
@@ -169,24 +173,22 @@ def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, cent
     V = len(moments_px2)
     if V < 3:
         return 0.0, math.inf
-    xc = (R @ (point_m - centres_m)[:, :, None])[:, :, 0]                   # V×3 camera coordinates
+    xc = np.einsum("vij,vj->vi", R, point_m - centres_m)                    # V×3 camera coordinates
     z = xc[:, 2:3]
     if (z <= 0).any():
         return 0.0, math.inf
     # The pinhole Jacobian's rows (px per m): f/z · (R_row − (x/z) R_2), for the image's u and v.
     J = (focal_px / z)[:, :, None] * (R[:, :2, :] - (xc[:, :2] / z)[:, :, None] * R[:, 2:3, :])
-    a, b = J[:, 0], J[:, 1]
-    aI, aK, bI, bK = a[:, _I], a[:, _K], b[:, _I], b[:, _K]
-    A = np.concatenate([aI * aK, bI * bK, (aI * bK + aK * bI) * _H])         # 3V×6: uu, vv, uv rows
-    A[: 2 * V, 3:] *= 2.0
-    y = np.concatenate([moments_px2[:, 0], moments_px2[:, 2], moments_px2[:, 1]])
-    N = A.T @ A
-    try:
-        Ninv = np.linalg.inv(N)
-    except np.linalg.LinAlgError:
+    JP, JQ = J[:, _P], J[:, _Q]                                               # V×3×3 each
+    A = ((JP[:, :, _I] * JQ[:, :, _K] + JP[:, :, _K] * JQ[:, :, _I]) * _H).reshape(3 * V, 6)
+    y = moments_px2[:, _MOMENTS].reshape(3 * V)
+    # cv2's inverse, not numpy's: the same LU, without numpy.linalg's per-call checks, which cost
+    # more than the 6×6 itself.
+    ok, Ninv = cv2.invert(A.T @ A, flags=cv2.DECOMP_LU)
+    if not ok:
         return 0.0, math.inf
     sol = Ninv @ (A.T @ y)
-    xx, yy, xy = float(sol[0]), float(sol[1]), float(sol[3])
+    xx, yy, _, xy = sol[:4].tolist()
     # The horizontal block's major axis, closed form, and its uncertainty: the residual's variance
     # (views that disagree, e.g. an arm across the shirt in one of them) through (AᵀA)⁻¹ and the
     # angle's gradient. Where the views cannot tell xy apart (cameras whose image rows run along
@@ -200,9 +202,9 @@ def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, cent
     s2 = float(resid @ resid) / dof if dof > 0 else 0.0
     s2 = max(s2, 1e-6 * float(y @ y) / (3 * V))            # no fit is better than the moments' own rounding
     gx, gy, gxy = -xy / r2, xy / r2, dxy / r2                # d angle / d (xx, yy, xy)
-    var = (gx * gx * Ninv[0, 0] + gy * gy * Ninv[1, 1] + gxy * gxy * Ninv[3, 3]
-           + 2.0 * (gx * gy * Ninv[0, 1] + gx * gxy * Ninv[0, 3] + gy * gxy * Ninv[1, 3])) * s2
-    return (0.5 * math.atan2(2.0 * xy, dxy)) % math.pi, math.sqrt(max(0.0, float(var)))
+    (n00, n01, _, n03), (_, n11, _, n13), _, (_, _, _, n33) = Ninv[:4, :4].tolist()
+    var = (gx * gx * n00 + gy * gy * n11 + gxy * gxy * n33 + 2.0 * (gx * gy * n01 + gx * gxy * n03 + gy * gxy * n13)) * s2
+    return (0.5 * math.atan2(2.0 * xy, dxy)) % math.pi, math.sqrt(max(0.0, var))
 
 
 def estimate(blobs_m: np.ndarray, good: np.ndarray, state: HeadingState, t_ns: int,
