@@ -242,6 +242,13 @@ class BodyDims:
         return _frozen(np.array([[-s, 0.0, self.torso_up_m], [s, 0.0, self.torso_up_m],
                                  [-w, 0.0, -self.torso_down_m], [w, 0.0, -self.torso_down_m]]))
 
+    @cached_property
+    def ik_lists(self) -> tuple[list, list, list, list, list, list]:
+        """(link1_m, link2_m, end_angle_rad, wrist_m, root_offsets_m, foot_offset_m) as Python
+        lists: what `host.ik.solve`'s scalar code reads on every pose."""
+        return tuple(a.tolist() for a in (self.link1_m, self.link2_m, self.end_angle_rad, self.wrist_m,
+                                           self.root_offsets_m, self.foot_offset_m))
+
     @property
     def head_above_torso_m(self) -> float:
         """Torso centroid → head centre along the torso axis (the model's head–torso blob distance)."""

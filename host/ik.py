@@ -213,6 +213,13 @@ class IKConfig:
         """4: ±1, w = sense·(d × u) is the swivel's +90° direction."""
         return self._arrays["senses"]
 
+    @property
+    def anchor_lists(self) -> tuple[list, list, list, list]:
+        """(anchor_d, anchor_u, anchor_w, senses) as Python lists, for `solve`'s scalar code."""
+        if "lists" not in self._arrays:
+            self._arrays["lists"] = tuple(self._arrays[k].tolist() for k in ("anchor_d", "anchor_u", "anchor_w", "senses"))
+        return self._arrays["lists"]
+
 
 # -- vector helpers (…×3, last axis the vector) -------------------------------------------------------
 # Written for 4×3 arrays: numpy's per-call overhead, not arithmetic, is the cost there, so these
@@ -446,11 +453,8 @@ class IKResult:
         return self.joints_m[JOINT_NAMES.index(name)]
 
 
-def torso_frame(head_m: np.ndarray, torso_m: np.ndarray, heading_rad: float) -> tuple[np.ndarray, float, float]:
-    """World ← torso rotation with +z along head − torso (3 each, world m) and pan `heading_rad`.
-
-    Returns (3×3, tilt_y, tilt_x). Scalar math: for one 3×3 it is several times faster than numpy.
-    """
+def _torso_rows(head_m, torso_m, heading_rad: float) -> tuple[tuple, float, float]:
+    """`torso_frame` as three row tuples (world ← torso), tilt_y, tilt_x: the scalar code's form."""
     ax, ay, az = (float(head_m[0] - torso_m[0]), float(head_m[1] - torso_m[1]), float(head_m[2] - torso_m[2]))
     n = math.sqrt(ax * ax + ay * ay + az * az)
     if n > _TINY_M:
@@ -465,8 +469,16 @@ def torso_frame(head_m: np.ndarray, torso_m: np.ndarray, heading_rad: float) -> 
     cp, sp = math.cos(heading_rad), math.sin(heading_rad)
     # Ry·Rx, then ·Rz(pan).
     m = ((cy, sy * sx, sy * cx), (0.0, cx, -sx), (-sy, cy * sx, cy * cx))
-    r = np.array([[row[0] * cp + row[1] * sp, -row[0] * sp + row[1] * cp, row[2]] for row in m])
-    return r, tilt_y, tilt_x
+    return tuple((row[0] * cp + row[1] * sp, -row[0] * sp + row[1] * cp, row[2]) for row in m), tilt_y, tilt_x
+
+
+def torso_frame(head_m: np.ndarray, torso_m: np.ndarray, heading_rad: float) -> tuple[np.ndarray, float, float]:
+    """World ← torso rotation with +z along head − torso (3 each, world m) and pan `heading_rad`.
+
+    Returns (3×3, tilt_y, tilt_x). Scalar math: for one 3×3 it is several times faster than numpy.
+    """
+    rows, tilt_y, tilt_x = _torso_rows(head_m, torso_m, heading_rad)
+    return np.array(rows), tilt_y, tilt_x
 
 
 def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
@@ -476,35 +488,116 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
     swivels_rad: optional 4 per-frame swivels (LIMB_NAMES order) overriding config.swivels_rad,
     e.g. from a learned direction → swivel map. heading_rad: the frame's pan (`host.heading`)
     overriding config.heading_rad. Never NaN for finite blobs.
+
+    Scalar Python over the four limbs, the same steps as `solve_limbs`' vectorised ones
+    (`_directions`, `swivel_zero`, `_solve_root`; tests/test_ik.py checks that they agree): for
+    4×3 numbers numpy's per-call cost was most of the time, and this runs on every pose.
     """
     heading = config.heading_rad if heading_rad is None else float(heading_rad)
     blobs_m = np.asarray(blobs_m, dtype=np.float64)
     if blobs_m.shape != (len(BLOB_NAMES), 3):
         raise ValueError(f"blobs_m must be {len(BLOB_NAMES)}×3 (BLOB_NAMES order), got shape {blobs_m.shape}")
-    t = blobs_m[TORSO_BLOB]
-    rb, tilt_y, tilt_x = torso_frame(blobs_m[HEAD_BLOB], t, heading)
-    roots = t + dims.root_offsets_m @ rb.T
-    foot_m = rot_z(heading) @ dims.foot_offset_m   # ankle → flat foot centre, world
-    goals = blobs_m[1:5].copy()
-    goals[2:] -= foot_m                  # the legs reach for the ankles
-    g = (goals - roots) @ rb             # root frame (rb columns are the torso axes)
-    d, dist = _directions(g)
-    u, w = swivel_zero(d, config)
+    b = blobs_m.tolist()
+    t = b[TORSO_BLOB]
+    (r0, r1, r2), tilt_y, tilt_x = _torso_rows(b[HEAD_BLOB], t, heading)
+    link1, link2, end_angle, wrist_len, offsets, (fx, fy, fz) = dims.ik_lists
+    ch, sh = math.cos(heading), math.sin(heading)
+    foot = (ch * fx - sh * fy, sh * fx + ch * fy, fz)   # ankle → flat foot centre, world (rot_z(heading))
+    tx, ty, tz = t
+    roots, d, dist = [], [], []
+    for k in range(4):
+        ox, oy, oz = offsets[k]
+        root = (tx + r0[0] * ox + r0[1] * oy + r0[2] * oz, ty + r1[0] * ox + r1[1] * oy + r1[2] * oz,
+                tz + r2[0] * ox + r2[1] * oy + r2[2] * oz)
+        goal = b[1 + k]
+        vx, vy, vz = goal[0] - root[0], goal[1] - root[1], goal[2] - root[2]
+        if k >= 2:                        # the legs reach for the ankles
+            vx, vy, vz = vx - foot[0], vy - foot[1], vz - foot[2]
+        gx = r0[0] * vx + r1[0] * vy + r2[0] * vz          # root frame (the rows' columns are the torso axes)
+        gy = r0[1] * vx + r1[1] * vy + r2[1] * vz
+        gz = r0[2] * vx + r1[2] * vy + r2[2] * vz
+        n = math.sqrt(gx * gx + gy * gy + gz * gz)
+        roots.append(root)
+        dist.append(n)
+        d.append((gx / n, gy / n, gz / n) if n > _TINY_M else (0.0, 0.0, -1.0))
+    u, w = _swivel_zero_lists(d, config)
     if swivels_rad is None and config.model is not None:
-        swivels_rad = config.model.predict(d, dist / (dims.link1_m + dims.link2_m))
-    sw = config.swivels if swivels_rad is None else np.asarray(swivels_rad, dtype=np.float64)
+        sw = config.model.predict(np.array(d), np.array(dist) / (dims.link1_m + dims.link2_m))
+    else:
+        sw = config.swivels if swivels_rad is None else np.asarray(swivels_rad, dtype=np.float64)
     if sw.shape != (4,):
         raise ValueError(f"swivels_rad must be 4 angles (LIMB_NAMES order), got shape {sw.shape}")
-    angles, mid, wrist, end, reached = _solve_root(d, dist, dims.link1_m, dims.link2_m, sw, u, w,
-                                                   dims.end_angle_rad, dims.wrist_m)
-    joints = np.empty((len(JOINT_NAMES), 3))
-    joints[J_TORSO] = t
-    joints[J_NECK] = t + rb[:, 2] * dims.neck_m
-    joints[J_HEAD] = t + rb[:, 2] * dims.head_above_torso_m
-    joints[J_ROOTS] = roots
-    joints[J_MIDS] = roots + mid @ rb.T
-    joints[J_WRISTS] = roots + wrist @ rb.T
-    joints[J_ENDS] = roots + end @ rb.T
-    joints[J_ENDS.start + 2:J_ENDS.stop] += foot_m
-    pose = Pose.trusted(t.copy(), np.array([tilt_y, tilt_x, heading]), angles)
-    return IKResult(pose=pose, joints_m=joints, reached=reached, goal_distances_m=dist, swivels_rad=sw, dims=dims)
+    angles, mids, wrists, ends, reached = [], [], [], [], []
+    for k, phi in enumerate(sw.tolist()):
+        a, mid, wrist, end, ok = _solve_limb(d[k], dist[k], link1[k], link2[k], phi, u[k], w[k], end_angle[k],
+                                             wrist_len[k])
+        angles.append(a)
+        reached.append(ok)
+        root = roots[k]
+        for rel, out in ((mid, mids), (wrist, wrists), (end, ends)):
+            out.append((root[0] + r0[0] * rel[0] + r0[1] * rel[1] + r0[2] * rel[2],
+                        root[1] + r1[0] * rel[0] + r1[1] * rel[1] + r1[2] * rel[2],
+                        root[2] + r2[0] * rel[0] + r2[1] * rel[1] + r2[2] * rel[2]))
+    for k in (2, 3):
+        e = ends[k]
+        ends[k] = (e[0] + foot[0], e[1] + foot[1], e[2] + foot[2])
+    up = (r0[2], r1[2], r2[2])
+    neck, head = dims.neck_m, dims.head_above_torso_m
+    joints = np.array([t, (tx + up[0] * neck, ty + up[1] * neck, tz + up[2] * neck),
+                       (tx + up[0] * head, ty + up[1] * head, tz + up[2] * head)] + roots + mids + wrists + ends)
+    pose = Pose.trusted(np.array(t), np.array([tilt_y, tilt_x, heading]), np.array(angles))
+    return IKResult(pose=pose, joints_m=joints, reached=np.array(reached), goal_distances_m=np.array(dist),
+                    swivels_rad=sw, dims=dims)
+
+
+def _swivel_zero_lists(d: list, config: IKConfig) -> tuple[list, list]:
+    """`swivel_zero` for the four limbs' directions as lists of 3-tuples: (u, w) the same way."""
+    d0s, u0s, w0s, senses = config.anchor_lists
+    opcs = [1.0 + a[0] * v[0] + a[1] * v[1] + a[2] * v[2] for a, v in zip(d0s, d)]
+    u, w = [], []
+    for a, v, u0, w0, opc in zip(d0s, d, u0s, w0s, opcs):
+        s0, s1, s2 = a[0] + v[0], a[1] + v[1], a[2] + v[2]
+        if opc > _SINGULAR:
+            k = (u0[0] * v[0] + u0[1] * v[1] + u0[2] * v[2]) / opc
+            u.append((u0[0] - s0 * k, u0[1] - s1 * k, u0[2] - s2 * k))
+            k = (w0[0] * v[0] + w0[1] * v[1] + w0[2] * v[2]) / opc
+            w.append((w0[0] - s0 * k, w0[1] - s1 * k, w0[2] - s2 * k))
+        else:
+            u.append(tuple(_perp_unit(np.array(u0), np.array(v)).tolist()))
+            w.append(None)
+    if min(opcs) <= _SINGULAR:
+        # As `swivel_zero`: in the singular cap u was only projected, so every w is built from u.
+        w = [(s * (v[1] * q[2] - v[2] * q[1]), s * (v[2] * q[0] - v[0] * q[2]), s * (v[0] * q[1] - v[1] * q[0]))
+             for v, q, s in zip(d, u, senses)]
+    return u, w
+
+
+def _solve_limb(d, dist: float, l1: float, l2: float, swivel: float, u, w, end_angle: float, wrist_len: float):
+    """`_solve_root` for one limb, scalar: (5 angles, mid, wrist, end as 3-tuples in the root
+    frame from the root, reached)."""
+    l12 = l1 - l2
+    hi = l1 + l2
+    L = min(max(dist, max(abs(l12), _TINY_M)), hi)
+    reached = abs(dist - L) <= REACH_TOL_M
+    area4 = math.sqrt(max((hi + L) * (hi - L) * (L + l12) * (L - l12), 0.0))
+    lsq, l1sq, l2sq = L * L, l1 * l1, l2 * l2
+    lift = math.atan2(area4, l1sq + lsq - l2sq)
+    bend_eff = math.atan2(area4, l1sq + l2sq - lsq) - math.pi
+    a_eff = lift + bend_eff
+    a_link2 = a_eff - end_angle
+    cs, sn = math.cos(swivel), math.sin(swivel)
+    ex, ey, ez = cs * u[0] + sn * w[0], cs * u[1] + sn * w[1], cs * u[2] + sn * w[2]
+    dx, dy, dz = d
+    aim_z = math.atan2(-dy, -dx)
+    ca, sa = math.cos(aim_z), math.sin(aim_z)
+    rho = math.hypot(dx, dy)
+    e_bx = (ex * ca + ey * sa) * -dz - ez * rho
+    e_by = ey * ca - ex * sa
+    angles = (aim_z, math.atan2(rho, -dz), math.atan2(-e_bx, e_by), lift, bend_eff - end_angle)
+    c1, s1 = l1 * math.cos(lift), l1 * math.sin(lift)
+    mid = (c1 * dx + s1 * ex, c1 * dy + s1 * ey, c1 * dz + s1 * ez)
+    c2, s2 = wrist_len * math.cos(a_link2), wrist_len * math.sin(a_link2)
+    wrist = (mid[0] + c2 * dx + s2 * ex, mid[1] + c2 * dy + s2 * ey, mid[2] + c2 * dz + s2 * ez)
+    c3, s3 = l2 * math.cos(a_eff), l2 * math.sin(a_eff)
+    end = (mid[0] + c3 * dx + s3 * ex, mid[1] + c3 * dy + s3 * ey, mid[2] + c3 * dz + s3 * ez)
+    return angles, mid, wrist, end, reached
