@@ -735,20 +735,24 @@ def _on_best_ray(r: Rays, Qt: np.ndarray, w: np.ndarray, idx: np.ndarray) -> np.
     Σ_j w_j·dist²(p, ray j) = pᵀA p − 2 pᵀ rhs + const with A = Σ w_j P_j, rhs = Σ w_j P_j o_j,
     P_j = I − d_j d_jᵀ: `_solve`'s sums over the per-ray terms Qt (B×13×C). On p = o_1 + t·d_1
     the minimum is at t = d_1ᵀ(rhs − A o_1) / d_1ᵀ A d_1; ray 1 itself adds nothing to either
-    (P_1 d_1 = 0), so it needs no special case, and the cost is one small solve.
+    (P_1 d_1 = 0), so it needs no special case, and the cost is one small solve. Scalar Python
+    per blob after one product for the sums: K is 1 (the torso), where numpy's per-call cost
+    on 3×3 numbers was most of the time.
     """
-    wk = w[idx]                                       # K×C, zero where a ray is not used
-    S = np.matmul(Qt[idx], wk[:, :, None])[:, :, 0]   # K×13
-    K = len(idx)
-    A = S[:, 12, None, None] * _EYE3 - S[:, :9].reshape(K, 3, 3)
-    best = np.argmax(np.where(wk > 0, r.reliability[idx], -1.0), axis=1)
-    d1 = r.d[:, idx, best].T                          # K×3
-    o1 = r.o[:, best].T                               # K×3
-    Ad1 = np.matmul(A, d1[:, :, None])[:, :, 0]       # = (d_1ᵀA)ᵀ: A is symmetric
-    num = _dot(d1, S[:, 9:12], -1) - _dot(Ad1, o1, -1)
-    den = _dot(d1, Ad1, -1)
-    t = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
-    return (o1 + t[:, None] * d1).T
+    out = np.empty((3, len(idx)))
+    S_all = np.matmul(Qt[idx], w[idx][:, :, None])[:, :, 0].tolist()      # K×13
+    for n, (i, S) in enumerate(zip(idx.tolist(), S_all)):
+        wk, rel = w[i].tolist(), r.reliability[i].tolist()
+        best = max(range(len(wk)), key=lambda c: rel[c] if wk[c] > 0 else -1.0)
+        d1, o1 = r.d[:, i, best].tolist(), r.o[:, best].tolist()
+        W = S[12]
+        # A = W·I − S[:9] (row-major 3×3, symmetric), applied to d_1.
+        ad = [W * d1[k] - (S[3 * k] * d1[0] + S[3 * k + 1] * d1[1] + S[3 * k + 2] * d1[2]) for k in range(3)]
+        num = d1[0] * S[9] + d1[1] * S[10] + d1[2] * S[11] - (ad[0] * o1[0] + ad[1] * o1[1] + ad[2] * o1[2])
+        den = d1[0] * ad[0] + d1[1] * ad[1] + d1[2] * ad[2]
+        t = num / den if den > 0 else 0.0
+        out[:, n] = (o1[0] + t * d1[0], o1[1] + t * d1[1], o1[2] + t * d1[2])
+    return out
 
 
 # -- the entry points ---------------------------------------------------------------------------
