@@ -77,7 +77,6 @@ from host.body import (
     TORSO_BLOB,
     BodyDims,
     Pose,
-    rot_z,
 )
 
 REACH_TOL_M = 1e-9
@@ -87,6 +86,12 @@ _TINY_M = 1e-12          # below this a root → goal distance has no direction
 _TINY_DIR = 1e-12        # below this a unit vector's component counts as zero
 
 _Vec3 = tuple[float, float, float]
+
+# `solve` lists the joints in this order (torso, neck, head, then four each of roots, middle
+# joints, wrists / ankles, ends); the body model's indices must say the same.
+if (J_TORSO, J_NECK, J_HEAD, J_ROOTS, J_MIDS, J_WRISTS, J_ENDS) != \
+        (0, 1, 2, slice(3, 7), slice(7, 11), slice(11, 15), slice(15, 19)) or len(JOINT_NAMES) != 19:
+    raise ImportError("host.ik.solve lists the joints in host.body's old order; update it to J_* as they are now")
 
 DEFAULT_ANCHOR_DIRS: tuple[_Vec3, ...] = ((0.0, 1.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, -1.0), (0.0, 0.0, -1.0))
 DEFAULT_ANCHOR_REFS: tuple[_Vec3, ...] = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0))
@@ -522,7 +527,7 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
         d.append((gx / n, gy / n, gz / n) if n > _TINY_M else (0.0, 0.0, -1.0))
     u, w = _swivel_zero_lists(d, config)
     if swivels_rad is None and config.model is not None:
-        sw = config.model.predict(np.array(d), np.array(dist) / (dims.link1_m + dims.link2_m))
+        sw = config.model.predict(np.array(d), np.array([n / (a + c) for n, a, c in zip(dist, link1, link2)]))
     else:
         sw = config.swivels if swivels_rad is None else np.asarray(swivels_rad, dtype=np.float64)
     if sw.shape != (4,):
@@ -554,19 +559,20 @@ def _swivel_zero_lists(d: list, config: IKConfig) -> tuple[list, list]:
     """`swivel_zero` for the four limbs' directions as lists of 3-tuples: (u, w) the same way."""
     d0s, u0s, w0s, senses = config.anchor_lists
     opcs = [1.0 + a[0] * v[0] + a[1] * v[1] + a[2] * v[2] for a, v in zip(d0s, d)]
+    # As `swivel_zero`: in the singular cap u is only projected, and then every w is built from u.
+    singular = min(opcs) <= _SINGULAR
     u, w = [], []
     for a, v, u0, w0, opc in zip(d0s, d, u0s, w0s, opcs):
+        if opc <= _SINGULAR:
+            u.append(tuple(_perp_unit(np.array(u0), np.array(v)).tolist()))
+            continue
         s0, s1, s2 = a[0] + v[0], a[1] + v[1], a[2] + v[2]
-        if opc > _SINGULAR:
-            k = (u0[0] * v[0] + u0[1] * v[1] + u0[2] * v[2]) / opc
-            u.append((u0[0] - s0 * k, u0[1] - s1 * k, u0[2] - s2 * k))
+        k = (u0[0] * v[0] + u0[1] * v[1] + u0[2] * v[2]) / opc
+        u.append((u0[0] - s0 * k, u0[1] - s1 * k, u0[2] - s2 * k))
+        if not singular:
             k = (w0[0] * v[0] + w0[1] * v[1] + w0[2] * v[2]) / opc
             w.append((w0[0] - s0 * k, w0[1] - s1 * k, w0[2] - s2 * k))
-        else:
-            u.append(tuple(_perp_unit(np.array(u0), np.array(v)).tolist()))
-            w.append(None)
-    if min(opcs) <= _SINGULAR:
-        # As `swivel_zero`: in the singular cap u was only projected, so every w is built from u.
+    if singular:
         w = [(s * (v[1] * q[2] - v[2] * q[1]), s * (v[2] * q[0] - v[0] * q[2]), s * (v[0] * q[1] - v[1] * q[0]))
              for v, q, s in zip(d, u, senses)]
     return u, w

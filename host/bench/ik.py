@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from host.body import BodyDims, Pose, forward_kinematics
-from host.ik import J_ROOTS, IKConfig, solve, solve_limbs
+from host.body import J_ROOTS, BodyDims, Pose, forward_kinematics
+from host.ik import IKConfig, solve, solve_limbs
 
 
 def bench(repeats: int = 3000, seed: int = 0) -> dict[str, float]:
