@@ -57,7 +57,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-__all__ = ["HeadingConfig", "HeadingState", "estimate", "torso_axis", "view_deg", "wrap_rad"]
+__all__ = ["HeadingConfig", "HeadingState", "covariance_3d", "estimate", "torso_axis", "view_deg", "wrap_rad"]
 
 LH, RH, LF, RF = 1, 2, 3, 4
 
@@ -161,6 +161,33 @@ _P, _Q = np.array([0, 1, 0]), np.array([0, 1, 1])
 _MOMENTS = np.array([0, 2, 1])          # (sxx, sxy, syy) → the rows' order (uu, vv, uv)
 
 
+def covariance_3d(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
+                  focal_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """A blob's 3-D covariance from its second moments in V ≥ 2 views: Σ₂ = J Σ₃ Jᵀ by least
+    squares (module docstring; `torso_axis` and `host.feet.foot_axis` read it).
+
+    point_m: 3, the fused blob point. moments_px2: V×3 (sxx, sxy, syy) in each view, px².
+    R: V×3×3 world→camera rotations; centres_m: V×3 camera centres; focal_px: V×2 (fx, fy).
+    Returns (Σ₃'s six entries xx, yy, zz, xy, xz, yz in m², the 3V×6 design, the 3V moments, the
+    6×6 (AᵀA)⁻¹), or None for a view behind the point or views that cannot pin Σ₃ down."""
+    xc = np.einsum("vij,vj->vi", R, point_m - centres_m)                    # V×3 camera coordinates
+    z = xc[:, 2:3]
+    if (z <= 0).any():
+        return None
+    V = len(moments_px2)
+    # The pinhole Jacobian's rows (px per m): f/z · (R_row − (x/z) R_2), for the image's u and v.
+    J = (focal_px / z)[:, :, None] * (R[:, :2, :] - (xc[:, :2] / z)[:, :, None] * R[:, 2:3, :])
+    JP, JQ = J[:, _P], J[:, _Q]                                               # V×3×3 each
+    A = ((JP[:, :, _I] * JQ[:, :, _K] + JP[:, :, _K] * JQ[:, :, _I]) * _H).reshape(3 * V, 6)
+    y = moments_px2[:, _MOMENTS].reshape(3 * V)
+    # cv2's inverse, not numpy's: the same LU, without numpy.linalg's per-call checks, which cost
+    # more than the 6×6 itself.
+    ok, Ninv = cv2.invert(A.T @ A, flags=cv2.DECOMP_LU)
+    if not ok:
+        return None
+    return Ninv @ (A.T @ y), A, y, Ninv
+
+
 def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
                focal_px: np.ndarray) -> tuple[float, float]:
     """The torso's left-right line from its blob's second moments in V views (module docstring).
@@ -173,21 +200,10 @@ def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, cent
     V = len(moments_px2)
     if V < 3:
         return 0.0, math.inf
-    xc = np.einsum("vij,vj->vi", R, point_m - centres_m)                    # V×3 camera coordinates
-    z = xc[:, 2:3]
-    if (z <= 0).any():
+    fit = covariance_3d(point_m, moments_px2, R, centres_m, focal_px)
+    if fit is None:
         return 0.0, math.inf
-    # The pinhole Jacobian's rows (px per m): f/z · (R_row − (x/z) R_2), for the image's u and v.
-    J = (focal_px / z)[:, :, None] * (R[:, :2, :] - (xc[:, :2] / z)[:, :, None] * R[:, 2:3, :])
-    JP, JQ = J[:, _P], J[:, _Q]                                               # V×3×3 each
-    A = ((JP[:, :, _I] * JQ[:, :, _K] + JP[:, :, _K] * JQ[:, :, _I]) * _H).reshape(3 * V, 6)
-    y = moments_px2[:, _MOMENTS].reshape(3 * V)
-    # cv2's inverse, not numpy's: the same LU, without numpy.linalg's per-call checks, which cost
-    # more than the 6×6 itself.
-    ok, Ninv = cv2.invert(A.T @ A, flags=cv2.DECOMP_LU)
-    if not ok:
-        return 0.0, math.inf
-    sol = Ninv @ (A.T @ y)
+    sol, A, y, Ninv = fit
     xx, yy, _, xy = sol[:4].tolist()
     # The horizontal block's major axis, closed form, and its uncertainty: the residual's variance
     # (views that disagree, e.g. an arm across the shirt in one of them) through (AᵀA)⁻¹ and the

@@ -25,7 +25,8 @@ is the end blob (hand / foot centre), read as a direction d plus a distance L fr
   arccos loses half its digits (an end-point error of ~1e-8 m at full stretch).
   L2 is the middle joint → end point distance: forearm + half a hand for arms, the shin for
   legs, whose goal is the ankle: the foot blob minus the flat foot's offset along the heading
-  (`BodyDims.foot_offset_m`; `host.body` explains why the foot is not rigid on the shin). The
+  (`BodyDims.foot_offset_m`; `host.body` explains why the foot is not rigid on the shin), or
+  along the foot itself where its direction was measured (`solve`'s feet_dirs, `host.feet`). The
   solver still supports an end point off link 2's axis (bend = (γ − π) − δ,
   `BodyDims.end_angle_rad`), which is 0 for every limb of the default model.
 * swivel: the paper's free angle about the root → goal axis. It does not move the end point,
@@ -487,12 +488,17 @@ def torso_frame(head_m: np.ndarray, torso_m: np.ndarray, heading_rad: float) -> 
 
 
 def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
-          swivels_rad: np.ndarray | None = None, heading_rad: float | None = None) -> IKResult:
+          swivels_rad: np.ndarray | None = None, heading_rad: float | None = None,
+          feet_dirs: tuple | None = None) -> IKResult:
     """Fit the body to six blob centres (6×3 world m, BLOB_NAMES order).
 
     swivels_rad: optional 4 per-frame swivels (LIMB_NAMES order) overriding config.swivels_rad,
     e.g. from a learned direction → swivel map. heading_rad: the frame's pan (`host.heading`)
-    overriding config.heading_rad. Never NaN for finite blobs.
+    overriding config.heading_rad. feet_dirs: optional (left, right), each None or a foot's toe
+    direction (a world unit 3-vector, `host.feet.foot_axis`): that ankle is its foot blob less
+    the foot's offset along the foot instead of along the heading, and the result's foot point
+    stays on the blob (the Pose has no foot angles: `forward_kinematics` puts its feet along the
+    heading). Never NaN for finite blobs.
 
     Scalar Python over the four limbs, the same steps as `solve_limbs`' vectorised ones
     (`_directions`, `swivel_zero`, `_solve_root`; tests/test_ik.py checks that they agree): for
@@ -507,7 +513,12 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
     (r0, r1, r2), tilt_y, tilt_x = _torso_rows(b[HEAD_BLOB], t, heading)
     link1, link2, end_angle, wrist_len, offsets, (fx, fy, fz) = dims.ik_lists
     ch, sh = math.cos(heading), math.sin(heading)
-    foot = (ch * fx - sh * fy, sh * fx + ch * fy, fz)   # ankle → flat foot centre, world (rot_z(heading))
+    flat = (ch * fx - sh * fy, sh * fx + ch * fy, fz)   # ankle → flat foot centre, world (rot_z(heading))
+    feet = [flat, flat]
+    if feet_dirs is not None:
+        for i, e in enumerate(feet_dirs):
+            if e is not None:
+                feet[i] = _foot_offset(e, fx, fy, fz, flat)
     tx, ty, tz = t
     roots, d, dist = [], [], []
     for k in range(4):
@@ -517,6 +528,7 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
         goal = b[1 + k]
         vx, vy, vz = goal[0] - root[0], goal[1] - root[1], goal[2] - root[2]
         if k >= 2:                        # the legs reach for the ankles
+            foot = feet[k - 2]
             vx, vy, vz = vx - foot[0], vy - foot[1], vz - foot[2]
         gx = r0[0] * vx + r1[0] * vy + r2[0] * vz          # root frame (the rows' columns are the torso axes)
         gy = r0[1] * vx + r1[1] * vy + r2[1] * vz
@@ -544,7 +556,7 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
                         root[1] + r1[0] * rel[0] + r1[1] * rel[1] + r1[2] * rel[2],
                         root[2] + r2[0] * rel[0] + r2[1] * rel[1] + r2[2] * rel[2]))
     for k in (2, 3):
-        e = ends[k]
+        e, foot = ends[k], feet[k - 2]
         ends[k] = (e[0] + foot[0], e[1] + foot[1], e[2] + foot[2])
     up = (r0[2], r1[2], r2[2])
     neck, head = dims.neck_m, dims.head_above_torso_m
@@ -553,6 +565,25 @@ def solve(blobs_m: np.ndarray, dims: BodyDims, config: IKConfig = IKConfig(),
     pose = Pose.trusted(np.array(t), np.array([tilt_y, tilt_x, heading]), np.array(angles))
     return IKResult(pose=pose, joints_m=joints, reached=np.array(reached), goal_distances_m=np.array(dist),
                     swivels_rad=sw, dims=dims)
+
+
+def _foot_offset(e, fx: float, fy: float, fz: float, flat: tuple) -> tuple:
+    """Ankle → foot centre (world) for a foot whose toes point along the unit `e`: the model's
+    offset (fx across, fy forward, fz up, `BodyDims.foot_offset_m`) in the foot's own frame,
+    forward = e, up = world +z made ⟂ e, across = forward × up. `flat` (the heading's) for a foot
+    pointing straight up or down, whose "up" is undefined."""
+    ex, ey, ez = (float(c) for c in e)
+    n = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if not n > 0.0 or not math.isfinite(n):
+        return flat
+    ex, ey, ez = ex / n, ey / n, ez / n
+    ux, uy, uz = -ez * ex, -ez * ey, 1.0 - ez * ez               # z − (z·e) e
+    m = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if m < 1e-3:
+        return flat
+    ux, uy, uz = ux / m, uy / m, uz / m
+    rx, ry, rz = ey * uz - ez * uy, ez * ux - ex * uz, ex * uy - ey * ux     # e × up: the foot's right
+    return (fx * rx + fy * ex + fz * ux, fx * ry + fy * ey + fz * uy, fx * rz + fy * ez + fz * uz)
 
 
 def _swivel_zero_lists(d: list, config: IKConfig) -> tuple[list, list]:

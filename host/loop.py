@@ -35,7 +35,8 @@ from host import identity, track3d
 from host.align import AlignConfig, align_group
 from host.body import BodyDims, Measurements
 from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, found_blob, fuse_methods, image_scale,
-                         observations, rays)
+                         observations, rays, touching)
+from host.feet import FeetConfig, foot_axis
 from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
@@ -60,7 +61,8 @@ class PipelineConfig:
     view decided jointly (`host.identity`). track: per-blob 3-D tracking after fusion
     (`host.track3d`). heading: the body's facing from the blobs over time (`host.heading`), used
     by the IK. subject: where the subject's torso blob sits on the trunk, measured from the
-    head–torso distance, and how far its arms reach (`host.subject`). renames: apply to the
+    head–torso distance, and how far its arms reach (`host.subject`). feet: each ankle placed along
+    its foot's direction, measured from the foot blob's shape (`host.feet`). renames: apply to the
     edges' packets the renames the host would tell them (`host.feedback.Renames`): for offline
     processing, whose edges ran before the host and could not be told; live edges are told
     instead. stats_interval_s: the status line."""
@@ -77,6 +79,7 @@ class PipelineConfig:
     track: TrackConfig = field(default_factory=TrackConfig)
     heading: HeadingConfig = field(default_factory=HeadingConfig)
     subject: SubjectConfig = field(default_factory=SubjectConfig)
+    feet: FeetConfig = field(default_factory=FeetConfig)
     renames: bool = False
     stats_interval_s: float = 5.0
 
@@ -153,6 +156,7 @@ class Pipeline:
         self._head_torso = HeadTorso(config.subject, config.height_m)
         self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
         self._stature = StatureCheck(config.subject, config.height_m)
+        self._feet: tuple | None = None                         # the last measured toe directions, held
         self._torso: tuple[float, float] | None = None        # the last measured axis, held between
         # The torso axis's per-camera constants, once: rotations, centres, (fx, fy).
         self._axis_geometry = (self.cache.R, np.ascontiguousarray(self.cache.o.T), 1.0 / self.cache.invf2[:, 0, :])
@@ -194,6 +198,51 @@ class Pipeline:
             idx = np.array(cams)
             R, o, f = R[idx], o[idx], f[idx]
         return heading_mod.torso_axis(point_m, np.array(moments), R, o, f)
+
+    def _foot_axes(self, group: Group, relabel: identity.Relabel, status: list, points_m: np.ndarray,
+                   heading_rad: float) -> tuple | None:
+        """(left, right) toe directions (`host.feet.foot_axis`, None where not measured) from the
+        foot blobs' moments in the group's views, under the labels `relabel` gave them; None when
+        neither foot has one. Only for feet fused this frame: a predicted foot's views are stale."""
+        cfg = self.config.feet
+        sizes = self.cache.sizes
+        crossed, moved = relabel.crossed[:, 1].tolist(), relabel.moved[:, 1].tolist()
+        out: list = [None, None]
+        for side, blob in enumerate((3, 4)):
+            if status[blob] != _FUSED:
+                continue
+            cams, moments = [], []
+            for cid, pkt in group.packets.items():
+                if not 0 <= cid < len(sizes):
+                    continue
+                src = blob
+                if crossed[cid]:
+                    src = 7 - blob
+                elif moved[cid]:      # a lone blob renamed: +1 left → right, −1 right → left
+                    if (moved[cid] > 0) == (blob == 3):
+                        continue      # this label's blob went to the other foot
+                    src = 7 - blob
+                b = found_blob(pkt.blobs, src)
+                if b is None or b.sxx <= 0 or b.syy <= 0:
+                    continue
+                other = found_blob(pkt.blobs, 7 - src)
+                if other is not None and touching(b, other):
+                    continue
+                scale = image_scale(pkt, sizes[cid])
+                if scale is None:
+                    moments.append((b.sxx, b.sxy, b.syy))
+                else:
+                    sx, sy = scale
+                    moments.append((b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy))
+                cams.append(cid)
+            if len(cams) < cfg.min_views:
+                continue
+            R, o, f = self._axis_geometry
+            if len(cams) < len(sizes) or cams != sorted(cams):
+                idx = np.array(cams)
+                R, o, f = R[idx], o[idx], f[idx]
+            out[side] = foot_axis(points_m[blob], np.array(moments), R, o, f, heading_rad, cfg)
+        return None if out[0] is None and out[1] is None else (out[0], out[1])
 
     def _remake_dims(self) -> None:
         """The model's dims with what has been measured on the subject so far."""
@@ -263,7 +312,12 @@ class Pipeline:
                     logger.info("subject: torso blob %.3f m below the head (%.3f H; the model's %.3f H): shoulders and "
                                 "hips placed from it", self._head_torso.value_m, self._head_torso.value_m / h,
                                 (self.model_dims.neck_m + self.model_dims.head_m) / h)
-        ik = solve(points, self.dims, cfg.ik, heading_rad=heading) if np.isfinite(points).all() else None
+        feet = None
+        if cfg.feet.enabled and np.isfinite(points).all():
+            if self._index % cfg.feet.every == 0:
+                self._feet = self._foot_axes(group, relabel, tracked.status.tolist(), points, heading)
+            feet = self._feet
+        ik = solve(points, self.dims, cfg.ik, heading_rad=heading, feet_dirs=feet) if np.isfinite(points).all() else None
         if ik is not None and cfg.subject.enabled and cfg.subject.arms and not cfg.body.arms and \
                 self._arm_reach.add(listed, ik.joints_m[3:5].tolist(), fused_flags):
             kept_before = self.dims.upper_arm_m == self.model_dims.upper_arm_m

@@ -94,3 +94,26 @@ def take_rig(cameras: int):
     from hal.calibration import arc_rig
 
     return arc_rig(cameras)
+
+
+@pytest.mark.slow
+def test_the_ankles_sit_behind_the_feet_the_way_their_blobs_point():
+    """`host.feet`: each foot's direction from its blob's moments in every view places its ankle.
+    Along the heading instead (the paper's flat foot) the ankles of `exercise`'s splayed stance
+    are about twice as far off."""
+    from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
+    from host.feet import FeetConfig
+
+    take = packet_take(4, "exercise", 300)
+    errors = {}
+    for on in (True, False):
+        pipeline = Pipeline(take.rig, PipelineConfig(compare=False, feet=FeetConfig(enabled=on)))
+        tick = iter(range(10**9))
+        poses = [pipeline.process(g, lambda: next(tick)) for g in take.groups]
+        e = [np.linalg.norm(p.ik.joint(f"{s}_ankle") - take.truth_joints_m[k, SIM_JOINTS.index(f"{s}_ankle")]) * 1000
+             for k, p in enumerate(poses) if p.ik is not None for s in ("left", "right")]
+        errors[on] = (float(np.median(e)), float(np.percentile(e, 95)), len(e))
+    print(f"\nankles, median/p95 mm: own axis {errors[True][:2]}, along the heading {errors[False][:2]}")
+    assert errors[True][2] >= 2 * 290
+    assert errors[True][0] <= 11.0 and errors[True][1] <= 20.0, errors
+    assert errors[False][0] >= 1.4 * errors[True][0], errors

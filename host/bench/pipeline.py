@@ -27,6 +27,7 @@ from host.receiver import Group
 
 
 _TORSO_COV_M2 = np.diag([0.09 ** 2, 0.055 ** 2, 0.12 ** 2])   # across, through, up: `exercise` faces +y
+_FOOT_COV_M2 = np.diag([0.025 ** 2, 0.075 ** 2, 0.025 ** 2])  # a sock: long along the toes (+y)
 _DISC_400 = 400.0 / (4.0 * np.pi)                             # σ² of a 400 px disc: ρ²/4, ρ² = 400/π
 
 
@@ -41,9 +42,10 @@ def projected_moments(cam, point_m: np.ndarray, cov_m2: np.ndarray) -> tuple[flo
 def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> tuple[Any, list[Group]]:
     """An arc rig of `cameras` and `frames` complete groups of it (30 fps) seeing the simulator's
     `exercise`: each blob projected with `noise_px` of Gaussian pixel noise (seeded), 15 % of them
-    lost. Each blob has second moments, as the edges send them: the torso's its 3-D spread
-    (wide across the body) projected into the view, the others a disc of their pixel count, so
-    the stages that read them (the torso's axis, feet that touch) are timed too. What the host
+    lost. Each blob has second moments, as the edges send them: the torso's and the feet's their
+    3-D spread (the torso wide across the body, a sock long along the toes) projected into the
+    view, the others a disc of their pixel count, so the stages that read them (the torso's axis,
+    the feet's, feet that touch) are timed too. What the host
     benches feed the pipeline."""
     from hal.sim.world import SimConfig, World
 
@@ -58,10 +60,12 @@ def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> t
         for c, cam in enumerate(rig):
             px = cam.project(blobs[k]) + rng.normal(0, noise_px, (6, 2))
             visible = rng.random(6) > 0.15
-            torso = projected_moments(cam, blobs[k, 5], _TORSO_COV_M2)
+            shapes = {5: projected_moments(cam, blobs[k, 5], _TORSO_COV_M2),
+                      3: projected_moments(cam, blobs[k, 3], _FOOT_COV_M2),
+                      4: projected_moments(cam, blobs[k, 4], _FOOT_COV_M2)}
             out = tuple(Blob(b, Status.TRACKED if visible[b] else Status.LOST, float(px[b, 0]), float(px[b, 1]),
                              400 if visible[b] else 0, 400 if visible[b] else 0,
-                             *(torso if b == 5 else (_DISC_400, 0.0, _DISC_400))) for b in range(6))
+                             *shapes.get(b, (_DISC_400, 0.0, _DISC_400))) for b in range(6))
             t_ns = int(t * 1e9)
             packets[c] = BlobPacket(camera_id=c, seq=k, counter=k, t_capture_ns=t_ns, t_processed_ns=t_ns,
                                     t_sent_ns=t_ns, width=cam.size[0], height=cam.size[1], blobs=out)
@@ -74,7 +78,9 @@ def synthetic_groups(cameras: int, frames: int, noise_px: float, seed: int) -> t
 
 def _plain(config: PipelineConfig) -> PipelineConfig:
     """`config` without the body stages (identity, 3-D tracking, heading, learned swivel, the
-    measured torso): the pipeline as it was before them, so their cost is read off the same run."""
+    measured torso, the feet's axes): the pipeline as it was before them, so their cost is read
+    off the same run."""
+    from host.feet import FeetConfig
     from host.heading import HeadingConfig
     from host.identity import IdentityConfig
     from host.ik import IKConfig
@@ -82,7 +88,8 @@ def _plain(config: PipelineConfig) -> PipelineConfig:
     from host.track3d import TrackConfig
 
     return replace(config, identity=IdentityConfig(enabled=False), track=TrackConfig(enabled=False),
-                   heading=HeadingConfig(enabled=False), ik=IKConfig(swivel="constant"), subject=SubjectConfig(enabled=False))
+                   heading=HeadingConfig(enabled=False), ik=IKConfig(swivel="constant"), subject=SubjectConfig(enabled=False),
+                   feet=FeetConfig(enabled=False))
 
 
 VARIANTS = (("paper", "paper (eq. 5-7)"), ("lsq", "lsq (weighted, robust)"),

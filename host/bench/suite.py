@@ -421,6 +421,7 @@ def with_host(config: PipelineConfig, **changes: Any) -> PipelineConfig:
 
 def ablations(base: PipelineConfig | None = None) -> dict[str, PipelineConfig]:
     """The host's body stages turned off one at a time, and all of them: what each one moves."""
+    from host.feet import FeetConfig
     from host.heading import HeadingConfig
     from host.identity import IdentityConfig
     from host.ik import IKConfig
@@ -434,7 +435,8 @@ def ablations(base: PipelineConfig | None = None) -> dict[str, PipelineConfig]:
         "no heading": dataclasses.replace(base, heading=HeadingConfig(enabled=False)),
         "constant swivel": dataclasses.replace(base, ik=IKConfig(swivel="constant")),
         "model torso": dataclasses.replace(base, subject=SubjectConfig(enabled=False)),
+        "feet along the heading": dataclasses.replace(base, feet=FeetConfig(enabled=False)),
         "none of them": dataclasses.replace(base, identity=IdentityConfig(enabled=False), track=TrackConfig(enabled=False),
                                             heading=HeadingConfig(enabled=False), ik=IKConfig(swivel="constant"),
-                                            subject=SubjectConfig(enabled=False)),
+                                            subject=SubjectConfig(enabled=False), feet=FeetConfig(enabled=False)),
     }

@@ -1,0 +1,91 @@
+# SPDX-License-Identifier: MIT
+"""Which way each foot points, from the shape of its blob: where the ankle is.
+
+The IK's legs reach for the ankles, not the foot blobs: an ankle is its foot blob's centre less
+the foot's offset (`BodyDims.foot_offset_m`, forward along the foot and down). With the heading
+alone to say which way the foot points, every foot is taken to point where the body faces. Real
+feet often do not. A karate stance turns the back foot out by 30–90°, a kick points the toes
+down the shin, a walker's feet splay. The ankle is then off by up to twice the 0.1 m offset
+times sin(Δ/2). With perfect blobs, the true heading and the performer's own proportions
+(`blobcap-host bench --oracle`'s setting), the ankle was 41–49 mm from the truth median on the
+three karate clips and 21–23 mm on the CMU ones. From the foot's own direction it was 5–9 mm.
+
+A sock or a shoe is long along the toes and narrow across, and every camera sends its blob's
+second moments. As for the torso (`host.heading.covariance_3d`), three views or more give the
+blob's 3-D covariance. Its major axis is the foot's long axis, pitch included, known up to its
+sign. The sign taken is the one whose toes point forward of the heading: a foot turned out by
+less than 90°, which is every stance the suite's clips hold. The ankle is then the blob's centre
+less the offset along that axis (forward) and along the axis's own "up" (world +z made ⟂ to it).
+Measured on the suite's rendered takes (the edges' real blobs and moments, with the host's own
+fused points and heading): ankle error median / p95, heading → own axis, on the arc: punch
+60/107 → 23/88 mm, front kick 49/98 → 16/53, `exercise` 14/30 → 8/14.
+
+A view is left out where its two feet touch (`host.fusion.touching`): the k-means' split of
+their shared pixels gives neither foot its own shape. The axis is used only when the blob is
+clearly longer one way (`min_elongation`, the major variance over the middle one: a shoe seen
+well gives ~6–7) and the fit is an ellipsoid at all (both larger variances > 0). Otherwise the
+heading's foot is kept.
+
+Pure: a point, moments and the cameras' geometry in, a direction out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from host.heading import covariance_3d
+
+__all__ = ["FeetConfig", "foot_axis"]
+
+
+@dataclass(frozen=True)
+class FeetConfig:
+    """enabled: place the ankles along each foot's measured axis (False: along the heading, as
+    the paper's flat foot). min_views: views of the foot (not touching the other) the axis
+    needs: three give Σ₃ with a residual, two only exactly. min_elongation: the major variance
+    over the middle one below which the blob says nothing of its direction. every: the axes are
+    measured on every n-th pose, the torso's (`HeadingConfig.torso_every`) when they are equal,
+    and held between: each foot costs ~30 µs with 8 cameras, and on the poses in between the
+    ankle is the foot blob of the moment less the offset along the held axis."""
+
+    enabled: bool = True
+    min_views: int = 3
+    min_elongation: float = 2.0
+    every: int = 3
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.every, int) and self.every >= 1):
+            raise ValueError(f"FeetConfig.every must be a whole number >= 1 (measure on every n-th pose), got {self.every!r}")
+        if not (isinstance(self.min_views, int) and self.min_views >= 2):
+            raise ValueError(f"FeetConfig.min_views must be a whole number >= 2 (Σ₃ has six unknowns, a view gives "
+                             f"three), got {self.min_views!r}")
+        if not (isinstance(self.min_elongation, (int, float)) and self.min_elongation > 1.0):
+            raise ValueError(f"FeetConfig.min_elongation must be > 1 (the major variance over the middle one), "
+                             f"got {self.min_elongation!r}")
+
+
+def foot_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
+              focal_px: np.ndarray, heading_rad: float, config: FeetConfig = FeetConfig()
+              ) -> tuple[float, float, float] | None:
+    """The foot's toe direction (a world unit vector) from its blob's moments in V views, or None
+    where they do not say (module docstring).
+
+    point_m: 3, the fused foot point. moments_px2: V×3 (sxx, sxy, syy), px². R: V×3×3
+    world→camera; centres_m: V×3; focal_px: V×2. heading_rad: the body's facing (`host.heading`),
+    which picks the axis's sign: toes forward of it."""
+    if len(moments_px2) < config.min_views:
+        return None
+    fit = covariance_3d(point_m, moments_px2, R, centres_m, focal_px)
+    if fit is None:
+        return None
+    xx, yy, zz, xy, xz, yz = fit[0].tolist()
+    w, v = np.linalg.eigh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
+    if not (w[1] > 0.0 and w[2] >= config.min_elongation * w[1]):
+        return None
+    ex, ey, ez = v[:, 2].tolist()
+    if ey * math.cos(heading_rad) - ex * math.sin(heading_rad) < 0.0:     # toes behind the facing
+        ex, ey, ez = -ex, -ey, -ez
+    return ex, ey, ez
