@@ -13,8 +13,10 @@ three karate clips and 21–23 mm on the CMU ones. From the foot's own direction
 A sock or a shoe is long along the toes and narrow across, and every camera sends its blob's
 second moments. As for the torso (`host.heading.covariance_3d`), three views or more give the
 blob's 3-D covariance. Its major axis is the foot's long axis, pitch included, known up to its
-sign. The sign taken is the one whose toes point forward of the heading: a foot turned out by
-less than 90°, which is every stance the suite's clips hold. The ankle is then the blob's centre
+sign. The sign taken is the one whose toes point forward of the heading where the axis runs within
+60° of the facing line. Nearer across it, where a foot turned out by 80° and a heading 15° off
+would flip it (5 % of the ring's punch's axes did), the foot's own previous direction decides:
+a foot does not spin between two poses. The ankle is then the blob's centre
 less the offset along that axis (forward) and along the axis's own "up" (world +z made ⟂ to it).
 Measured on the suite's rendered takes (the edges' real blobs and moments, with the host's own
 fused points and heading): ankle error median / p95, heading → own axis, on the arc: punch
@@ -49,14 +51,19 @@ class FeetConfig:
     over the middle one below which the blob says nothing of its direction. every: the axes are
     measured on every n-th pose, the torso's (`HeadingConfig.torso_every`) when they are equal,
     and held between: each foot costs ~30 µs with 8 cameras, and on the poses in between the
-    ankle is the foot blob of the moment less the offset along the held axis."""
+    ankle is the foot blob of the moment less the offset along the held axis. heading_sign_rad:
+    the heading gives the axis its sign (toes forward) where the axis runs within this of the
+    facing line, either way; nearer across it the foot's previous direction does."""
 
     enabled: bool = True
     min_views: int = 3
     min_elongation: float = 2.0
     every: int = 3
+    heading_sign_rad: float = math.radians(60.0)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.heading_sign_rad <= math.pi / 2:
+            raise ValueError(f"FeetConfig.heading_sign_rad must be in [0, π/2], got {self.heading_sign_rad!r}")
         if not (isinstance(self.every, int) and self.every >= 1):
             raise ValueError(f"FeetConfig.every must be a whole number >= 1 (measure on every n-th pose), got {self.every!r}")
         if not (isinstance(self.min_views, int) and self.min_views >= 2):
@@ -68,14 +75,16 @@ class FeetConfig:
 
 
 def foot_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
-              focal_px: np.ndarray, heading_rad: float, config: FeetConfig = FeetConfig()
-              ) -> tuple[float, float, float] | None:
+              focal_px: np.ndarray, heading_rad: float, config: FeetConfig = FeetConfig(),
+              previous: tuple[float, float, float] | None = None) -> tuple[float, float, float] | None:
     """The foot's toe direction (a world unit vector) from its blob's moments in V views, or None
     where they do not say (module docstring).
 
     point_m: 3, the fused foot point. moments_px2: V×3 (sxx, sxy, syy), px². R: V×3×3
     world→camera; centres_m: V×3; focal_px: V×2. heading_rad: the body's facing (`host.heading`),
-    which picks the axis's sign: toes forward of it."""
+    which picks the axis's sign: toes forward of it. previous: this foot's last measured
+    direction, which picks the sign instead where the axis runs within `heading_sign_rad` of
+    across the facing."""
     if len(moments_px2) < config.min_views:
         return None
     fit = covariance_3d(point_m, moments_px2, R, centres_m, focal_px)
@@ -86,6 +95,11 @@ def foot_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centr
     if not (w[1] > 0.0 and w[2] >= config.min_elongation * w[1]):
         return None
     ex, ey, ez = v[:, 2].tolist()
-    if ey * math.cos(heading_rad) - ex * math.sin(heading_rad) < 0.0:     # toes behind the facing
+    along = ey * math.cos(heading_rad) - ex * math.sin(heading_rad)          # · the facing
+    if previous is not None and abs(along) < math.cos(config.heading_sign_rad) * math.hypot(ex, ey):
+        # Nearly across the facing (a foot turned out ~90°, the heading a little off): the heading
+        # cannot tell toe from heel there, but a foot does not spin between two poses.
+        along = ex * previous[0] + ey * previous[1] + ez * previous[2]
+    if along < 0.0:
         ex, ey, ez = -ex, -ey, -ez
     return ex, ey, ez

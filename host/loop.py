@@ -157,6 +157,7 @@ class Pipeline:
         self._arm_reach = ArmReach(config.subject, arm_reach_m(self.model_dims))
         self._stature = StatureCheck(config.subject, config.height_m)
         self._feet: tuple | None = None                         # the last measured toe directions, held
+        self._toes: list = [None, None]                         # each foot's last direction, for its sign
         self._torso: tuple[float, float] | None = None        # the last measured axis, held between
         # The torso axis's per-camera constants, once: rotations, centres, (fx, fy).
         self._axis_geometry = (self.cache.R, np.ascontiguousarray(self.cache.o.T), 1.0 / self.cache.invf2[:, 0, :])
@@ -241,7 +242,9 @@ class Pipeline:
             if len(cams) < len(sizes) or cams != sorted(cams):
                 idx = np.array(cams)
                 R, o, f = R[idx], o[idx], f[idx]
-            out[side] = foot_axis(points_m[blob], np.array(moments), R, o, f, heading_rad, cfg)
+            out[side] = foot_axis(points_m[blob], np.array(moments), R, o, f, heading_rad, cfg, self._toes[side])
+            if out[side] is not None:
+                self._toes[side] = out[side]
         return None if out[0] is None and out[1] is None else (out[0], out[1])
 
     def _remake_dims(self) -> None:

@@ -65,7 +65,8 @@ def test_the_foot_axis_says_nothing_for_a_round_blob_too_few_views_or_a_view_beh
     assert foot_axis(behind, m, R, o, f, 0.0) is None
 
 
-@pytest.mark.parametrize("bad", [dict(min_views=1), dict(min_views=2.5), dict(min_elongation=1.0)])
+@pytest.mark.parametrize("bad", [dict(min_views=1), dict(min_views=2.5), dict(min_elongation=1.0), dict(every=0),
+                                 dict(heading_sign_rad=2.0)])
 def test_feet_config_names_a_bad_value(bad):
     with pytest.raises(ValueError, match="FeetConfig." + next(iter(bad))):
         FeetConfig(**bad)
@@ -100,3 +101,20 @@ def test_the_ik_puts_each_ankle_behind_its_foot_along_the_foot_and_keeps_the_foo
     # A foot pointing straight down has no "up": the heading's flat foot is kept.
     down = solve(BLOBS, dims, config, heading_rad=heading, feet_dirs=(np.array([0.0, 0.0, -1.0]), None))
     assert np.abs(down.joints_m - flat.joints_m).max() < 1e-12
+
+
+def test_a_foot_across_the_facing_keeps_the_sign_it_had():
+    """A back foot turned out 85° with the heading 10° off: the heading alone would point its toes
+    backwards; its previous direction keeps them where they were. Within 60° of the facing line
+    the heading decides, whatever came before (a sign once wrong does not stay wrong)."""
+    rig = arc_rig(4)
+    toe = _foot(math.radians(85.0), 0.0)
+    m = _moments(rig, FOOT, toe)
+    heading = math.radians(-10.0)                           # 95° from the toes
+    assert float(np.array(foot_axis(FOOT, m, *_geometry(rig), heading)) @ toe) < -0.99
+    kept = foot_axis(FOOT, m, *_geometry(rig), heading, FeetConfig(), previous=tuple(_foot(math.radians(80.0), 0.0)))
+    assert float(np.array(kept) @ toe) > 0.99
+    near = _foot(math.radians(30.0), 0.0)
+    m = _moments(rig, FOOT, near)
+    got = foot_axis(FOOT, m, *_geometry(rig), 0.0, FeetConfig(), previous=tuple(-near))
+    assert float(np.array(got) @ near) > 0.99

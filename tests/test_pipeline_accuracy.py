@@ -99,8 +99,8 @@ def take_rig(cameras: int):
 @pytest.mark.slow
 def test_the_ankles_sit_behind_the_feet_the_way_their_blobs_point():
     """`host.feet`: each foot's direction from its blob's moments in every view places its ankle.
-    Along the heading instead (the paper's flat foot) the ankles of `exercise`'s splayed stance
-    are about twice as far off."""
+    Along the heading instead (the paper's flat foot) the ankles are ~1.7× as far off (8/13 →
+    14/30 mm median/p95 when this was written)."""
     from hal.sim.truth import JOINT_NAMES as SIM_JOINTS
     from host.feet import FeetConfig
 
