@@ -16,7 +16,10 @@ blob's 3-D covariance. Its major axis is the foot's long axis, pitch included, k
 sign. The sign taken is the one whose toes point forward of the heading where the axis runs within
 60° of the facing line. Nearer across it, where a foot turned out by 80° and a heading 15° off
 would flip it (5 % of the ring's punch's axes did), the foot's own previous direction decides:
-a foot does not spin between two poses. The ankle is then the blob's centre
+a foot does not spin between two poses. (The previous direction first, the heading only where
+the two disagree by more than 60°, follows a roundhouse kick's standing foot as it pivots past
+90° from the hips' facing, but it carries a wrong sign on: on the suite's takes it took the
+arc's punch's ankle p95 from 83 to 153 mm and its roundhouse kick's from 58 to 149.) The ankle is then the blob's centre
 less the offset along that axis (forward) and along the axis's own "up" (world +z made ⟂ to it).
 Measured on the suite's rendered takes (the edges' real blobs and moments, with the host's own
 fused points and heading): ankle error median / p95, heading → own axis, on the arc: punch
@@ -40,14 +43,15 @@ import numpy as np
 
 from host.heading import covariance_3d
 
-__all__ = ["FeetConfig", "foot_axis"]
+__all__ = ["FeetConfig", "foot_axis", "foot_axis_of"]
 
 
 @dataclass(frozen=True)
 class FeetConfig:
     """enabled: place the ankles along each foot's measured axis (False: along the heading, as
     the paper's flat foot). min_views: views of the foot (not touching the other) the axis
-    needs: three give Σ₃ with a residual, two only exactly. min_elongation: the major variance
+    needs, at least three: two leave Σ₃ one unknown short (r₁r₂ᵀ + r₂r₁ᵀ, r the two rays, is in
+    neither image). min_elongation: the major variance
     over the middle one below which the blob says nothing of its direction. every: the axes are
     measured on every n-th pose, the torso's (`HeadingConfig.torso_every`) when they are equal,
     and held between: each foot costs ~30 µs with 8 cameras, and on the poses in between the
@@ -66,9 +70,9 @@ class FeetConfig:
             raise ValueError(f"FeetConfig.heading_sign_rad must be in [0, π/2], got {self.heading_sign_rad!r}")
         if not (isinstance(self.every, int) and self.every >= 1):
             raise ValueError(f"FeetConfig.every must be a whole number >= 1 (measure on every n-th pose), got {self.every!r}")
-        if not (isinstance(self.min_views, int) and self.min_views >= 2):
-            raise ValueError(f"FeetConfig.min_views must be a whole number >= 2 (Σ₃ has six unknowns, a view gives "
-                             f"three), got {self.min_views!r}")
+        if not (isinstance(self.min_views, int) and self.min_views >= 3):
+            raise ValueError(f"FeetConfig.min_views must be a whole number >= 3 (two views leave Σ₃ one unknown "
+                             f"short), got {self.min_views!r}")
         if not (isinstance(self.min_elongation, (int, float)) and self.min_elongation > 1.0):
             raise ValueError(f"FeetConfig.min_elongation must be > 1 (the major variance over the middle one), "
                              f"got {self.min_elongation!r}")
@@ -87,8 +91,14 @@ def foot_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centr
     across the facing."""
     if len(moments_px2) < config.min_views:
         return None
-    fit = covariance_3d(point_m, moments_px2, R, centres_m, focal_px)
-    if fit is None:
+    return foot_axis_of(covariance_3d(point_m, moments_px2, R, centres_m, focal_px), len(moments_px2), heading_rad,
+                        config, previous)
+
+
+def foot_axis_of(fit: tuple | None, views: int, heading_rad: float, config: FeetConfig = FeetConfig(),
+                 previous: tuple[float, float, float] | None = None) -> tuple[float, float, float] | None:
+    """`foot_axis` from the foot blob's `host.heading.covariance_3d` fit in `views` views."""
+    if fit is None or views < config.min_views:
         return None
     xx, yy, zz, xy, xz, yz = fit[0].tolist()
     w, v = np.linalg.eigh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))

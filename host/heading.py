@@ -57,7 +57,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-__all__ = ["HeadingConfig", "HeadingState", "covariance_3d", "estimate", "torso_axis", "view_deg", "wrap_rad"]
+__all__ = ["HeadingConfig", "HeadingState", "covariance_3d", "covariances_3d", "estimate", "torso_axis", "torso_axis_of",
+           "view_deg", "wrap_rad"]
 
 LH, RH, LF, RF = 1, 2, 3, 4
 
@@ -163,8 +164,10 @@ _MOMENTS = np.array([0, 2, 1])          # (sxx, sxy, syy) → the rows' order (u
 
 def covariance_3d(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
                   focal_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """A blob's 3-D covariance from its second moments in V ≥ 2 views: Σ₂ = J Σ₃ Jᵀ by least
-    squares (module docstring; `torso_axis` and `host.feet.foot_axis` read it).
+    """A blob's 3-D covariance from its second moments in V views: Σ₂ = J Σ₃ Jᵀ by least squares
+    (module docstring; `torso_axis` and `host.feet.foot_axis` read it). It needs three views:
+    two leave one unknown free (r₁r₂ᵀ + r₂r₁ᵀ, r the rays, projects to nothing in either image),
+    so their solution is whatever rounding makes it; callers check the count.
 
     point_m: 3, the fused blob point. moments_px2: V×3 (sxx, sxy, syy) in each view, px².
     R: V×3×3 world→camera rotations; centres_m: V×3 camera centres; focal_px: V×2 (fx, fy).
@@ -188,6 +191,38 @@ def covariance_3d(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, c
     return Ninv @ (A.T @ y), A, y, Ninv
 
 
+def covariances_3d(points_m: np.ndarray, moments_px2: np.ndarray, seen: np.ndarray, R: np.ndarray,
+                   centres_m: np.ndarray, focal_px: np.ndarray) -> list:
+    """`covariance_3d` for N blobs of one instant at once (the torso and both feet), the views each
+    was seen in marked: one set of array operations for all of them, where N calls cost N times
+    numpy's per-call overhead, most of one call's time.
+
+    points_m: N×3. moments_px2: N×V×3 (anything where not seen). seen: N×V bool. R, centres_m,
+    focal_px: the V cameras' (as `covariance_3d`). Returns N of `covariance_3d`'s results (its
+    design and moments with a zero row per view not seen, which leaves the fit as it is)."""
+    seen = np.asarray(seen, dtype=bool)
+    N, V = seen.shape
+    xc = np.einsum("vij,nvj->nvi", R, points_m[:, None, :] - centres_m[None])    # N×V×3
+    z = xc[..., 2:3]
+    behind = ((z[..., 0] <= 0) & seen).any(axis=1)
+    z = np.where(seen[..., None], z, 1.0)                                       # unseen views: any finite depth
+    J = (focal_px / z)[..., None] * (R[None, :, :2, :] - (xc[..., :2] / z)[..., None] * R[None, :, 2:3, :])
+    JP, JQ = J[:, :, _P], J[:, :, _Q]                                           # N×V×3×3 each
+    A = (JP[..., _I] * JQ[..., _K] + JP[..., _K] * JQ[..., _I]) * _H              # N×V×3×6
+    A = (A * seen[..., None, None]).reshape(N, 3 * V, 6)
+    y = (moments_px2[:, :, _MOMENTS] * seen[..., None]).reshape(N, 3 * V)
+    AtA = np.einsum("nki,nkj->nij", A, A)
+    Aty = np.einsum("nki,nk->ni", A, y)
+    out = []
+    for n in range(N):
+        if behind[n]:
+            out.append(None)
+            continue
+        ok, Ninv = cv2.invert(AtA[n], flags=cv2.DECOMP_LU)
+        out.append((Ninv @ Aty[n], A[n], y[n], Ninv) if ok else None)
+    return out
+
+
 def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
                focal_px: np.ndarray) -> tuple[float, float]:
     """The torso's left-right line from its blob's second moments in V views (module docstring).
@@ -200,8 +235,12 @@ def torso_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, cent
     V = len(moments_px2)
     if V < 3:
         return 0.0, math.inf
-    fit = covariance_3d(point_m, moments_px2, R, centres_m, focal_px)
-    if fit is None:
+    return torso_axis_of(covariance_3d(point_m, moments_px2, R, centres_m, focal_px), V)
+
+
+def torso_axis_of(fit: tuple | None, V: int) -> tuple[float, float]:
+    """`torso_axis` from the torso blob's `covariance_3d` fit in V views (None: inf)."""
+    if fit is None or V < 3:
         return 0.0, math.inf
     sol, A, y, Ninv = fit
     xx, yy, _, xy = sol[:4].tolist()

@@ -36,7 +36,7 @@ from host.align import AlignConfig, align_group
 from host.body import BodyDims, Measurements
 from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, found_blob, fuse_methods, image_scale,
                          observations, rays, touching)
-from host.feet import FeetConfig, foot_axis
+from host.feet import FeetConfig, foot_axis_of
 from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
 from host.ik import IKConfig, IKResult, solve
@@ -174,77 +174,72 @@ class Pipeline:
         self._heading = HeadingState()
         self._index = 0
 
-    def _torso_axis(self, group: Group, point_m: np.ndarray) -> tuple[float, float] | None:
-        """`host.heading.torso_axis` from the torso blob's moments in the group's views (in the
-        calibrated image's pixels, as the centroids are rescaled in `host.fusion.observations`)."""
-        cams, moments = [], []
+    def _shapes(self, group: Group, relabel: identity.Relabel, status: list, points_m: np.ndarray, torso: bool,
+                feet: bool) -> tuple:
+        """The torso's and the feet's 3-D spreads from their blobs' moments in the group's views
+        (`host.heading.covariances_3d`, in one go), for those asked for and fused this frame: the
+        torso's (`torso`), the feet's under the labels `relabel` gave them (`feet`; a view where
+        the two feet touch is left out: neither has its own shape there). Moments are in the
+        calibrated image's pixels, as `host.fusion.observations` rescales centroids. Returns
+        (torso fit, left fit, right fit), each (fit, views) or None."""
         sizes = self.cache.sizes
+        C = len(sizes)
+        wanted = []
+        if torso and status[5] == _FUSED:
+            wanted.append((0, 5))
+        if feet:
+            wanted += [(1 + side, blob) for side, blob in enumerate((3, 4)) if status[blob] == _FUSED]
+        if not wanted:
+            return None, None, None
+        crossed, moved = relabel.crossed[:, 1].tolist(), relabel.moved[:, 1].tolist()
+        moments = np.zeros((len(wanted), C, 3))
+        seen = np.zeros((len(wanted), C), dtype=bool)
         for cid, pkt in group.packets.items():
-            if not 0 <= cid < len(sizes):
-                continue
-            b = found_blob(pkt.blobs, 5)
-            if b is None or b.sxx <= 0 or b.syy <= 0:
+            if not 0 <= cid < C:
                 continue
             scale = image_scale(pkt, sizes[cid])
-            if scale is None:
-                moments.append((b.sxx, b.sxy, b.syy))
-            else:
-                sx, sy = scale
-                moments.append((b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy))
-            cams.append(cid)
-        if len(cams) < 3:
-            return None
-        R, o, f = self._axis_geometry
-        if len(cams) < len(sizes) or cams != sorted(cams):
-            idx = np.array(cams)
-            R, o, f = R[idx], o[idx], f[idx]
-        return heading_mod.torso_axis(point_m, np.array(moments), R, o, f)
-
-    def _foot_axes(self, group: Group, relabel: identity.Relabel, status: list, points_m: np.ndarray,
-                   heading_rad: float) -> tuple | None:
-        """(left, right) toe directions (`host.feet.foot_axis`, None where not measured) from the
-        foot blobs' moments in the group's views, under the labels `relabel` gave them; None when
-        neither foot has one. Only for feet fused this frame: a predicted foot's views are stale."""
-        cfg = self.config.feet
-        sizes = self.cache.sizes
-        crossed, moved = relabel.crossed[:, 1].tolist(), relabel.moved[:, 1].tolist()
-        out: list = [None, None]
-        for side, blob in enumerate((3, 4)):
-            if status[blob] != _FUSED:
-                continue
-            cams, moments = [], []
-            for cid, pkt in group.packets.items():
-                if not 0 <= cid < len(sizes):
-                    continue
+            for row, (slot, blob) in enumerate(wanted):
                 src = blob
-                if crossed[cid]:
-                    src = 7 - blob
-                elif moved[cid]:      # a lone blob renamed: +1 left → right, −1 right → left
-                    if (moved[cid] > 0) == (blob == 3):
-                        continue      # this label's blob went to the other foot
-                    src = 7 - blob
+                if slot:                      # a foot: the label every view agreed on
+                    if crossed[cid]:
+                        src = 7 - blob
+                    elif moved[cid]:          # a lone blob renamed: +1 left → right, −1 right → left
+                        if (moved[cid] > 0) == (blob == 3):
+                            continue          # this label's blob went to the other foot
+                        src = 7 - blob
                 b = found_blob(pkt.blobs, src)
                 if b is None or b.sxx <= 0 or b.syy <= 0:
                     continue
-                other = found_blob(pkt.blobs, 7 - src)
-                if other is not None and touching(b, other):
-                    continue
-                scale = image_scale(pkt, sizes[cid])
+                if slot:
+                    other = found_blob(pkt.blobs, 7 - src)
+                    if other is not None and touching(b, other):
+                        continue
                 if scale is None:
-                    moments.append((b.sxx, b.sxy, b.syy))
+                    moments[row, cid] = (b.sxx, b.sxy, b.syy)
                 else:
                     sx, sy = scale
-                    moments.append((b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy))
-                cams.append(cid)
-            if len(cams) < cfg.min_views:
-                continue
+                    moments[row, cid] = (b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy)
+                seen[row, cid] = True
+        views = seen.sum(axis=1).tolist()
+        need = [3 if slot == 0 else self.config.feet.min_views for slot, _ in wanted]
+        keep = [row for row in range(len(wanted)) if views[row] >= need[row]]
+        out: list = [None, None, None]
+        if keep:
             R, o, f = self._axis_geometry
-            if len(cams) < len(sizes) or cams != sorted(cams):
-                idx = np.array(cams)
-                R, o, f = R[idx], o[idx], f[idx]
-            out[side] = foot_axis(points_m[blob], np.array(moments), R, o, f, heading_rad, cfg, self._toes[side])
-            if out[side] is not None:
-                self._toes[side] = out[side]
+            fits = heading_mod.covariances_3d(points_m[[wanted[row][1] for row in keep]], moments[keep], seen[keep], R, o, f)
+            for row, fit in zip(keep, fits):
+                out[wanted[row][0]] = (fit, views[row])
+        return out[0], out[1], out[2]
+
+    def _foot_axes(self, fits: tuple, heading_rad: float) -> tuple | None:
+        """(left, right) toe directions (`host.feet.foot_axis_of`, None where not measured) from
+        the feet's fits (`_shapes`); None when neither foot has one."""
+        out: list = [None, None]
+        for side, got in enumerate(fits):
+            if got is not None:
+                out[side] = foot_axis_of(got[0], got[1], heading_rad, self.config.feet, self._toes[side])
+                if out[side] is not None:
+                    self._toes[side] = out[side]
         return None if out[0] is None and out[1] is None else (out[0], out[1])
 
     def _remake_dims(self) -> None:
@@ -294,10 +289,16 @@ class Pipeline:
         points = tracked.points_m
         if cfg.heading.enabled or cfg.subject.enabled:      # scalar code below: lists, once
             status, listed = tracked.status.tolist(), points.tolist()
+        finite = bool(np.isfinite(points).all())
+        torso_due = cfg.heading.enabled and cfg.heading.torso_weight > 0 and self._index % cfg.heading.torso_every == 0
+        feet_due = cfg.feet.enabled and finite and self._index % cfg.feet.every == 0
+        foot_fits = None
+        if torso_due or feet_due:
+            torso_fit, *foot_fits = self._shapes(group, relabel, tracked.status.tolist(), points, torso_due, feet_due)
+            if torso_due:
+                self._torso = None if torso_fit is None else heading_mod.torso_axis_of(*torso_fit)
         if cfg.heading.enabled:
             good = [s <= _PREDICTED for s in status]
-            if cfg.heading.torso_weight > 0 and self._index % cfg.heading.torso_every == 0:
-                self._torso = self._torso_axis(group, points[5]) if status[5] == _FUSED else None
             torso = self._torso
             heading, self._heading = heading_mod.estimate(listed, good, self._heading, group.t_ref_ns, cfg.heading, torso)
         else:
@@ -316,11 +317,11 @@ class Pipeline:
                                 "hips placed from it", self._head_torso.value_m, self._head_torso.value_m / h,
                                 (self.model_dims.neck_m + self.model_dims.head_m) / h)
         feet = None
-        if cfg.feet.enabled and np.isfinite(points).all():
-            if self._index % cfg.feet.every == 0:
-                self._feet = self._foot_axes(group, relabel, tracked.status.tolist(), points, heading)
+        if cfg.feet.enabled and finite:
+            if feet_due:
+                self._feet = self._foot_axes(foot_fits, heading)
             feet = self._feet
-        ik = solve(points, self.dims, cfg.ik, heading_rad=heading, feet_dirs=feet) if np.isfinite(points).all() else None
+        ik = solve(points, self.dims, cfg.ik, heading_rad=heading, feet_dirs=feet) if finite else None
         if ik is not None and cfg.subject.enabled and cfg.subject.arms and not cfg.body.arms and \
                 self._arm_reach.add(listed, ik.joints_m[3:5].tolist(), fused_flags):
             kept_before = self.dims.upper_arm_m == self.model_dims.upper_arm_m

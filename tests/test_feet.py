@@ -60,12 +60,12 @@ def test_the_foot_axis_says_nothing_for_a_round_blob_too_few_views_or_a_view_beh
     assert foot_axis(FOOT, round_blob, R, o, f, 0.0) is None
     m = _moments(rig, FOOT, toe)
     assert foot_axis(FOOT, m[:2], R[:2], o[:2], f[:2], 0.0) is None                     # min_views = 3
-    assert foot_axis(FOOT, m[:2], R[:2], o[:2], f[:2], 0.0, FeetConfig(min_views=2)) is not None
+    assert foot_axis(FOOT, m[:3], R[:3], o[:3], f[:3], 0.0) is not None
     behind = o[0] + 2.0 * (o[0] - FOOT)                                                  # beyond camera 0
     assert foot_axis(behind, m, R, o, f, 0.0) is None
 
 
-@pytest.mark.parametrize("bad", [dict(min_views=1), dict(min_views=2.5), dict(min_elongation=1.0), dict(every=0),
+@pytest.mark.parametrize("bad", [dict(min_views=2), dict(min_views=3.5), dict(min_elongation=1.0), dict(every=0),
                                  dict(heading_sign_rad=2.0)])
 def test_feet_config_names_a_bad_value(bad):
     with pytest.raises(ValueError, match="FeetConfig." + next(iter(bad))):
@@ -118,3 +118,28 @@ def test_a_foot_across_the_facing_keeps_the_sign_it_had():
     m = _moments(rig, FOOT, near)
     got = foot_axis(FOOT, m, *_geometry(rig), 0.0, FeetConfig(), previous=tuple(-near))
     assert float(np.array(got) @ near) > 0.99
+
+
+def test_the_batched_shape_fit_is_each_blobs_own_fit_over_the_views_that_saw_it():
+    """`covariances_3d` (the torso and both feet in one go, as the pipeline runs them) gives each
+    blob what `covariance_3d` gives it from only its own views."""
+    from host.heading import covariance_3d, covariances_3d
+
+    rig = ring_rig(4)
+    R, o, f = _geometry(rig)
+    points = np.array([[0.0, 0.0, 1.2], FOOT, [-0.2, 0.1, 0.07]])
+    moments = np.stack([_moments(rig, p, _foot(a, b)) for p, a, b in zip(points, (0.0, 0.7, -1.2), (0.0, -0.3, 0.1))])
+    seen = np.array([[True] * 4, [True, False, True, True], [False, True, True, True]])
+    fits = covariances_3d(points, moments, seen, R, o, f)
+    for n in range(3):
+        idx = np.flatnonzero(seen[n])
+        alone = covariance_3d(points[n], moments[n, idx], R[idx], o[idx], f[idx])
+        if len(idx) < 3:
+            continue            # two views do not determine Σ₃ (covariance_3d's docstring)
+        assert np.allclose(fits[n][0], alone[0], rtol=1e-9, atol=1e-12)
+        assert np.allclose(fits[n][3], alone[3], rtol=1e-9, atol=1e-9)
+    # A view behind a blob it saw is no fit; behind one it did not see does not matter.
+    behind = points.copy()
+    behind[1] = o[0] + 2.0 * (o[0] - FOOT)
+    got = covariances_3d(behind, moments, seen, R, o, f)
+    assert got[1] is None and got[0] is not None

@@ -656,7 +656,7 @@ def test_the_pipeline_measures_the_torso_axis_every_third_pose_and_holds_it_betw
 
     rig, groups = synthetic_groups(4, 12, 0.0, 1)
     calls, seen = [], []
-    real_axis, real_estimate = heading_mod.torso_axis, heading_mod.estimate
+    real_axis, real_estimate = heading_mod.torso_axis_of, heading_mod.estimate
 
     def axis(*args):
         calls.append(len(calls))
@@ -666,7 +666,7 @@ def test_the_pipeline_measures_the_torso_axis_every_third_pose_and_holds_it_betw
         seen.append(args[5] if len(args) > 5 else None)
         return real_estimate(*args)
 
-    monkeypatch.setattr(heading_mod, "torso_axis", axis)
+    monkeypatch.setattr(heading_mod, "torso_axis_of", axis)
     monkeypatch.setattr(heading_mod, "estimate", estimate)
     pipeline = Pipeline(rig, PipelineConfig(compare=False))
     for g in groups:
