@@ -29,7 +29,9 @@ A view is left out where its two feet touch (`host.fusion.touching`): the k-mean
 their shared pixels gives neither foot its own shape. The axis is used only when the blob is
 clearly longer one way (`min_elongation`, the major variance over the middle one: a shoe seen
 well gives ~6–7) and the fit is an ellipsoid at all (both larger variances > 0). Otherwise the
-heading's foot is kept.
+heading's foot is kept. (Axes 25° or more off had a median elongation of 3.2 on `turn`, good
+ones 5.4, but a bar of 3.5 helped some rows' ankle p95 as much as it hurt others: the 20 suite
+rows' p95s summed 1090 mm at 2 and 1112 at 3.5, and at 4.5 it was worse on most of them.)
 
 Pure: a point, moments and the cameras' geometry in, a direction out.
 """
@@ -43,7 +45,7 @@ import numpy as np
 
 from host.heading import covariance_3d
 
-__all__ = ["FeetConfig", "foot_axis", "foot_axis_of"]
+__all__ = ["FeetConfig", "foot_axis", "foot_axis_of", "major_axis"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,38 @@ class FeetConfig:
                              f"got {self.min_elongation!r}")
 
 
+def major_axis(xx: float, yy: float, zz: float, xy: float, xz: float, yz: float
+               ) -> tuple[tuple[float, float], tuple[float, float, float]] | None:
+    """((largest, middle eigenvalue), the largest's unit eigenvector) of the symmetric 3×3 with
+    these entries, or None where they are all alike (no axis). Closed form (the trigonometric
+    solution of the characteristic cubic, O. K. Smith 1961, and a cross product of two rows of
+    Σ − λ₁I): several times cheaper in Python than numpy.linalg.eigh on one 3×3."""
+    q = (xx + yy + zz) / 3.0
+    off = xy * xy + xz * xz + yz * yz
+    a, b, c = xx - q, yy - q, zz - q
+    p2 = a * a + b * b + c * c + 2.0 * off
+    if not p2 > 1e-30 * (q * q + 1e-300):
+        return None
+    p = math.sqrt(p2 / 6.0)
+    a, b, c, d, e, f = a / p, b / p, c / p, xy / p, xz / p, yz / p
+    r = 0.5 * (a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e))      # det(B) / 2
+    phi = math.acos(max(-1.0, min(1.0, r))) / 3.0
+    l1 = q + 2.0 * p * math.cos(phi)
+    l3 = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    l2 = 3.0 * q - l1 - l3
+    r0, r1, r2 = (xx - l1, xy, xz), (xy, yy - l1, yz), (xz, yz, zz - l1)
+    best, n2 = None, 0.0
+    for u, w in ((r0, r1), (r0, r2), (r1, r2)):
+        v = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
+        m = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+        if m > n2:
+            best, n2 = v, m
+    if best is None:
+        return None
+    n = math.sqrt(n2)
+    return (l1, l2), (best[0] / n, best[1] / n, best[2] / n)
+
+
 def foot_axis(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, centres_m: np.ndarray,
               focal_px: np.ndarray, heading_rad: float, config: FeetConfig = FeetConfig(),
               previous: tuple[float, float, float] | None = None) -> tuple[float, float, float] | None:
@@ -100,11 +134,12 @@ def foot_axis_of(fit: tuple | None, views: int, heading_rad: float, config: Feet
     """`foot_axis` from the foot blob's `host.heading.covariance_3d` fit in `views` views."""
     if fit is None or views < config.min_views:
         return None
-    xx, yy, zz, xy, xz, yz = fit[0].tolist()
-    w, v = np.linalg.eigh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
-    if not (w[1] > 0.0 and w[2] >= config.min_elongation * w[1]):
+    got = major_axis(*fit[0].tolist())
+    if got is None:
         return None
-    ex, ey, ez = v[:, 2].tolist()
+    (l1, l2), (ex, ey, ez) = got
+    if not (l2 > 0.0 and l1 >= config.min_elongation * l2):
+        return None
     along = ey * math.cos(heading_rad) - ex * math.sin(heading_rad)          # · the facing
     if previous is not None and abs(along) < math.cos(config.heading_sign_rad) * math.hypot(ex, ey):
         # Nearly across the facing (a foot turned out ~90°, the heading a little off): the heading

@@ -35,7 +35,7 @@ from host import identity, track3d
 from host.align import AlignConfig, align_group
 from host.body import BodyDims, Measurements
 from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, found_blob, fuse_methods, image_scale,
-                         observations, rays, touching)
+                         observations, rays)
 from host.feet import FeetConfig, foot_axis_of
 from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
@@ -174,14 +174,14 @@ class Pipeline:
         self._heading = HeadingState()
         self._index = 0
 
-    def _shapes(self, group: Group, relabel: identity.Relabel, status: list, points_m: np.ndarray, torso: bool,
-                feet: bool) -> tuple:
+    def _shapes(self, group: Group, relabel: identity.Relabel, shared: np.ndarray | None, status: list,
+                points_m: np.ndarray, torso: bool, feet: bool) -> tuple:
         """The torso's and the feet's 3-D spreads from their blobs' moments in the group's views
         (`host.heading.covariances_3d`, in one go), for those asked for and fused this frame: the
         torso's (`torso`), the feet's under the labels `relabel` gave them (`feet`; a view where
-        the two feet touch is left out: neither has its own shape there). Moments are in the
-        calibrated image's pixels, as `host.fusion.observations` rescales centroids. Returns
-        (torso fit, left fit, right fit), each (fit, views) or None."""
+        the two feet touch, fusion's `shared`, is left out: neither has its own shape there).
+        Moments are in the calibrated image's pixels, as `host.fusion.observations` rescales
+        centroids. Returns (torso fit, left fit, right fit), each (fit, views) or None."""
         sizes = self.cache.sizes
         C = len(sizes)
         wanted = []
@@ -192,8 +192,10 @@ class Pipeline:
         if not wanted:
             return None, None, None
         crossed, moved = relabel.crossed[:, 1].tolist(), relabel.moved[:, 1].tolist()
-        moments = np.zeros((len(wanted), C, 3))
-        seen = np.zeros((len(wanted), C), dtype=bool)
+        touch = shared[:, 3].tolist() if shared is not None else [False] * C
+        # Flat lists, one array each at the end: per-element numpy writes cost more than the fit.
+        moments = [[0.0] * (3 * C) for _ in wanted]
+        seen = [[False] * C for _ in wanted]
         for cid, pkt in group.packets.items():
             if not 0 <= cid < C:
                 continue
@@ -201,6 +203,8 @@ class Pipeline:
             for row, (slot, blob) in enumerate(wanted):
                 src = blob
                 if slot:                      # a foot: the label every view agreed on
+                    if touch[cid]:
+                        continue
                     if crossed[cid]:
                         src = 7 - blob
                     elif moved[cid]:          # a lone blob renamed: +1 left → right, −1 right → left
@@ -210,23 +214,22 @@ class Pipeline:
                 b = found_blob(pkt.blobs, src)
                 if b is None or b.sxx <= 0 or b.syy <= 0:
                     continue
-                if slot:
-                    other = found_blob(pkt.blobs, 7 - src)
-                    if other is not None and touching(b, other):
-                        continue
+                m, k = moments[row], 3 * cid
                 if scale is None:
-                    moments[row, cid] = (b.sxx, b.sxy, b.syy)
+                    m[k], m[k + 1], m[k + 2] = b.sxx, b.sxy, b.syy
                 else:
                     sx, sy = scale
-                    moments[row, cid] = (b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy)
-                seen[row, cid] = True
-        views = seen.sum(axis=1).tolist()
+                    m[k], m[k + 1], m[k + 2] = b.sxx * sx * sx, b.sxy * sx * sy, b.syy * sy * sy
+                seen[row][cid] = True
+        views = [sum(v) for v in seen]
         need = [3 if slot == 0 else self.config.feet.min_views for slot, _ in wanted]
         keep = [row for row in range(len(wanted)) if views[row] >= need[row]]
         out: list = [None, None, None]
         if keep:
             R, o, f = self._axis_geometry
-            fits = heading_mod.covariances_3d(points_m[[wanted[row][1] for row in keep]], moments[keep], seen[keep], R, o, f)
+            fits = heading_mod.covariances_3d(points_m[[wanted[row][1] for row in keep]],
+                                              np.array([moments[row] for row in keep]).reshape(len(keep), C, 3),
+                                              np.array([seen[row] for row in keep]), R, o, f)
             for row, fit in zip(keep, fits):
                 out[wanted[row][0]] = (fit, views[row])
         return out[0], out[1], out[2]
@@ -294,7 +297,8 @@ class Pipeline:
         feet_due = cfg.feet.enabled and finite and self._index % cfg.feet.every == 0
         foot_fits = None
         if torso_due or feet_due:
-            torso_fit, *foot_fits = self._shapes(group, relabel, tracked.status.tolist(), points, torso_due, feet_due)
+            torso_fit, *foot_fits = self._shapes(group, relabel, obs.shared, tracked.status.tolist(), points, torso_due,
+                                                 feet_due)
             if torso_due:
                 self._torso = None if torso_fit is None else heading_mod.torso_axis_of(*torso_fit)
         if cfg.heading.enabled:

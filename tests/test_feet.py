@@ -143,3 +143,18 @@ def test_the_batched_shape_fit_is_each_blobs_own_fit_over_the_views_that_saw_it(
     behind[1] = o[0] + 2.0 * (o[0] - FOOT)
     got = covariances_3d(behind, moments, seen, R, o, f)
     assert got[1] is None and got[0] is not None
+
+
+def test_the_closed_form_major_axis_is_numpys_eigen_decomposition():
+    from host.feet import major_axis
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        S = q @ np.diag(rng.uniform(1e-5, 1e-2, 3) ** 2) @ q.T
+        (l1, l2), v = major_axis(S[0, 0], S[1, 1], S[2, 2], S[0, 1], S[0, 2], S[1, 2])
+        w, V = np.linalg.eigh(S)
+        assert abs(l1 - w[2]) <= 1e-9 * w[2] and abs(l2 - w[1]) <= 1e-9 * w[2]
+        if w[2] > 1.01 * w[1]:                       # a distinct major axis: the same one, up to sign
+            assert abs(abs(float(np.dot(v, V[:, 2]))) - 1.0) < 1e-6
+    assert major_axis(1e-4, 1e-4, 1e-4, 0.0, 0.0, 0.0) is None     # a sphere has no axis
