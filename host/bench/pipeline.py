@@ -141,7 +141,7 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"{text:<22}{r['fusion_plus_ik_us']['median']:>10.0f}{r['fusion_plus_ik_us']['p95']:>8.0f}"
                      f"{r['fusion_us']['median']:>8.0f}{r['ik_us']['median']:>8.0f}")
     extra = result["lsq"]["fusion_plus_ik_us"]["median"] - result["lsq_plain"]["fusion_plus_ik_us"]["median"]
-    lines.append(f"body stages (identity, 3-D tracking, heading, learned swivel, measured torso and arms): lsq "
+    lines.append(f"body stages (identity, 3-D tracking, heading, learned swivel, measured torso and arms, feet): lsq "
                  f"+{extra:.0f} µs, {result['body_stages_ratio']:.2f}× its time without them (mean: "
                  f"{result['body_stages_ratio_mean']:.2f}×)")
     return "\n".join(lines)
