@@ -19,14 +19,16 @@ would flip it (5 % of the ring's punch's axes did), the foot's own previous dire
 a foot does not spin between two poses. (The previous direction first, the heading only where
 the two disagree by more than 60°, follows a roundhouse kick's standing foot as it pivots past
 90° from the hips' facing, but it carries a wrong sign on: on the suite's takes it took the
-arc's punch's ankle p95 from 83 to 153 mm and its roundhouse kick's from 58 to 149.) The ankle is then the blob's centre
-less the offset along that axis (forward) and along the axis's own "up" (world +z made ⟂ to it).
-Measured on the suite's rendered takes (the edges' real blobs and moments, with the host's own
-fused points and heading): ankle error median / p95, heading → own axis, on the arc: punch
-60/107 → 23/88 mm, front kick 49/98 → 16/53, `exercise` 14/30 → 8/14.
+arc's punch's ankle p95 from 83 to 153 mm and its roundhouse kick's from 58 to 149.) The ankle
+is then the blob's centre less the offset along that axis (forward) and along the axis's own
+"up" (world +z made ⟂ to it). Measured on the suite's 20 rendered takes (the edges' real blobs
+and moments, the host's own fused points and heading), heading → own axis: the ankles' error,
+mean of the rows' medians, 31.0 → 14.2 mm and of their p95s 70 → 55 (the arc's punch 60/107 →
+30/88, front kick 49/98 → 21/63, `exercise` 14/30 → 8/13); the knees' mean median 68.1 → 63.4.
 
-A view is left out where its two feet touch (`host.fusion.touching`): the k-means' split of
-their shared pixels gives neither foot its own shape. The axis is used only when the blob is
+A view is left out where its two feet touch (fusion's `Observations.shared`,
+`host.fusion.touching`): the k-means' split of their shared pixels gives neither foot its own
+shape. The axis is used only when the blob is
 clearly longer one way (`min_elongation`, the major variance over the middle one: a shoe seen
 well gives ~6–7) and the fit is an ellipsoid at all (both larger variances > 0). Otherwise the
 heading's foot is kept. (Axes 25° or more off had a median elongation of 3.2 on `turn`, good
@@ -53,11 +55,12 @@ class FeetConfig:
     """enabled: place the ankles along each foot's measured axis (False: along the heading, as
     the paper's flat foot). min_views: views of the foot (not touching the other) the axis
     needs, at least three: two leave Σ₃ one unknown short (r₁r₂ᵀ + r₂r₁ᵀ, r the two rays, is in
-    neither image). min_elongation: the major variance
-    over the middle one below which the blob says nothing of its direction. every: the axes are
-    measured on every n-th pose, the torso's (`HeadingConfig.torso_every`) when they are equal,
-    and held between: each foot costs ~30 µs with 8 cameras, and on the poses in between the
-    ankle is the foot blob of the moment less the offset along the held axis. heading_sign_rad:
+    neither image). min_elongation: the major variance over the middle one below which the blob
+    says nothing of its direction. every: the axes are measured on every n-th pose and held
+    between; on the torso's poses (`HeadingConfig.torso_every`, 3) when they are equal, where
+    the torso and both feet are fitted in one call (~45 µs with 8 cameras) and the poses in
+    between pay nothing. There the ankle is the foot blob of the moment less the offset along the
+    held axis (every pose instead gave no better p95 on the suite's takes). heading_sign_rad:
     the heading gives the axis its sign (toes forward) where the axis runs within this of the
     facing line, either way; nearer across it the foot's previous direction does."""
 
