@@ -173,22 +173,8 @@ def covariance_3d(point_m: np.ndarray, moments_px2: np.ndarray, R: np.ndarray, c
     R: V×3×3 world→camera rotations; centres_m: V×3 camera centres; focal_px: V×2 (fx, fy).
     Returns (Σ₃'s six entries xx, yy, zz, xy, xz, yz in m², the 3V×6 design, the 3V moments, the
     6×6 (AᵀA)⁻¹), or None for a view behind the point or views that cannot pin Σ₃ down."""
-    xc = np.einsum("vij,vj->vi", R, point_m - centres_m)                    # V×3 camera coordinates
-    z = xc[:, 2:3]
-    if (z <= 0).any():
-        return None
-    V = len(moments_px2)
-    # The pinhole Jacobian's rows (px per m): f/z · (R_row − (x/z) R_2), for the image's u and v.
-    J = (focal_px / z)[:, :, None] * (R[:, :2, :] - (xc[:, :2] / z)[:, :, None] * R[:, 2:3, :])
-    JP, JQ = J[:, _P], J[:, _Q]                                               # V×3×3 each
-    A = ((JP[:, :, _I] * JQ[:, :, _K] + JP[:, :, _K] * JQ[:, :, _I]) * _H).reshape(3 * V, 6)
-    y = moments_px2[:, _MOMENTS].reshape(3 * V)
-    # cv2's inverse, not numpy's: the same LU, without numpy.linalg's per-call checks, which cost
-    # more than the 6×6 itself.
-    ok, Ninv = cv2.invert(A.T @ A, flags=cv2.DECOMP_LU)
-    if not ok:
-        return None
-    return Ninv @ (A.T @ y), A, y, Ninv
+    return covariances_3d(np.asarray(point_m, dtype=np.float64)[None], np.asarray(moments_px2, dtype=np.float64)[None],
+                          np.ones((1, len(moments_px2)), dtype=bool), R, centres_m, focal_px)[0]
 
 
 def covariances_3d(points_m: np.ndarray, moments_px2: np.ndarray, seen: np.ndarray, R: np.ndarray,
@@ -202,6 +188,7 @@ def covariances_3d(points_m: np.ndarray, moments_px2: np.ndarray, seen: np.ndarr
     design and moments with a zero row per view not seen, which leaves the fit as it is)."""
     seen = np.asarray(seen, dtype=bool)
     N, V = seen.shape
+    # The pinhole Jacobian's rows (px per m): f/z · (R_row − (x/z) R_2), for the image's u and v.
     xc = np.einsum("vij,nvj->nvi", R, points_m[:, None, :] - centres_m[None])    # N×V×3
     z = xc[..., 2:3]
     behind = ((z[..., 0] <= 0) & seen).any(axis=1)
@@ -213,6 +200,8 @@ def covariances_3d(points_m: np.ndarray, moments_px2: np.ndarray, seen: np.ndarr
     y = (moments_px2[:, :, _MOMENTS] * seen[..., None]).reshape(N, 3 * V)
     AtA = np.einsum("nki,nkj->nij", A, A)
     Aty = np.einsum("nki,nk->ni", A, y)
+    # cv2's inverse, not numpy's: the same LU, without numpy.linalg's per-call checks, which cost
+    # more than the 6×6 itself.
     out = []
     for n in range(N):
         if behind[n]:

@@ -113,6 +113,20 @@ class Relabel:
     def any(self) -> bool:
         return bool(self.crossed.any() or self.moved.any())
 
+    def source(self, camera: int, blob: int) -> int | None:
+        """Which of camera `camera`'s packet blobs carries label `blob` after this relabelling
+        (its own, its partner's when crossed or moved over, None when it moved to the partner)."""
+        for k, (a, b) in enumerate(PAIRS):
+            if blob == a or blob == b:
+                other = b if blob == a else a
+                if self.crossed[camera, k]:
+                    return other
+                step = int(self.moved[camera, k])     # +1: a's blob became b; −1: b's became a
+                if step:
+                    return other if (step > 0) == (blob == b) else None
+                return blob
+        return blob
+
     @classmethod
     def none(cls, n_cameras: int) -> "Relabel":
         """Nothing changed (a frame that was not suspect). One shared, read-only instance per

@@ -191,7 +191,7 @@ class Pipeline:
             wanted += [(1 + side, blob) for side, blob in enumerate((3, 4)) if status[blob] == _FUSED]
         if not wanted:
             return None, None, None
-        crossed, moved = relabel.crossed[:, 1].tolist(), relabel.moved[:, 1].tolist()
+        renamed = relabel.any
         touch = shared[:, 3].tolist() if shared is not None else [False] * C
         # Flat lists, one array each at the end: per-element numpy writes cost more than the fit.
         moments = [[0.0] * (3 * C) for _ in wanted]
@@ -202,15 +202,12 @@ class Pipeline:
             scale = image_scale(pkt, sizes[cid])
             for row, (slot, blob) in enumerate(wanted):
                 src = blob
-                if slot:                      # a foot: the label every view agreed on
+                if slot:                      # a foot: the blob that carries its label now
                     if touch[cid]:
                         continue
-                    if crossed[cid]:
-                        src = 7 - blob
-                    elif moved[cid]:          # a lone blob renamed: +1 left → right, −1 right → left
-                        if (moved[cid] > 0) == (blob == 3):
-                            continue          # this label's blob went to the other foot
-                        src = 7 - blob
+                    src = relabel.source(cid, blob) if renamed else blob
+                    if src is None:
+                        continue
                 b = found_blob(pkt.blobs, src)
                 if b is None or b.sxx <= 0 or b.syy <= 0:
                     continue
@@ -290,15 +287,15 @@ class Pipeline:
         tracked, self._track = track3d.update(self._track, fused, r, group.t_ref_ns, cfg.height_m, cfg.track, predicted)
         t_fused = now_ns()
         points = tracked.points_m
-        if cfg.heading.enabled or cfg.subject.enabled:      # scalar code below: lists, once
-            status, listed = tracked.status.tolist(), points.tolist()
+        status = tracked.status.tolist()                    # scalar code below: lists, once
+        if cfg.heading.enabled or cfg.subject.enabled:
+            listed = points.tolist()
         finite = bool(np.isfinite(points).all())
         torso_due = cfg.heading.enabled and cfg.heading.torso_weight > 0 and self._index % cfg.heading.torso_every == 0
         feet_due = cfg.feet.enabled and finite and self._index % cfg.feet.every == 0
         foot_fits = None
         if torso_due or feet_due:
-            torso_fit, *foot_fits = self._shapes(group, relabel, obs.shared, tracked.status.tolist(), points, torso_due,
-                                                 feet_due)
+            torso_fit, *foot_fits = self._shapes(group, relabel, obs.shared, status, points, torso_due, feet_due)
             if torso_due:
                 self._torso = None if torso_fit is None else heading_mod.torso_axis_of(*torso_fit)
         if cfg.heading.enabled:

@@ -676,3 +676,19 @@ def test_the_pipeline_measures_the_torso_axis_every_third_pose_and_holds_it_betw
     angle, sigma = seen[0]
     # `exercise` faces +y at the start: the torso's left-right line is world x.
     assert min(angle, math.pi - angle) < math.radians(5.0) and sigma < math.radians(5.0), (math.degrees(angle), sigma)
+
+
+def test_a_relabel_says_which_packet_blob_carries_each_label():
+    """`Relabel.source`, what the host's shape fits read a camera's moments by: a crossed pair
+    swaps, a lone blob moved over leaves its old label with none, an untouched one is its own."""
+    from host.identity import Relabel
+
+    crossed = np.zeros((3, 2), dtype=bool)
+    moved = np.zeros((3, 2), dtype=np.int8)
+    crossed[0, 1] = True          # camera 0: feet crossed
+    moved[1, 1] = 1               # camera 1: its lone left-foot blob is the right foot
+    moved[2, 0] = -1              # camera 2: its lone right-hand blob is the left hand
+    r = Relabel(crossed, moved, np.full(2, np.inf))
+    assert [r.source(0, b) for b in range(6)] == [0, 1, 2, 4, 3, 5]
+    assert [r.source(1, b) for b in range(6)] == [0, 1, 2, None, 3, 5]
+    assert [r.source(2, b) for b in range(6)] == [0, 2, None, 3, 4, 5]
