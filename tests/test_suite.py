@@ -49,6 +49,32 @@ def test_scoring_counts_errors_identity_and_poses():
     assert row["pose_share"] == 0.0 and row["poses"] == 10        # no IK: no solved pose
 
 
+def test_elbows_knees_and_ankles_are_scored_against_the_performers_joints_and_printed():
+    from hal.sim.truth import JOINT_NAMES as SIM
+    from host.body import JOINT_NAMES as BODY
+
+    t = truth()
+    t.joints_m[:] = np.arange(12 * 3, dtype=float).reshape(12, 3) / 10.0
+    poses = []
+    for k in range(10):
+        j = np.zeros((len(BODY), 3))
+        for name in SIM:
+            j[BODY.index(name)] = t.joints_m[k, SIM.index(name)]
+        j[BODY.index("left_ankle"), 2] += 0.020 if k < 9 else 0.200     # 20 mm low, once 200 mm
+        j[BODY.index("right_knee"), 0] -= 0.035
+        poses.append(Pose(k, t.blobs_m[k], joints=j))
+    row = suite.score(poses, t, frames=10)
+    assert row["pose_share"] == 1.0
+    assert row["joints"]["left_ankle"]["median"] == pytest.approx(20.0)
+    assert row["joints"]["left_ankle"]["p95"] == pytest.approx(20.0 + 0.55 * 180.0)   # numpy's linear p95 of 10
+    assert row["joints"]["right_knee"]["median"] == pytest.approx(35.0)
+    assert row["joints"]["right_ankle"]["median"] == row["joints"]["left_elbow"]["median"] == 0.0
+    line = suite.format_row(dict(row, clip="x", rig="arc"))
+    header = suite.HEADER
+    assert line[header.index("knees") - 10:header.index("knees") + 6].split() == ["0/0", "35/35"]
+    assert line[header.index("ankles") - 10:header.index("ankles") + 6].split() == ["20/119", "0/0"]
+
+
 def test_a_blob_seen_by_one_camera_is_not_scored():
     t = truth()
     t.seen[:, 1, 3] = False                                # only camera 0 sees the left foot

@@ -23,7 +23,8 @@ A row per clip and rig:
   left and right hands (feet) are the right way round: the straight assignment to the true left
   and right is nearer than the crossed one; and the share of camera frames whose 2-D labels were
   crossed (what the edges sent);
-* elbows and knees median / p95 (mm), the body's joints against the performer's;
+* elbows, knees and ankles median / p95 (mm), the body's joints against the performer's (the
+  ankles show where the IK put the feet's roots: along each foot's own axis, `host.feet`);
 * the share of frames with a solved pose;
 * ``<2 views``: the share of frames in which fewer than two cameras see a hand or foot (the
   largest of the four) and the worst of their p95 errors there, where the position is bridged,
@@ -71,7 +72,7 @@ edge's Nmin of 8 pixels at its 320×240 processing size."""
 
 FPS = 30.0
 PAIRS = {"hands": (1, 2), "feet": (3, 4)}
-JOINTS = ("left_elbow", "right_elbow", "left_knee", "right_knee")
+JOINTS = ("left_elbow", "right_elbow", "left_knee", "right_knee", "left_ankle", "right_ankle")
 
 
 @dataclass(frozen=True)
@@ -367,7 +368,7 @@ def _pair(row: dict[str, Any], names: tuple[str, str], key: str = "blobs") -> st
 
 
 HEADER = (f"{'clip':<13}{'rig':<5}{'head':>8}{'hands':>16}{'feet':>16}{'torso':>8}{'id h/f %':>14}"
-          f"{'crossed 2-D %':>15}{'elbows':>16}{'knees':>16}{'pose %':>8}{'<2 views':>14}")
+          f"{'crossed 2-D %':>15}{'elbows':>16}{'knees':>16}{'ankles':>16}{'pose %':>8}{'<2 views':>14}")
 
 
 def _hidden(row: dict[str, Any]) -> str:
@@ -393,7 +394,9 @@ def format_row(row: dict[str, Any], live: bool = False, label: str | None = None
             f"{_mp(row['blobs']['torso']):>8}{pct(ident['hands']) + '/' + pct(ident['feet']):>14}"
             f"{pct(ident['hands_2d_crossed']) + '/' + pct(ident['feet_2d_crossed']):>15}"
             f"{_pair(row, ('left_elbow', 'right_elbow'), 'joints'):>16}"
-            f"{_pair(row, ('left_knee', 'right_knee'), 'joints'):>16}{100 * row['pose_share']:>8.1f}{_hidden(row):>14}")
+            f"{_pair(row, ('left_knee', 'right_knee'), 'joints'):>16}"
+            f"{_pair(row, ('left_ankle', 'right_ankle'), 'joints'):>16}"
+            f"{100 * row['pose_share']:>8.1f}{_hidden(row):>14}")
 
 
 def format_table(result: dict[str, Any]) -> str:
