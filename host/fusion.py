@@ -112,7 +112,7 @@ from hal.calibration import Rig
 from hal.wire import BLOB_NAMES, Blob, BlobPacket
 
 __all__ = ["METHODS", "WEIGHTS", "FusionConfig", "RigCache", "Observations", "Rays", "Fused3D", "FusionState",
-           "observations", "rays", "fuse", "fuse_methods", "fuse_paper", "fuse_lsq", "eq5"]
+           "observations", "rays", "fuse", "follow", "fuse_methods", "fuse_paper", "fuse_lsq", "eq5"]
 
 logger = logging.getLogger(__name__)
 
@@ -770,6 +770,21 @@ def _as_rays(cache: RigCache, data: Any) -> Rays:
 
 def _next_state(fused: Fused3D, state: FusionState) -> FusionState:
     return FusionState(fused.points_m.copy(), np.where(fused.valid, 0, state.held_frames + 1))
+
+
+def follow(state: FusionState, points_m: np.ndarray) -> FusionState:
+    """`state` with the tracked points (B×3 m; NaN: not known there) as where each blob was.
+
+    Fusion's previous position is what breaks a consensus tie (two pairs of rays, each pair
+    meeting) and gives the first solve its depths. Its own last point is the wrong one when
+    the tracking refused it: in CMU 14_14 (arc) two cameras' left-hand trackers sat on the
+    face and a third elsewhere, their rays met in a ghost 0.7 m from the hand, and once the
+    two good views saw the hand again the tie went to the ghost, because fusion's last point
+    was the ghost, for 0.4 s (the body, on one view, was 100–370 mm off). Following the
+    tracked point, the good pair wins at once: that take's left hand p95 123 → 73 mm, no
+    other suite row's blob median or p95 moving by more than 6 mm."""
+    p = np.asarray(points_m, dtype=np.float64)
+    return FusionState(np.where(np.isfinite(p), p, state.points_m), state.held_frames)
 
 
 def fuse(cache: RigCache, data: Any, state: FusionState | None, config: FusionConfig) -> tuple[Fused3D, FusionState]:

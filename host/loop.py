@@ -34,8 +34,8 @@ from host import heading as heading_mod
 from host import identity, track3d
 from host.align import AlignConfig, align_group
 from host.body import BodyDims, Measurements
-from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, found_blob, fuse_methods, image_scale,
-                         observations, rays)
+from host.fusion import (METHODS, Fused3D, FusionConfig, FusionState, RigCache, follow, found_blob, fuse_methods,
+                         image_scale, observations, rays)
 from host.feet import FeetConfig, foot_axis_of
 from host.heading import HeadingConfig, HeadingState
 from host.identity import IdentityConfig, Relabel
@@ -285,6 +285,11 @@ class Pipeline:
             self._subset_states[subset] = st
             alternatives[subset_name(subset)] = f
         tracked, self._track = track3d.update(self._track, fused, r, group.t_ref_ns, cfg.height_m, cfg.track, predicted)
+        if cfg.track.enabled:
+            # Fusion's "previous position" is where the body was, not fusion's own last point:
+            # a ghost the tracking refused would otherwise win the next frame's tie (`follow`).
+            method = self.config.fusion.method
+            self._states[method] = follow(self._states[method], tracked.points_m)
         t_fused = now_ns()
         points = tracked.points_m
         status = tracked.status.tolist()                    # scalar code below: lists, once

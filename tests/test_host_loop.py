@@ -303,3 +303,42 @@ def test_a_demo_that_solved_no_pose_says_why_instead_of_passing():
     line = nothing_solved({"frames": 180, "error_mm": {"all": {"median": nan, "p95": nan}}})
     assert line.startswith("no pose was solved in 180 groups") and "--seconds" in line
     assert nothing_solved({"frames": 180, "error_mm": {"all": {"median": 7.4}}}) is None
+
+
+def _ghost_take(rig, frames=20):
+    """A still performer; from frame 5 cameras 0 and 3 report the left hand where their rays
+    meet in a ghost 0.8 m away (CMU 14_14's hand trackers on the face and on the arm) and
+    camera 2 loses it; from frame 8 camera 2 sees it again. Groups, lockstep at 30 fps."""
+    from pipeline_scenes import _group
+
+    blobs = np.array([[0.0, 0.0, 1.62], [-0.35, 0.15, 1.1], [0.30, 0.25, 1.2], [-0.12, 0.0, 0.05],
+                      [0.14, 0.05, 0.05], [0.0, 0.0, 1.25]])
+    ghost = blobs[1] + [0.35, -0.55, 0.45]
+    groups = []
+    for k in range(frames):
+        packets = {}
+        for c, cam in enumerate(rig):
+            px = cam.project(blobs)
+            if k >= 5 and c in (0, 3):
+                px[1] = cam.project(ghost[None])[0]
+            lost = 5 <= k < 8 and c == 2
+            found = tuple(Blob(b, Status.LOST if lost and b == 1 else Status.TRACKED, float(px[b, 0]), float(px[b, 1]),
+                               300, 0 if lost and b == 1 else 300) for b in range(6))
+            t = k * 33_333_333
+            packets[c] = BlobPacket(camera_id=c, seq=k, counter=k, t_capture_ns=t, t_processed_ns=t, t_sent_ns=t,
+                                    width=640, height=480, blobs=found)
+        groups.append(_group(k, k * 33_333_333, packets, len(rig)))
+    return blobs, ghost, groups
+
+
+def test_once_two_views_see_a_hand_again_fusion_leaves_the_ghost_the_tracking_refused():
+    rig = arc_rig(4)
+    blobs, ghost, groups = _ghost_take(rig)
+    pipe = Pipeline(rig, PipelineConfig(compare=False))
+    poses = [pipe.process(g, time.monotonic_ns) for g in groups]
+    for p in poses[5:8]:         # the ghost pair outvotes the one good view: fused there, refused
+        assert np.linalg.norm(p.fused.points_m[1] - ghost) < 1e-3
+        assert p.track.names[1] == "one_view" and np.linalg.norm(p.blobs_m[1] - blobs[1]) < 1e-3
+    for p in poses[8:]:          # a tie of two pairs: the one where the body's hand was wins
+        assert np.linalg.norm(p.fused.points_m[1] - blobs[1]) < 1e-3
+        assert p.track.names[1] == "fused" and np.linalg.norm(p.blobs_m[1] - blobs[1]) < 1e-3
