@@ -86,6 +86,16 @@ rule below was measured on, and is needed by, some of its runs or held-out runs)
   from behind, a kicking foot set down beside the standing one had its tracker come down on the
   standing foot, keep a third of it for the rest of the take and leave the foot itself free
   15 px away (the ring's `kick`, camera 3: 23 px median error on that foot).
+* Strays (hands). A hand whose centroid lies in the head's piece of skin, both hands tracked,
+  while a free piece of skin (as above) is larger than that hand's share: the hand had stayed
+  on the face when it left it, and it moves to that piece, the head taking back its pixels
+  (the nearer the head's centre first; one a frame). In CMU 14_14 (arc) camera 0's right-hand
+  tracker sat on the face for eight seconds, its left-hand tracker on the right hand, and the
+  left hand, in plain view, belonged to no tracker; the host's fusion was then given a ghost
+  (left hand p95 123 mm). With this rule: 24 mm, and its camera frames with crossed hands
+  3.3 % → 0.9 % (the host's renames put right the names the move leaves crossed). A hand held
+  to the face with no free skin elsewhere stays where it is; with the other hand lost, the free
+  piece is recovery's to place.
 * Reliability (eq. 4): R = Ns when Ns ≥ `n_min`, else 0. A blob below n_min, or hidden, is LOST:
   it keeps its last position and moments, reports R = 0, and takes no part in the k-means
   until it is found again (a lost blob left where another passes would otherwise steal its
@@ -611,6 +621,16 @@ def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple
     if (floor and len(pair) == 2 and tuple(pair) in touching and not hidden and regions is not None
             and taken is not None and all(status[j] != Status.LOST for j in pair)):
         _unshare(mask, pts[taken], regions, rect, pair, labels, config, n_out, xy, mom, status, contact)
+    heads = [j for j in range(nb) if kinds[j] == "head" and status[j] != Status.LOST]
+    if (heads and len(pair) == 2 and not hidden and regions is not None and taken is not None
+            and all(status[j] != Status.LOST for j in pair)):
+        # A hand's tracker on the face while a piece of skin no tracker took lies elsewhere
+        # (module docstring, "Strays"): at most one hand a frame, the one nearer the head's centre.
+        head = heads[0]
+        for j in sorted(pair, key=lambda j: math.dist(xy[j], xy[head])):
+            if _unshare(mask, pts[taken], regions, rect, [head, j], labels, config, n_out, xy, mom, status, contact,
+                        stray=j):
+                break
     missing = [j for j in range(nb) if status[j] == Status.LOST and j not in hidden]
     if missing:
         free = mask.copy()
@@ -941,7 +961,7 @@ def _apart_from(cand: list[int], cc: np.ndarray, stats: np.ndarray, taken: np.nd
 
 def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect: tuple[int, int, int, int],
              pair: list[int], labels: np.ndarray | None, config: TrackerConfig, n_out: list[int], xy: list, mom: list,
-             status: list[Status], contact: list[bool]) -> None:
+             status: list[Status], contact: list[bool], stray: int | None = None) -> bool:
     """Two feet tracked on one foot: both blobs' centroids lie in one region of the class while
     a free region of it (no tracker took it, touching none of the taken pixels, not enclosed by
     another class) is larger than the smaller blob's share. Then the smaller blob had strayed
@@ -949,7 +969,9 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
     tracker came down on the standing foot and kept a third of it for the rest of the take,
     while the foot itself stood free 15 px away) and is moved to that region (REINITIALISED);
     the other takes back the pixels it had lost to it. In place. taken_pts: N×2 (x, y) rectangle
-    pixels the trackers took; regions: the rectangle's h×w region labels (`track_blobs`)."""
+    pixels the trackers took; regions: the rectangle's h×w region labels (`track_blobs`).
+    stray: the blob that may move (a hand on the head); None: the smaller. Returns whether one
+    moved."""
     x0, y0 = rect[0], rect[1]
     h, w = mask.shape
 
@@ -959,8 +981,8 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
 
     shared = region_at(pair[0])
     if shared == 0 or shared != region_at(pair[1]):
-        return
-    small, big = sorted(pair, key=lambda j: n_out[j])
+        return False
+    small, big = sorted(pair, key=lambda j: n_out[j]) if stray is None else (stray, pair[1 - pair.index(stray)])
     free = mask.copy()
     free[taken_pts[:, 1], taken_pts[:, 0]] = 0
     free[regions == shared] = 0
@@ -974,7 +996,7 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
         taken_mask[taken_pts[:, 1], taken_pts[:, 0]] = 255
         cand = _apart_from(cand, cc, stats, taken_mask)
     if not cand:
-        return
+        return False
     k = max(cand, key=lambda c: int(sizes[c]))
     # The partner's share and the stray's, as one: n-weighted means and second moments.
     na, nb_ = n_out[big], n_out[small]
@@ -992,6 +1014,7 @@ def _unshare(mask: np.ndarray, taken_pts: np.ndarray, regions: np.ndarray, rect:
     n_out[small], xy[small], mom[small] = len(p), (cxs, cys), m2
     status[small] = Status.REINITIALISED
     contact[small] = contact[big] = False
+    return True
 
 
 def _by_last_position(sides: list[int], cand: list[int], cents: np.ndarray, origin: tuple[int, int],

@@ -782,7 +782,12 @@ def follow(state: FusionState, points_m: np.ndarray) -> FusionState:
     two good views saw the hand again the tie went to the ghost, because fusion's last point
     was the ghost, for 0.4 s (the body, on one view, was 100–370 mm off). Following the
     tracked point, the good pair wins at once: that take's left hand p95 123 → 73 mm, no
-    other suite row's blob median or p95 moving by more than 6 mm."""
+    other suite row's blob median or p95 moving by more than 6 mm. The edges now move a hand's
+    tracker off the face (`edge.blobs`, "Strays (hands)"), which removes that ghost at its
+    source; on top of that rule this one moves two suite rows, a little the wrong way (CMU
+    131_01 on the ring, right hand p95 70 → 80 mm over six frames its two good rays meet at
+    164°; a punch's elbow p95 +9 mm), and is kept for the ghosts no edge rule catches: without
+    it a ghost two good views contradict is believed after `reacquire_frames`."""
     p = np.asarray(points_m, dtype=np.float64)
     return FusionState(np.where(np.isfinite(p), p, state.points_m), state.held_frames)
 

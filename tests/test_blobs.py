@@ -571,3 +571,43 @@ def test_feet_apart_but_joined_by_a_skin_fringe_keep_their_own_pixels():
     (res,) = track_blobs(labels, fg, (0, 0, 80, 60), TrackState(tuple(blobs), 10), TrackerConfig(), 40.0, (feet,))
     assert res.n == (50, 50), res
     assert res.xy[0] == pytest.approx((24.5, 32.0), abs=1e-6) and res.xy[1] == pytest.approx((37.5, 34.0), abs=1e-6), res
+
+
+def test_a_hand_tracked_on_the_face_moves_to_the_free_hand():
+    """CMU 14_14, camera 0: a hand's tracker sat on the face for seconds while the hand itself,
+    in plain view, belonged to no tracker. A hand whose centroid lies in the head's piece of
+    skin moves to a free piece larger than its share, and the head takes back its pixels. Not
+    without such a piece (a hand held to the face), and not while the other hand is lost (the
+    free piece may be that one: recovery's to place)."""
+    def scene(free_hand=True):
+        mask = np.zeros((60, 80), np.uint8)
+        _square(mask, 30, 5, 14, 14)                                 # the face (196 px)
+        _square(mask, 10, 40, 6, 6)                                  # the tracked left hand
+        if free_hand:
+            _square(mask, 60, 40, 7, 7)                              # the right hand, free (49 px)
+        return mask
+
+    sq = lambda n: ((n * n - 1) / 12.0, 0.0, (n * n - 1) / 12.0)   # noqa: E731 - a square's moments
+    head = BlobTrack(36.5, 11.5, 0.0, 0.0, 160, sq(14), sq(14), True, True, 0, 160.0)
+    left = BlobTrack(12.5, 42.5, 0.0, 0.0, 36, sq(6), sq(6), True, True, 0, 36.0)
+    on_face = BlobTrack(41.5, 15.5, 0.0, 0.0, 36, sq(6), sq(6), True, True, 0, 36.0)
+    kinds = ("head", "left", "right")
+    mask = scene()
+    res = track_class(mask, (0, 0, 80, 60), (head, left, on_face), kinds, TrackerConfig(), 40.0,
+                      regions=_regions(mask))
+    assert res.status == (Status.TRACKED, Status.TRACKED, Status.REINITIALISED), res
+    assert res.n == (196, 36, 49)
+    assert res.xy[0] == pytest.approx((36.5, 11.5)) and res.xy[2] == pytest.approx((63.0, 43.0))
+    assert res.moments[0] == pytest.approx(sq(14))
+    # A hand held to the face, nothing free elsewhere: it stays on the face.
+    mask = scene(free_hand=False)
+    res = track_class(mask, (0, 0, 80, 60), (head, left, on_face), kinds, TrackerConfig(), 40.0,
+                      regions=_regions(mask))
+    assert res.status == (Status.TRACKED, Status.TRACKED, Status.TRACKED) and 30 <= res.xy[2][0] <= 44, res
+    # The other hand lost: the free piece is recovery's (it goes to the lost hand), not the stray's.
+    lost = dataclasses.replace(left, tracked=False, lost=3)
+    mask = scene()
+    mask[40:46, 10:16] = 0
+    res = track_class(mask, (0, 0, 80, 60), (head, lost, on_face), kinds, TrackerConfig(), 40.0,
+                      regions=_regions(mask))
+    assert res.status[2] == Status.TRACKED and 30 <= res.xy[2][0] <= 44, res
