@@ -626,9 +626,9 @@ def track_class(mask: np.ndarray, rect: tuple[int, int, int, int], tracks: tuple
             and all(status[j] != Status.LOST for j in pair)):
         # A hand's tracker on the face while a piece of skin no tracker took lies elsewhere
         # (module docstring, "Strays"): at most one hand a frame, the one nearer the head's centre.
-        head = heads[0]
+        head, taken_pts = heads[0], pts[taken]      # the taken pixels gathered once, not per hand
         for j in sorted(pair, key=lambda j: math.dist(xy[j], xy[head])):
-            if _unshare(mask, pts[taken], regions, rect, [head, j], labels, config, n_out, xy, mom, status, contact,
+            if _unshare(mask, taken_pts, regions, rect, [head, j], labels, config, n_out, xy, mom, status, contact,
                         stray=j):
                 break
     missing = [j for j in range(nb) if status[j] == Status.LOST and j not in hidden]
