@@ -219,10 +219,11 @@ def build_background_occupied(images: Iterable[np.ndarray], camera: str = "", *,
     stack = np.stack(frames)                                            # K×H×W×3
     median = np.median(stack, axis=0).astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1, 2 * grow_px + 1))
+    # |f − median| > moved_dn in any channel ⇔ > floor(moved_dn): the differences are whole DN.
+    over_dn = np.full(shape, min(255, int(np.floor(moved_dn))), np.uint8)
     moved = np.empty(stack.shape[:3], bool)
     for k, f in enumerate(stack):
-        m = (cv2.absdiff(f, median) > moved_dn).any(axis=2).astype(np.uint8)
-        moved[k] = cv2.dilate(m, kernel) > 0
+        moved[k] = cv2.dilate(foreground(f, median, over_dn), kernel) > 0
     swept = moved.any(axis=0).astype(np.uint8)
     hulls = np.zeros(shape[:2], np.uint8)
     contours, _ = cv2.findContours(swept, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -242,9 +243,14 @@ def build_background_occupied(images: Iterable[np.ndarray], camera: str = "", *,
     free = ~moved                                                       # K×H×W
     n_free = free.sum(axis=0)
     unseen = (n_free < min_free) | never_moved_inside
-    w = free[..., None].astype(np.float64)
-    total = (stack * w).sum(axis=0)
-    total_sq = (stack.astype(np.float64) ** 2 * w).sum(axis=0)
+    # Summed a frame at a time under its mask: exact in float64, and without the K×H×W×3
+    # float64 copies (1.7 GB for 34 portrait 1088×1920 frames) a whole-stack product makes.
+    total = np.zeros(shape, np.float64)
+    total_sq = np.zeros(shape, np.float64)
+    for f, fr in zip(stack, free):
+        mask = fr.view(np.uint8)
+        cv2.accumulate(f, total, mask)
+        cv2.accumulateSquare(f, total_sq, mask)
     n = np.maximum(n_free, 1)[..., None].astype(np.float64)
     mean = total / n
     spread = np.sqrt(np.maximum(total_sq / n - mean * mean, 0.0))
