@@ -164,7 +164,8 @@ def _record_rig(out, query: str, frames: int) -> list:
     paths = []
     for c in range(4):
         with open_camera(f"sim://?camera={c}&rate=max&t0_ns=1000000000&{query}") as cam:
-            record(cam, out / f"cam{c}", frames, png_level=1)
+            # Stored, not compressed: what is tested is the calibration, and level 1 took half the test.
+            record(cam, out / f"cam{c}", frames, png_level=0)
         paths.append(out / f"cam{c}")
     return paths
 

@@ -54,9 +54,11 @@ def test_five_views_halve_the_hand_spikes_of_cameras_1_and_2():
     """The paper's 5.2: with both arms stretched alternately left and right, its cameras 1 and 2
     alone (the paper counts from 1: rig cameras 0 and 1, at one end of the arc) see the far hand
     occluded; the fused hand is held and spikes. All five views keep both hands."""
-    take = packet_take(5, "exercise", 600)
+    # 300 frames hold both stretches of each arm: on 600 the ratios are the same (p99 0.05 and
+    # 0.32-0.33, max 0.06 and 0.41-0.42), at twice the rendering.
+    take = packet_take(5, "exercise", 300)
     errors = fused_errors_mm(take, PipelineConfig(fusion=FusionConfig(method="lsq"), compare=False, subsets=((0, 1),)))
-    print("\n5 cameras against the paper's cameras 1 and 2 (rig 0, 1), exercise, 600 frames\n" + table(errors))
+    print("\n5 cameras against the paper's cameras 1 and 2 (rig 0, 1), exercise, 300 frames\n" + table(errors))
     five, two = errors["lsq"], errors[subset_name((0, 1))]
     for i in (1, 2):
         for stat in (lambda x: np.nanpercentile(x, 99), np.nanmax):
@@ -72,8 +74,8 @@ def test_free_running_cameras_fused_at_one_instant_are_nearly_as_accurate_as_tri
     from host.align import AlignConfig
     from pipeline_scenes import camera_packets, grouped
 
-    def hand_medians(phase: str, align: bool = True) -> tuple[np.ndarray, list]:
-        per_camera, world = camera_packets(4, motion, 150, phase, seed=1)
+    def hand_medians(take: tuple, align: bool = True) -> tuple[np.ndarray, list]:
+        per_camera, world = take
         groups = grouped(per_camera)
         pipeline = Pipeline(take_rig(4), PipelineConfig(compare=False, align=AlignConfig(enabled=align)))
         poses = [pipeline.process(g, lambda: 0) for g in groups]
@@ -81,9 +83,10 @@ def test_free_running_cameras_fused_at_one_instant_are_nearly_as_accurate_as_tri
         err = np.linalg.norm(np.array([p.blobs_m for p in poses]) - truth, axis=2) * 1000.0
         return np.nanmedian(err[:, 1:3], axis=0), groups
 
-    triggered, _ = hand_medians("0")
-    free, groups = hand_medians("random")
-    unaligned, _ = hand_medians("random", align=False)
+    triggered, _ = hand_medians(camera_packets(4, motion, 150, "0", seed=1))
+    free_take = camera_packets(4, motion, 150, "random", seed=1)     # the same packets with and without the move
+    free, groups = hand_medians(free_take)
+    unaligned, _ = hand_medians(free_take, align=False)
     print(f"\n{motion}: hands median mm triggered {triggered}, free-running {free} (unaligned {unaligned})")
     assert np.mean([len(g.packets) for g in groups]) > 3.9          # one frame of every camera per group
     assert (free <= 1.3 * triggered).all(), (free, triggered)
