@@ -55,3 +55,19 @@ def test_an_edge_killed_mid_demo_costs_its_view_for_a_while_not_the_run(tmp_path
     assert gone and r["error_mm"]["head"]["median"] < 30
     text = format_report(r)
     assert "edges lost mid-run: camera 1" in text and "back at" in text
+
+
+def test_a_setup_folder_missing_a_cameras_file_is_one_line_naming_it(tmp_path):
+    """`DemoConfig.setup` (an earlier run's set-up, reused): a folder without one camera's colour
+    model stops the demo before any edge starts, naming the file and what to give instead."""
+    from hal.errors import ConfigError
+
+    setup = tmp_path / "setup"
+    setup.mkdir()
+    for name in ("background_0.npz", "colours_0.toml", "background_1.npz"):
+        (setup / name).write_bytes(b"x")
+    with pytest.raises(ConfigError) as caught:
+        run_demo(DemoConfig(cameras=2, seconds=1.0, render=None, workdir=tmp_path / "work", setup=setup))
+    message = str(caught.value)
+    assert "\n" not in message and f"demo set-up {setup}: no colours_1.toml" in message and "workdir" in message
+    assert not (tmp_path / "work" / "edge_0.log").exists()

@@ -288,7 +288,9 @@ def run_live(clip: Clip, rig_path: Path, work: Path, motion: str, seconds: float
     lost live for 1.1 s and never offline: `host.identity.suspect`)."""
     from host.demo.run import DemoConfig, run_demo
 
-    result = run_demo(DemoConfig(rig=rig_path, motion=motion, seconds=seconds, host=host, render=None, workdir=work))
+    # The rig's set-up (`_prepare_rig`, beside its rig.toml) is the demo's own: made once, not per clip.
+    result = run_demo(DemoConfig(rig=rig_path, motion=motion, seconds=seconds, host=host, render=None, workdir=work,
+                                 setup=rig_path.parent))
     if result.t0_ns is None:
         raise RuntimeError(f"suite: {clip.name} live: the demo stopped before it ran")
     row = score(result.poses, truth, frames, t0_ns=result.t0_ns)

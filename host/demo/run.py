@@ -85,7 +85,9 @@ class DemoConfig:
     phases: per-camera capture phase for the sim cameras (``sim://?phase=``): "0" triggered,
     "random" free-running, or a fraction of the period. impair: a lossy network between the
     edges and the host (`hal.impair`: loss, duplicates, reordering, delay, corruption; not with
-    isolate), None: straight there."""
+    isolate), None: straight there. setup: a folder holding the set-up of an earlier run on the
+    same rig and seed (``background_K.npz``, ``colours_K.toml``, as `setup_steps` writes them),
+    used instead of making them again (the suite's live rows, one set-up per rig); None: made."""
 
     cameras: int = 4
     motion: str = "exercise"
@@ -107,6 +109,7 @@ class DemoConfig:
     isolate: bool = False
     phases: str = "0"
     impair: ImpairConfig | None = None
+    setup: Path | None = None
 
     def __post_init__(self) -> None:
         if self.rig is None and not 1 <= self.cameras <= 16:
@@ -173,6 +176,24 @@ def setup_steps(config: DemoConfig, rig_path: Path, n: int, work: Path) -> tuple
                                 str(work / f"colours_{i}.toml")), work / f"setup_colours_{i}.log",
                                f"camera {i}: blobcap-edge colours learn"))
     return first, second
+
+
+def setup_files(n: int) -> list[str]:
+    """The names `setup_steps` leaves for the edges' run: each camera's background and colour model."""
+    return [name for i in range(n) for name in (f"background_{i}.npz", f"colours_{i}.toml")]
+
+
+def reuse_setup(source: Path, n: int, work: Path) -> None:
+    """Copy an earlier set-up's files (`setup_files`) into `work`; ConfigError naming the first
+    one missing."""
+    for name in setup_files(n):
+        if not (source / name).is_file():
+            raise ConfigError(f"demo set-up {source}: no {name}; give the folder an earlier run's set-up went "
+                              f"to (its workdir), or leave the set-up out to make it")
+    if source.resolve() == work.resolve():
+        return
+    for name in setup_files(n):
+        shutil.copy2(source / name, work / name)
 
 
 def _edge_table(cam: Any, i: int) -> dict[str, Any]:
@@ -412,12 +433,16 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         n = len(rig)
         if board is not None:
             board.attach(camera_names=rig.names)   # the page lists the cameras during the set-up too
-        say(f"set-up: {n} cameras, background and colour models through blobcap-edge (logs in {work})")
-        first, second = setup_steps(config, rig_path, n, work)
-        run_steps(first)
-        if stop.is_set():
-            return DemoResult({"stopped": True}, [])
-        run_steps(second)
+        if config.setup is not None:
+            say(f"set-up: {n} cameras, background and colour models from {config.setup}")
+            reuse_setup(Path(config.setup), n, work)
+        else:
+            say(f"set-up: {n} cameras, background and colour models through blobcap-edge (logs in {work})")
+            first, second = setup_steps(config, rig_path, n, work)
+            run_steps(first)
+            if stop.is_set():
+                return DemoResult({"stopped": True}, [])
+            run_steps(second)
         world = World.from_url(sim_url(config, rig_path, 0))
         host_config = config.host
         # A key per run: the demo's edges and host speak authenticated, as a deployed rig does.
