@@ -100,7 +100,7 @@ from types import MappingProxyType
 from typing import Any, Protocol
 
 from hal import auth, wire
-from hal.clock import IDENTITY, Anchor, Clock, ClockModel, SystemClock, clock_id
+from hal.clock import IDENTITY, Anchor, Clock, ClockModel, SystemClock, clock_id, domain_id
 from hal.link import open_receiver
 from hal.wire import FLAG_DAMAGED_FRAME, FLAG_FRAMES_LOST, BlobPacket, decode_message
 
@@ -903,11 +903,19 @@ class Timelines:
             asked = {c for v in self._domains.values() for c in v["firsts"]}
             if set(self._asm.camera_ids) <= asked or now - d["since"] >= self.gather_ns:
                 d["anchor"] = Anchor(min(d["firsts"].values()), now + self.lead_ns)
-                logger.info("replay timeline starts in %.1f s for cameras %s", self.lead_ns / 1e9,
+                logger.info("timeline starts in %.1f s for cameras %s", self.lead_ns / 1e9,
                             ", ".join(map(str, sorted(d["firsts"]))))
             else:
                 return wire.TimelineState.PENDING, None
         return wire.TimelineState.SET, d["anchor"]
+
+    def anchor_of(self, domain: str) -> tuple[Anchor | None, tuple[int, ...]]:
+        """(where timeline `domain` plays, None while it gathers or before anyone asked; the
+        cameras that asked before it was set)."""
+        d = self._domains.get(domain_id(domain))
+        if d is None:
+            return None, ()
+        return d["anchor"], tuple(sorted(d["firsts"]))
 
     def _playing(self, d: Mapping[str, Any]) -> bool:
         """Some camera of the timeline is still alive and has not ended (or it is still gathering)."""

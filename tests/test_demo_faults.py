@@ -16,11 +16,19 @@ from host.demo.run import DemoConfig, format_report, run_demo
 
 @pytest.mark.slow
 def test_an_edge_killed_mid_demo_costs_its_view_for_a_while_not_the_run(tmp_path, monkeypatch):
+    """Also: camera 2's edge starts 4 s after the others (a slow PC, a loaded one), and the
+    scene waits for it (``sim://?start=host``): every camera's first frame is the take's first."""
     started: list = []
     real_start = edges_mod.EdgeProcesses.start
+    real_command = edges_mod.edge_command
 
     def start(self, step, isolated=None):
+        slow = step.args[:1] == ("run",) and step.args[step.args.index("--camera-id") + 1] == "2"
+        if slow:
+            monkeypatch.setattr(edges_mod, "edge_command", lambda: ["sh", "-c", 'sleep 4; exec "$@"', "sh",
+                                                                    *real_command()])
         proc = real_start(self, step, isolated)
+        monkeypatch.setattr(edges_mod, "edge_command", real_command)
         started.append(proc)
         return proc
 
@@ -45,6 +53,7 @@ def test_an_edge_killed_mid_demo_costs_its_view_for_a_while_not_the_run(tmp_path
     result = run_demo(DemoConfig(cameras=3, seconds=60, render=None, workdir=tmp_path / "work"), sinks=[sink],
                       stop=stop)
     r = result.report
+    assert seen[0].seq == 0 and seen[0].cameras == (0, 1, 2), (seen[0].seq, seen[0].cameras)
     assert killed.is_set() and stop.is_set(), "camera 1 never came back after its restart"
     (exit_,) = r["edge_exits"]
     assert exit_["camera"] == 1 and exit_["exit"] == -signal.SIGKILL and exit_["restarted_at_s"] is not None

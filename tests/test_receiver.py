@@ -678,6 +678,20 @@ def test_a_replay_timeline_starts_after_the_gather_time_without_the_missing_came
     assert _ask(asm, 2, 0, T0 + 2_500_000_000) == (state, anchor)       # camera 2 joins the running timeline
 
 
+def test_the_timeline_a_demo_waits_for_is_told_with_the_cameras_that_asked():
+    """`Timelines.anchor_of` (the demo's start, `host.demo.run._wait_ready`): nothing while it
+    gathers, then the anchor and who asked in time."""
+    from hal.clock import domain_id
+
+    asm = Assembler(CAMS, P, timeline_gather_ns=2_000_000_000, timeline_lead_ns=500_000_000)
+    assert asm.timelines.anchor_of("sim:scene") == (None, ())
+    _ask(asm, 2, 0, T0, domain=domain_id("sim:scene"))
+    assert asm.timelines.anchor_of("sim:scene") == (None, (2,))
+    _, anchor = _ask(asm, 0, 0, T0 + 2_000_000_000, domain=domain_id("sim:scene"))   # camera 1 never came
+    assert asm.timelines.anchor_of("sim:scene") == (anchor, (0, 2))
+    assert anchor.host_ns == T0 + 2_500_000_000 and asm.timelines.anchor_of("other") == (None, ())
+
+
 def test_a_new_replay_session_gets_a_new_timeline_once_the_old_one_has_ended():
     asm = Assembler(CAMS, P, timeline_gather_ns=0, timeline_lead_ns=0)
     _, first = _ask(asm, 0, 0, T0)

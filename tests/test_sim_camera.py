@@ -129,6 +129,46 @@ def test_realtime_pacing_on_a_fake_clock():
     assert cam.read().seq == 7
 
 
+class _HostTimeline:
+    """An edge's timeline (`hal.clock.Timeline`, as `hal.clocksync.SyncClient` is one) whose
+    host gathers its rig for 3 s, then starts the scene at host instant 9 s; the host's clock
+    runs `offset_ns` ahead of this PC's."""
+
+    shared = True
+
+    def __init__(self, clock, offset_ns: int) -> None:
+        self.clock, self.offset_ns, self.asked = clock, offset_ns, []
+
+    def to_local(self, t_host_ns: int) -> int:
+        return t_host_ns - self.offset_ns
+
+    def to_host(self, t_local_ns: int) -> int:
+        return t_local_ns + self.offset_ns
+
+    def anchor(self, domain, first_ns, stop=None):
+        from hal.clock import Anchor
+
+        self.asked.append((domain, first_ns))
+        self.clock.advance(3_000_000_000)       # the host gathers its rig; the camera waits
+        return Anchor(0, 9_000_000_000)
+
+
+def test_start_host_waits_for_the_hosts_timeline_and_starts_the_scene_at_its_frame_0():
+    """``start=host``: a camera opened long before the scene starts asks the host once, on its
+    first read, and delivers frame 0 at the start the host set (its own clock's instant of the
+    host's), not a frame of the performance already under way."""
+    clock = FakeClock(start_ns=1_000)
+    timeline = _HostTimeline(clock, offset_ns=5_000_000_000)
+    cam = open_camera("sim://?camera=1&start=host&fps=25&noise=0", clock=clock, timeline=timeline)
+    frames = [cam.read() for _ in range(2)]
+    assert timeline.asked == [("sim:scene", 0)]
+    assert [f.seq for f in frames] == [0, 1] and frames[0].meta["t_s"] == 0.0
+    assert [f.t_capture_ns for f in frames] == [4_000_000_000, 4_040_000_000]    # host 9 s - 5 s offset
+    assert clock.now_ns() == 4_040_000_000
+    with pytest.raises(BadURL, match="t0_ns or start=host"):
+        open_camera("sim://?start=host&t0_ns=5")
+
+
 def test_a_frame_rendered_after_its_instant_is_counted_late_and_reported(caplog):
     """A busy machine that renders a frame after its capture instant: the frame is delivered at
     once (never held back), counted, and the count is logged when the camera closes, since those

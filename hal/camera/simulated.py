@@ -9,6 +9,7 @@
     sim://?t0_ns=123456789000&rate=max         a shared start instant; no pacing (tests)
     sim://?camera=1&phase=0.4                  a free-running camera, 0.4 of a period late
     sim://?camera=2&phase=random&seed=3        a random phase, fixed by seed and camera
+    sim://?camera=1&start=host                 the scene starts once every camera of the rig is ready
 
 The options are declared once, in `hal.sim.world.SIM_SCHEME` (``blobcap-edge devices list``
 prints examples; a bad option raises BadURL naming it).
@@ -20,7 +21,12 @@ opened, on this PC's CLOCK_MONOTONIC. Given, it is on the host's clock when the 
 edge's `hal.clocksync.SyncClient` for timeline, and each instant is mapped onto this PC's clock
 through the clock sync, so edges on other PCs (other clocks) still show the same instant of the
 performance; without a host it is this PC's clock. Processes given the same ``t0_ns`` agree on
-every instant. With ``rate=realtime`` `read()` picks the next frame
+every instant. With ``start=host`` the first `read()` asks the host where the scene starts (the
+edge's `hal.clocksync.SyncClient.anchor`, timeline ``SIM_TIMELINE``) and waits for the answer:
+the host sets it once every camera of its rig has asked, half a second ahead (`host.receiver`'s
+`Timelines`), so edges that take different times to start (a loaded PC, a slow one) all show
+the performance from its first frame; a fixed ``t0_ns`` guessed ahead makes the slow ones join
+mid-motion. Without a host it starts when first read. With ``rate=realtime`` `read()` picks the next frame
 whose instant has not passed (a late caller sees a gap in ``seq``, as when a real camera drops
 frames), renders it in the half frame period before its instant ("exposure"), sleeps on the
 injected clock until the instant and returns it stamped with that instant; latency measured downstream is then blobcap's, not the renderer's.
@@ -48,6 +54,8 @@ from hal.url import DeviceURL, build, parse
 
 logger = logging.getLogger(__name__)
 
+SIM_TIMELINE = "sim:scene"
+"""The timeline every ``start=host`` camera asks the host for: one scene, one start."""
 LATE_NS = 1_000_000
 """A realtime frame rendered more than this after its capture instant is counted late."""
 
@@ -60,9 +68,11 @@ class SimCamera(CameraBase):
 
     def __init__(self, world: World, camera: int = 0, *, rate: str = "realtime", t0_ns: int | None = None,
                  clock: Clock | None = None, url: str = "", phase: float = 0.0,
-                 timeline: Timeline | None = None) -> None:
+                 timeline: Timeline | None = None, start_on_host: bool = False) -> None:
         if rate not in ("realtime", "max"):
             raise ValueError(f"rate={rate!r} is not realtime or max")
+        if start_on_host and t0_ns is not None:
+            raise ValueError("give t0_ns or start=host, not both: the host's timeline decides the start instant")
         if not 0 <= camera < len(world.rig):
             raise ValueError(f"camera={camera} is not in the rig (0–{len(world.rig) - 1})")
         self.world = world
@@ -79,8 +89,9 @@ class SimCamera(CameraBase):
         self._phase_ns = round(self.phase * 1e9 / self.fps)
         self.timeline = timeline or LocalTimeline(self.clock)
         # A given start instant is the rig's (the host's clock, through the sync); an own one is ours.
-        self.shared = t0_ns is not None and bool(getattr(self.timeline, "shared", False))
+        self.shared = (t0_ns is not None or start_on_host) and bool(getattr(self.timeline, "shared", False))
         self.t0_ns = int(self.clock.now_ns() if t0_ns is None else t0_ns)
+        self._await_start = bool(start_on_host)   # t0_ns is the timeline's, asked on the first read
         self.paced = rate == "realtime"
         self._next_seq = 0
         self._lead_ns = int(0.5e9 / self.fps)
@@ -100,8 +111,11 @@ class SimCamera(CameraBase):
         if cam >= len(world.rig):
             n = len(world.rig)
             raise bad_url(url.text, f"camera={cam} is not in the rig, which has {n} cameras (0–{n - 1})")
+        if url["start"] == "host" and url["t0_ns"] is not None:
+            raise bad_url(url.text, "give t0_ns or start=host, not both: with start=host the host's timeline "
+                                    "decides the start instant")
         return cls(world, cam, rate=url["rate"], t0_ns=url["t0_ns"], clock=clock, url=url.text, phase=phase,
-                   timeline=timeline)
+                   timeline=timeline, start_on_host=url["start"] == "host")
 
     @classmethod
     def from_url(cls, url: str, clock: Clock | None = None) -> "SimCamera":
@@ -142,6 +156,12 @@ class SimCamera(CameraBase):
     def read(self) -> Frame:
         if self._stop.is_set():
             raise DeviceError(f"{self.url}: camera is closed")
+        if self._await_start:
+            anchor = self.timeline.anchor(SIM_TIMELINE, 0, self._stop)
+            if anchor is None:
+                raise DeviceError(f"{self.url}: camera closed while waiting for the host to start the scene")
+            self.t0_ns = anchor.live_host_ns(0)
+            self._await_start = False
         seq = self._next_seq
         if self.rate == "realtime":
             now = self.clock.now_ns()

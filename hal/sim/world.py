@@ -29,6 +29,7 @@ board, board_path           a calibration board (`hal.intrinsics.Board` form) dr
                             off unless given
 seed, noise, flicker        sensor noise seed and sigma (DN), global flicker amplitude
 fps, rate, t0_ns            frame rate, pacing (realtime | max) and start instant (camera only)
+start                       t0 (at t0_ns) or host: the scene starts once every camera is ready
 phase                       when in the frame period this camera captures (camera only): 0 for
                             triggered cameras, a fraction or "random" for free-running ones
 """
@@ -79,6 +80,9 @@ SIM_SCHEME = Scheme(
                     choices=("realtime", "max")),
         "t0_ns": Opt(int, None, "start instant, CLOCK_MONOTONIC ns (the host's, when the edge syncs with one); "
                                 "default: when opened", min=0),
+        "start": Opt(str, "t0", "t0: the scene starts at t0_ns; host: where the host's timeline places it, once "
+                                "every camera of its rig is ready (the edge's clock sync; t0_ns is then not given)",
+                     choices=("t0", "host")),
         "phase": Opt(str, "0", "capture phase, a fraction of the frame period in [0, 1) (free-running cameras), "
                                "or random (from seed and camera)"),
         "in_place": Opt(str, "auto", "BVH: remove horizontal travel", choices=("auto", "on", "off")),

@@ -48,7 +48,7 @@ from hal import auth, tomlw
 from hal.impair import ImpairConfig, RelayProcess, parse_spec
 from hal.calibration import Rig, arc_rig, view_deg
 from hal.clock import Clock, SystemClock
-from hal.errors import ConfigError
+from hal.errors import ConfigError, DeviceError
 from hal.url import build
 from hal.wire import BLOB_NAMES
 from hal.netns import Namespaces, check_available
@@ -74,8 +74,8 @@ class DemoConfig:
     """The demo's settings. cameras: size of the default arc rig (ignored with `rig`). motion:
     exercise | kick | walk | idle or a .bvh path. seconds: how long the live run lasts. workdir:
     where set-up files and logs go (a temporary folder, removed afterwards, when None). startup_s:
-    how far ahead the shared start instant is set, so every edge is running before frame 0
-    (None: 2 s plus 0.75 s per camera, what starting N Python processes on two cores takes).
+    the scene starts once every edge is up (`_wait_ready`), or this long after the first one was,
+    without the rest (None: 10 s plus 2 s per camera; waiting costs nothing when they are all up).
     record: a folder to record the live run's datagrams in (None: no recording). export: pose
     files to write while live. stream: the live streams (VMC, plain OSC, LSL, a Rerun viewer:
     `host.config.StreamOptions`, `host.stream.open_streams`). render: the live view (`host.space.worker`: the avatar kicking
@@ -226,16 +226,17 @@ def deployed_edge_configs(rig: Rig, work: Path) -> list[Path]:
     return out
 
 
-def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int, t0_ns: int,
+def run_steps_for(config: DemoConfig, rig_path: Path, n: int, work: Path, port: int,
                   hosts: Sequence[str] | None = None, key: Path | None = None) -> list[EdgeStep]:
     """The edges' run commands; `hosts`: the address each edge sends to (default loopback);
-    `key`: the rig key file they sign with."""
+    `key`: the rig key file they sign with. Their cameras start the scene where the host's
+    timeline places it (``start=host``: once every edge is ready, `_wait_ready`)."""
     w, h = config.processing_size
     configs = edge_configs(Rig.load(rig_path), work)
     hosts = list(hosts) if hosts is not None else ["127.0.0.1"] * n
     phase = {} if config.phases in ("", "0") else {"phase": config.phases}
     return [EdgeStep(("run", "--config", str(configs[i]), "--camera",
-                      sim_url(config, rig_path, i, t0_ns=t0_ns, **phase),
+                      sim_url(config, rig_path, i, start="host", **phase),
                       "--camera-id", str(i), "--host", f"udp://{hosts[i]}:{port}",
                       "--background", str(work / f"background_{i}.npz"), "--colours", str(work / f"colours_{i}.toml"),
                       "--processing-size", f"{w}x{h}", "--stats-interval", "5",
@@ -346,29 +347,40 @@ class _Supervisor:
                                         None)} for e in self.exits]
 
 
-def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, t0_ns: int,
-                stop: threading.Event, receiver: Receiver) -> None:
-    """Wait until every edge has logged its start line (camera open, models loaded, clock
-    synced), or t0, answering the edges' clock-sync requests meanwhile (an edge waits for its
-    first estimate before it starts).
+def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, wait_s: float,
+                stop: threading.Event, receiver: Receiver) -> int | None:
+    """The scene's start instant (host clock, ns), once the host's timeline has placed it; None
+    if `stop` was set first. Answers the edges' clock-sync requests meanwhile: each edge's camera
+    (``start=host``) asks where the scene starts once the edge is up (camera open, models loaded,
+    clock synced), and the host sets it when every camera has asked, or `wait_s` after the first
+    did (`host.receiver.Timelines`).
 
-    An edge that is not ready by t0 joins late: its first frames are missing and the host fuses
+    A start instant guessed ahead (2 s plus 0.75 s a camera) had every edge of a 4-camera demo
+    on a loaded two-core PC join 2-4 s late, mid-motion, one after another. An edge that still
+    joins late (not up within `wait_s` of the first) misses the first frames and the host fuses
     without it meanwhile, which the report shows; say so rather than let it pass unnoticed.
+    Raises DeviceError when no edge is up within `wait_s` plus a minute (their logs say why).
     """
-    waiting = list(steps)
-    while waiting and clock.now_ns() < t0_ns and not stop.is_set():
+    from hal.camera.simulated import SIM_TIMELINE
+
+    timelines = receiver.assembler.timelines
+    give_up_ns = clock.now_ns() + round((wait_s + 60.0) * 1e9)
+    while not stop.is_set():
         edges.check()
-        waiting = [s for s in waiting if "-> 2DPM" not in _read(s.log)]
-        if waiting:
-            # No frame is captured before t0, so no group can come out of this while it waits
-            # no later than t0; it only answers. (Waiting past t0, as a fixed 0.1 s did on a
-            # busy machine, took the first frames' group here, where nothing processed it:
-            # the recording had a pose the live run never made.)
-            left_s = (t0_ns - clock.now_ns()) / 1e9
-            if left_s > 0:
-                receiver.next_groups(min(0.1, left_s))
-    for step in waiting:
-        logger.warning("%s was not ready at the start instant; it joins late", step.what)
+        anchor, asked = timelines.anchor_of(SIM_TIMELINE)
+        if anchor is not None:
+            ids = [int(s.args[s.args.index("--camera-id") + 1]) for s in steps]
+            for i, step in zip(ids, steps):
+                if i not in asked:
+                    logger.warning("%s was not ready %.0f s after the first edge; it joins late", step.what, wait_s)
+            return anchor.live_host_ns(0)
+        if not asked and clock.now_ns() > give_up_ns:
+            raise DeviceError(f"demo: no edge was ready {wait_s + 60.0:.0f} s after they were started; see their "
+                              f"logs ({', '.join(str(s.log) for s in steps)})")
+        # No frame is captured before the start, which is set at least the timeline's lead
+        # ahead, so no group can come out of this: it only answers.
+        receiver.next_groups(0.1)
+    return None
 
 
 def _read(path: Path) -> str:
@@ -449,7 +461,11 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
         key_path = work / "rig.key"
         rig_key = auth.make(key_path, overwrite=True)
         poses: list[PoseFrame] = []
-        with assemble(rig, replace(host_config, compare=False, subsets=()), clock=clock,
+        # The host starts the scene once every edge is up, or this long after the first was.
+        startup_s = config.startup_s if config.startup_s is not None else 10.0 + 2.0 * n
+        live_config = replace(host_config, compare=False, subsets=(),
+                              receiver=replace(host_config.receiver, timeline_gather_s=startup_s))
+        with assemble(rig, live_config, clock=clock,
                       listen="udp://0.0.0.0:0" if config.isolate else "udp://127.0.0.1:0", key=rig_key,
                       relay=config.robot, render=config.render, record=config.record, export=config.export,
                       board=board, say=say, pipeline_class=_KeepingPipeline, stream=config.stream) as host, \
@@ -460,15 +476,15 @@ def run_demo(config: DemoConfig, *, clock: Clock | None = None, stop: threading.
             receiver, relay, view, pipeline = host.receiver, host.relay, host.view, host.pipeline
             # The edges send to the impairment relay when there is one, which forwards to the host.
             port = relay_net.port if relay_net is not None else receiver.address[1]
-            startup_s = config.startup_s if config.startup_s is not None else 2.0 + 0.75 * n
-            t0_ns = clock.now_ns() + round(startup_s * 1e9)
             hosts = [pc.host_ip for pc in pcs] if pcs else None
             true_offsets = [-pc.monotonic_offset_ns for pc in pcs] if pcs else [0] * n
-            steps = run_steps_for(config, rig_path, n, work, port, t0_ns, hosts, key=key_path)
+            steps = run_steps_for(config, rig_path, n, work, port, hosts, key=key_path)
             for i, step in enumerate(steps):
                 edges.start(step, pcs[i] if pcs else None)
             sampler = _ClockSampler(receiver, clock, true_offsets).start()
-            _wait_ready(steps, edges, clock, t0_ns, stop, receiver)
+            t0_ns = _wait_ready(steps, edges, clock, startup_s, stop, receiver)
+            if t0_ns is None:
+                t0_ns = clock.now_ns()   # stopped while the edges started: nothing is scored
             where = (f"each on its own simulated PC (network and time namespaces; clocks "
                      f"{', '.join(f'{o / 3.6e12:+.2f} h' for o in true_offsets)} from this one)" if pcs
                      else f"→ udp://127.0.0.1:{port}" + (f" (through an impairment relay: {config.impair.describe()}"
