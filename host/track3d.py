@@ -8,8 +8,15 @@ through) is taken as it is. Each blob keeps its last position and velocity (α�
 follows the measured displacement with gain `velocity_gain`); per frame, with its prediction
 p̂ = p + v·Δt:
 
-* fused (two rays or more): taken as it is (no smoothing: no latency, no lag), unless it is an
-  impossible jump: farther from p̂ than `gate_m` + the blob's speed limit × Δt, or a hand (foot)
+* fused (two rays or more): taken as it is (no smoothing: no latency, no lag), but for two rays
+  that cross at a shallow angle (nearly parallel, or nearly opposite: cameras facing each other
+  across a ring), which fix the point across them and hardly along their bisector u. A 2-D
+  error of σ (`ray_sigma_m` at the blob) on each ray is σ/√(1 − |d₁·d₂|) along u (the two-ray
+  normal equations' smallest eigenvalue is 1 − |d₁·d₂|): 7σ for rays 164° apart, where CMU 131_01
+  on the ring put a hand 64–221 mm off from two views each within 3 px. Where that is more than
+  the prediction's own uncertainty (`predict_sigma_m`), the point along u is their
+  variance-weighted mean (a Kalman update along u alone; across u, and wherever the rays cross
+  more steeply, the point stays fusion's). Then, unless it is an impossible jump: farther from p̂ than `gate_m` + the blob's speed limit × Δt, or a hand (foot)
   farther from the torso than the body allows (`reach`, from the subject's height). A refused
   point is replaced by the prediction; `reacquire_frames` refusals in a row and the blob is
   taken where fusion puts it (it really went there: a tracking loss, not a jump);
@@ -58,7 +65,7 @@ from hal.wire import BLOB_NAMES
 from host.fusion import Fused3D, Rays
 from host.identity import ray_distance, triangulate
 
-__all__ = ["Status", "TrackConfig", "TrackState", "TrackResult", "update"]
+__all__ = ["Status", "TrackConfig", "TrackState", "TrackResult", "along_bisector", "update"]
 
 HEAD, LH, RH, LF, RF, TORSO = range(6)
 # The blobs whose point may explain a blob's ray (the same colour, by default: skin, socks).
@@ -88,7 +95,10 @@ class TrackConfig:
     blob (docstring); explained_m 0 turns the test off. head_clearance: the nearest a hand's
     centre comes to the head's, a share of the height (0.045: 79 mm at 1.75 m; 0 turns the test
     off). hold_on_body: a held blob moves with the torso (False: it stays where it was seen).
-    enabled: False passes fusion's points through."""
+    ray_sigma_m, predict_sigma_m: a view's error across its ray at the blob (1-2 px at 3 m and a
+    focal length of 500 px: 6-12 mm) and the prediction's (a hand's acceleration of ~50 m/s² is 28
+    mm in a frame at 30 fps), for two rays crossing at a shallow angle (docstring; ray_sigma_m 0
+    turns it off). enabled: False passes fusion's points through."""
 
     gate_m: float = 0.15
     max_speed_m_s: tuple[float, ...] = (4.0, 14.0, 14.0, 14.0, 14.0, 4.0)
@@ -100,15 +110,19 @@ class TrackConfig:
     apart_m: float = 0.2
     head_clearance: float = 0.045
     hold_on_body: bool = True
+    ray_sigma_m: float = 0.01
+    predict_sigma_m: float = 0.03
     enabled: bool = True
 
     def __post_init__(self) -> None:
         if len(self.max_speed_m_s) != len(BLOB_NAMES) or min(self.max_speed_m_s) <= 0:
             raise ValueError("max_speed_m_s must hold 6 positive speeds (head, hands, feet, torso)")
         if not (self.gate_m > 0 and self.max_bridge_s >= 0 and 0 < self.velocity_gain <= 1 and self.reacquire_frames >= 1
-                and self.explained_m >= 0 and self.apart_m >= 0 and 0 <= self.head_clearance < 0.2):
+                and self.explained_m >= 0 and self.apart_m >= 0 and 0 <= self.head_clearance < 0.2
+                and self.ray_sigma_m >= 0 and self.predict_sigma_m > 0):
             raise ValueError("gate_m > 0, max_bridge_s >= 0, 0 < velocity_gain <= 1, reacquire_frames >= 1, "
-                             "explained_m >= 0, apart_m >= 0, 0 <= head_clearance < 0.2")
+                             "explained_m >= 0, apart_m >= 0, 0 <= head_clearance < 0.2, ray_sigma_m >= 0, "
+                             "predict_sigma_m > 0")
         object.__setattr__(self, "max_speed_m_s", tuple(float(v) for v in self.max_speed_m_s))
 
 
@@ -193,6 +207,25 @@ def _explained(b: int, x, xs: list, ok_x: list, fused: Fused3D, r: Rays, config:
                                 for c in np.flatnonzero(fused.used[b]).tolist())
 
 
+def along_bisector(x: list, predicted: list, d1: np.ndarray, d2: np.ndarray, ray_sigma_m: float,
+                   predict_sigma_m: float) -> list:
+    """Two-ray point `x` with its component along the rays' bisector u taken as the
+    variance-weighted mean of its own and the prediction's, where the rays fix it less well
+    there than the prediction does (module docstring); else `x` as it is. d1, d2: unit ray
+    directions (3,)."""
+    c = float(d1 @ d2)
+    weak = max(1.0 - abs(c), 1e-9)                   # smallest eigenvalue of 2I − d1d1ᵀ − d2d2ᵀ
+    var_u = ray_sigma_m * ray_sigma_m / weak
+    var_p = predict_sigma_m * predict_sigma_m
+    if var_u <= var_p:
+        return x
+    u = d1 + d2 if c >= 0 else d1 - d2
+    u = u / np.linalg.norm(u)
+    k = var_u / (var_u + var_p)
+    shift = k * float((np.array(predicted) - np.array(x)) @ u)
+    return (np.array(x) + shift * u).tolist()
+
+
 def _place(b: int, r: Rays, away_from, clearance_m: float, tol_m: float):
     """Blob `b`'s least-squares point from its rays (R > 0) that pass farther than
     `clearance_m` from `away_from`; the worst dropped while one is more than `tol_m` off or
@@ -249,6 +282,9 @@ def update(state: TrackState, fused: Fused3D, r: Rays | None, t_ns: int, height_
         new, gain = None, gain0
         if ok_x[b]:
             x = xs[b]
+            if recent and r is not None and config.ray_sigma_m > 0 and fused.n_rays[b] == 2:
+                c1, c2 = np.flatnonzero(fused.used[b]).tolist()
+                x = along_bisector(x, pred[b], r.d[:, b, c1], r.d[:, b, c2], config.ray_sigma_m, config.predict_sigma_m)
             far = recent and math.dist(x, pred[b]) > gate + max_speed[b] * max(dt[b], 0.0)
             if not far and torso_ok and reach[b] != math.inf:
                 far = math.dist(x, torso) > reach[b] * height_m

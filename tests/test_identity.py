@@ -692,3 +692,55 @@ def test_a_relabel_says_which_packet_blob_carries_each_label():
     assert [r.source(0, b) for b in range(6)] == [0, 1, 2, 4, 3, 5]
     assert [r.source(1, b) for b in range(6)] == [0, 1, 2, None, 3, 5]
     assert [r.source(2, b) for b in range(6)] == [0, 2, None, 3, 4, 5]
+
+
+def _two_view_hand(pair, config, seed=3):
+    """The left hand moving at 0.8 m/s on the 4-camera ring, seen only by cameras `pair` with
+    2-D noise of 1.5 px; 2 s tracked from the start. Per frame, its error (m)."""
+    rig = ring_rig(4)
+    cache = RigCache.of(rig)
+    rng = np.random.default_rng(seed)
+    v = np.array([0.5, 0.4, 0.45])
+    hidden = [(c, 1) for c in range(4) if c not in pair]
+    state, errors = TrackState.initial(), []
+    for k in range(60):
+        pts = BLOBS.copy()
+        pts[1] += v * np.sin(k / 12.0) * 0.5            # to and fro: the prediction is not exact
+        obs = observe(rig, pts, hidden=hidden if k >= 10 else ())
+        obs = Observations(obs.px + rng.normal(0.0, 1.5, obs.px.shape), obs.reliability)
+        f = fuse(cache, obs, None, FusionConfig(method="lsq"))[0]
+        res, state = update(state, f, rays(cache, obs), k * PERIOD_NS, 1.75, config)
+        if k >= 10:
+            assert res.status[1] == Status.FUSED
+            errors.append(np.linalg.norm(res.points_m[1] - pts[1]))
+    return np.array(errors)
+
+
+def test_two_views_facing_each_other_fix_a_point_along_their_rays_from_the_prediction():
+    """Cameras 1 and 3 of the ring face each other across the subject: their rays to the hand
+    are nearly opposite, and 1.5 px on each moves their crossing along them by centimetres. Along
+    the rays' bisector the point is weighed with the prediction (`track3d.along_bisector`);
+    across them, and for two cameras a quarter turn apart, fusion's point is kept."""
+    opposite = _two_view_hand((1, 3), TrackConfig())
+    raw = _two_view_hand((1, 3), TrackConfig(ray_sigma_m=0.0))
+    rms = [float(np.sqrt(np.mean(e ** 2))) for e in (raw, opposite)]
+    print(f"\nopposite cameras: hand error RMS/max {rms[0] * 1e3:.1f}/{raw.max() * 1e3:.1f} mm "
+          f"-> {rms[1] * 1e3:.1f}/{opposite.max() * 1e3:.1f}")
+    # Seeds 1-8 of this noise: RMS 0.52-0.82 of fusion's own, the worst frame 0.39-0.87.
+    assert rms[1] < 0.75 * rms[0] and opposite.max() < 0.6 * raw.max()
+    square = _two_view_hand((0, 1), TrackConfig())
+    assert np.array_equal(square, _two_view_hand((0, 1), TrackConfig(ray_sigma_m=0.0)))
+
+
+def test_along_the_bisector_only_the_weak_component_moves():
+    from host.track3d import along_bisector
+
+    d1 = np.array([1.0, 0.0, 0.0])
+    d2 = np.array([-math.cos(math.radians(16)), math.sin(math.radians(16)), 0.0])     # 164° apart
+    x, p = [0.0, 0.0, 1.0], [0.1, 0.3, 1.2]
+    got = np.array(along_bisector(x, p, d1, d2, 0.01, 0.03))
+    u = (d1 - d2) / np.linalg.norm(d1 - d2)
+    var_u = 0.01 ** 2 / (1 - math.cos(math.radians(16)))
+    k = var_u / (var_u + 0.03 ** 2)
+    assert got - x == pytest.approx(k * ((np.array(p) - x) @ u) * u, abs=1e-12)
+    assert along_bisector(x, p, d1, np.array([0.0, 1.0, 0.0]), 0.01, 0.03) == x      # a quarter turn: kept
