@@ -169,6 +169,17 @@ def test_start_host_waits_for_the_hosts_timeline_and_starts_the_scene_at_its_fra
         open_camera("sim://?start=host&t0_ns=5")
 
 
+def test_start_host_without_a_host_starts_the_scene_when_first_read():
+    """No host to ask (``blobcap-edge record`` on such a URL): this PC's timeline answers at once,
+    and the scene starts at the first read, as a camera with no ``t0_ns`` does."""
+    clock = FakeClock(start_ns=7_000_000_000)
+    cam = open_camera("sim://?start=host&fps=25&noise=0", clock=clock)
+    clock.advance(2_000_000_000)
+    first, second = cam.read(), cam.read()
+    assert (first.seq, second.seq) == (0, 1) and first.t_capture_ns == 9_000_000_000
+    assert second.t_capture_ns == 9_040_000_000
+
+
 def test_a_frame_rendered_after_its_instant_is_counted_late_and_reported(caplog):
     """A busy machine that renders a frame after its capture instant: the frame is delivered at
     once (never held back), counted, and the count is logged when the camera closes, since those
