@@ -8,9 +8,10 @@ What it does, in the order an operator would (DESIGN.md: the demo orchestrates l
    model from the empty studio (``performer=off``), a short take of the performer standing
    (``motion=idle``, with the simulator's label images) and a colour model learned from it
    (``colours learn --take``): the same fitting code an operator's clicked regions go through;
-3. one ``blobcap-edge run`` process per camera on ``sim://`` in real time, all sharing the start
-   instant ``t0_ns`` on this host's clock (so their frames are synchronous, like genlocked
-   cameras, unless `phases` makes them free-running), sending real UDP datagrams to this process
+3. one ``blobcap-edge run`` process per camera on ``sim://`` in real time, all sharing one start
+   instant on this host's clock, which the host sets once every edge is up (``start=host``:
+   `_wait_ready`), so their frames are synchronous, like genlocked cameras, unless `phases`
+   makes them free-running, and none joins mid-motion for having started slowly; sending real UDP datagrams to this process
    on loopback and syncing their clocks with it (`hal.clocksync`); with `isolate` each edge runs
    on its own simulated PC (`hal.netns`: its own network stack behind a veth pair, its own
    CLOCK_MONOTONIC hours away), so the edges map the shared start through the clock sync and the
