@@ -370,8 +370,7 @@ def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, w
         edges.check()
         anchor, asked = timelines.anchor_of(SIM_TIMELINE)
         if anchor is not None:
-            ids = [int(s.args[s.args.index("--camera-id") + 1]) for s in steps]
-            for i, step in zip(ids, steps):
+            for i, step in enumerate(steps):              # run_steps_for: camera i's edge is step i
                 if i not in asked:
                     logger.warning("%s was not ready %.0f s after the first edge; it joins late", step.what, wait_s)
             return anchor.live_host_ns(0)
@@ -382,13 +381,6 @@ def _wait_ready(steps: Sequence[EdgeStep], edges: EdgeProcesses, clock: Clock, w
         # ahead, so no group can come out of this: it only answers.
         receiver.next_groups(0.1)
     return None
-
-
-def _read(path: Path) -> str:
-    try:
-        return path.read_text(errors="replace")
-    except OSError:
-        return ""
 
 
 class _KeepingPipeline(Pipeline):
